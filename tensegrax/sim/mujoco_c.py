@@ -1,0 +1,148 @@
+"""C-MuJoCo settle: a static Newton solve on MuJoCo's own force evaluation, one MjData per thread.
+
+Why Newton and not dynamic settling: the tower's softest modes (sway, ~1 N/m at the tip) are five
+orders of magnitude softer than its cables, so damped time stepping needs >10^4 steps (measured:
+10-20k steps of 0.5 ms, 0.6-1.2 s of CPU per equilibrium). The equilibrium is a root of the
+generalised force at rest, ``r(q) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``
+(gravity, tendon springs, cylinder pulls and the soft end-stop constraints, all from ``mj_inverse``);
+Newton with MuJoCo's finite-difference Jacobian ``mjd_inverseFD`` finds it in ~5-15 iterations.
+A Levenberg shift handles the strut-spin null space, a trust region and backtracking keep large
+moves safe, and the final tangent stiffness must be positive (apart from the 20 spin modes) for a
+sample to count as converged: unstable equilibria are flagged, never returned as good.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import threading
+
+import mujoco
+import numpy as np
+
+from .. import assets
+from .. import geometry as geo
+from .common import TOP_NODES, Equilibrium, validate_pressures
+
+
+class MujocoSettler:
+    """Batched static equilibria with C MuJoCo.
+
+    Args:
+      xml: MJCF text (default: the committed asset).
+      nthread: worker threads (default: all cores).
+      tol: converged when max |r| < tol [N or N m].
+      max_iter: Newton iteration budget per sample.
+    """
+
+    def __init__(self, xml: str | None = None, nthread: int | None = None, tol: float = 1e-6,
+                 max_iter: int = 60, max_step: float = 0.05):
+        self.xml = xml or assets.model_xml()
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        self.nthread = nthread or os.cpu_count() or 1
+        self.tol, self.max_iter, self.max_step = tol, max_iter, max_step
+        m = self.model
+        self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
+        self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        self.qpos_ref = d.qpos.copy()
+        self.ctrl_ref = d.ctrl.copy()
+        self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()
+        self.ctrl_hi = m.actuator_ctrlrange[:, 1].copy()
+        self._local = threading.local()
+        # Strut spin: the third (local z = strut axis) dof of every ball joint carries no stiffness.
+        spin = [m.jnt_dofadr[j] + 2 for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL]
+        assert len(spin) == geo.N_STRUTS
+        self.keep = np.setdiff1d(np.arange(m.nv), spin)
+
+    def _data(self) -> mujoco.MjData:
+        d = getattr(self._local, "d", None)
+        if d is None:
+            d = self._local.d = mujoco.MjData(self.model)
+            self._local.K = np.zeros((self.model.nv, self.model.nv))
+        return d
+
+    def residual(self, d: mujoco.MjData) -> np.ndarray:
+        """Generalised force [nv] needed to hold d.qpos at rest (0 at equilibrium)."""
+        d.qvel[:] = 0
+        d.qacc[:] = 0
+        mujoco.mj_inverse(self.model, d)
+        mujoco.mj_fwdActuation(self.model, d)
+        return d.qfrc_inverse - d.qfrc_actuator
+
+    def _solve_one(self, u: np.ndarray, qpos0: np.ndarray):
+        m, d = self.model, self._data()
+        K = self._local.K
+        d.qpos[:] = qpos0
+        d.ctrl[:] = u
+        r = self.residual(d)
+        res = np.abs(r[self.keep]).max()
+        keep = self.keep
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            if res < self.tol:
+                it -= 1
+                break
+            mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
+            A = K[np.ix_(keep, keep)]
+            A = 0.5 * (A + A.T)  # tangent stiffness without the spin dofs
+            dq = np.zeros(m.nv)
+            try:
+                dq[keep] = -np.linalg.solve(A, r[keep])
+            except np.linalg.LinAlgError:
+                dq[keep] = -np.linalg.lstsq(A, r[keep], rcond=None)[0]
+            s = np.abs(dq).max()
+            if s > self.max_step:
+                dq *= self.max_step / s
+            q_old = d.qpos.copy()
+            alpha, accepted = 1.0, False
+            for _ in range(8):
+                d.qpos[:] = q_old
+                mujoco.mj_integratePos(m, d.qpos, dq, alpha)
+                r_new = self.residual(d)
+                if np.linalg.norm(r_new) < np.linalg.norm(r):
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:  # no descent along the Newton direction: take a gradient-like step
+                d.qpos[:] = q_old
+                g = np.zeros(m.nv)
+                g[keep] = -r[keep] / (np.abs(np.diag(A)).max() + 1.0)
+                mujoco.mj_integratePos(m, d.qpos, g, 1.0)
+                r_new = self.residual(d)
+            r = r_new
+            res = np.abs(r[self.keep]).max()
+        stable = self._stable(d, K) if res < self.tol else False
+        mujoco.mj_fwdPosition(m, d)
+        nodes = d.site_xpos[self.site_ids].copy()
+        return nodes, d.ten_length[self.cyl_ids].copy(), bool(stable), float(res), it, d.qpos.copy()
+
+    def _stable(self, d, K) -> bool:
+        m = self.model
+        mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
+        A = K[np.ix_(self.keep, self.keep)]
+        ev = np.linalg.eigvalsh(0.5 * (A + A.T))
+        return bool(ev[0] > 0.0)
+
+    def settle(self, u, clip: bool = False, qpos0: np.ndarray | None = None, return_qpos: bool = False):
+        """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium`."""
+        u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
+        q0 = self.qpos_ref if qpos0 is None else np.asarray(qpos0, float)
+        B = u.shape[0]
+        if self.nthread == 1 or B == 1:
+            outs = [self._solve_one(u[i], q0) for i in range(B)]
+        else:
+            with cf.ThreadPoolExecutor(self.nthread) as ex:
+                outs = list(ex.map(lambda i: self._solve_one(u[i], q0), range(B)))
+        nodes = np.stack([o[0] for o in outs])
+        eq = Equilibrium(
+            tip=nodes[:, list(TOP_NODES)].mean(axis=1),
+            nodes=nodes,
+            cylinder_length=np.stack([o[1] for o in outs]),
+            converged=np.array([o[2] for o in outs]),
+            residual=np.array([o[3] for o in outs]),
+            iterations=np.array([o[4] for o in outs]),
+        )
+        if return_qpos:
+            return eq, np.stack([o[5] for o in outs])
+        return eq
