@@ -18,6 +18,7 @@ import threading
 
 import mujoco
 import numpy as np
+import scipy.linalg
 
 from .. import assets
 from .. import geometry as geo
@@ -73,49 +74,69 @@ class MujocoSettler:
     def _solve_one(self, u: np.ndarray, qpos0: np.ndarray):
         m, d = self.model, self._data()
         K = self._local.K
+        keep = self.keep
         d.qpos[:] = qpos0
         d.ctrl[:] = u
         r = self.residual(d)
-        res = np.abs(r[self.keep]).max()
-        keep = self.keep
+        res = np.abs(r[keep]).max()
+        A, lu, fresh = None, None, False
         it = 0
-        for it in range(1, self.max_iter + 1):
-            if res < self.tol:
-                it -= 1
-                break
-            mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
-            A = K[np.ix_(keep, keep)]
-            A = 0.5 * (A + A.T)  # tangent stiffness without the spin dofs
+        while res >= self.tol and it < self.max_iter:
+            it += 1
+            if lu is None:  # (re)linearise; otherwise reuse the last Jacobian (chord Newton)
+                mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
+                A = K[np.ix_(keep, keep)]
+                A = 0.5 * (A + A.T)  # tangent stiffness without the spin dofs
+                lu, fresh = scipy.linalg.lu_factor(A, check_finite=False), True
             dq = np.zeros(m.nv)
-            try:
-                dq[keep] = -np.linalg.solve(A, r[keep])
-            except np.linalg.LinAlgError:
-                dq[keep] = -np.linalg.lstsq(A, r[keep], rcond=None)[0]
+            dq[keep] = -scipy.linalg.lu_solve(lu, r[keep], check_finite=False)
             s = np.abs(dq).max()
+            if not np.isfinite(s):
+                break
             if s > self.max_step:
                 dq *= self.max_step / s
             q_old = d.qpos.copy()
             alpha, accepted = 1.0, False
+            n_old = np.linalg.norm(r[keep])
             for _ in range(8):
                 d.qpos[:] = q_old
                 mujoco.mj_integratePos(m, d.qpos, dq, alpha)
                 r_new = self.residual(d)
-                if np.linalg.norm(r_new) < np.linalg.norm(r):
+                if np.linalg.norm(r_new[keep]) < n_old:
                     accepted = True
                     break
                 alpha *= 0.5
-            if not accepted:  # no descent along the Newton direction: take a gradient-like step
+            if not accepted:
                 d.qpos[:] = q_old
-                g = np.zeros(m.nv)
-                g[keep] = -r[keep] / (np.abs(np.diag(A)).max() + 1.0)
-                mujoco.mj_integratePos(m, d.qpos, g, 1.0)
-                r_new = self.residual(d)
+                if not fresh:  # a stale Jacobian failed: relinearise and retry from here
+                    r_new, lu = self.residual(d), None
+                else:  # no descent even with a fresh Jacobian: small gradient-like step
+                    g = np.zeros(m.nv)
+                    g[keep] = -r[keep] / (np.abs(np.diag(A)).max() + 1.0)
+                    mujoco.mj_integratePos(m, d.qpos, g, 1.0)
+                    r_new, lu = self.residual(d), None
+            elif np.linalg.norm(r_new[keep]) > 0.25 * n_old or alpha < 1.0:
+                lu = None  # slow progress: fresh Jacobian next time
+            else:
+                fresh = False
             r = r_new
-            res = np.abs(r[self.keep]).max()
-        stable = self._stable(d, K) if res < self.tol else False
+            res = np.abs(r[keep]).max()
+        # Stability: the tangent stiffness of the last linearisation (a few chord steps from the
+        # solution, or at it) must be positive definite; a fresh one is taken if none exists.
+        if res < self.tol:
+            if A is None:
+                stable = self._stable(d, K)
+            else:
+                try:
+                    np.linalg.cholesky(A)
+                    stable = True
+                except np.linalg.LinAlgError:
+                    stable = self._stable(d, K)  # decide at the solution itself
+        else:
+            stable = False
         mujoco.mj_fwdPosition(m, d)
         nodes = d.site_xpos[self.site_ids].copy()
-        return nodes, d.ten_length[self.cyl_ids].copy(), bool(stable), float(res), it, d.qpos.copy()
+        return nodes, d.ten_length[self.cyl_ids].copy(), stable, float(res), it, d.qpos.copy()
 
     def _stable(self, d, K) -> bool:
         m = self.model

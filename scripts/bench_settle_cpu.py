@@ -1,0 +1,53 @@
+"""CPU cost of the C-MuJoCo Newton settle per converged random equilibrium (one core).
+
+Prints a table and writes JSON (default runs/bench_settle_cpu.json).
+"""
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core: no BLAS threads
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import datetime
+import json
+import pathlib
+import platform
+import subprocess
+import time
+
+import numpy as np
+
+from tensegrax import robot
+from tensegrax.sim.mujoco_c import MujocoSettler
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/bench_settle_cpu.json")
+    a = ap.parse_args()
+    s = MujocoSettler(nthread=1)
+    u = robot.sample_uniform(np.random.default_rng(a.seed), a.n)
+    s.settle(u[:2])  # warm-up
+    c0, w0 = time.process_time(), time.perf_counter()
+    eq = s.settle(u)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    nconv = int(eq.converged.sum())
+    row = {
+        "date": datetime.date.today().isoformat(), "machine": platform.node(), "cpu": platform.processor() or platform.machine(),
+        "cores_visible": os.cpu_count(), "n": a.n, "converged": nconv,
+        "cpu_ms_per_converged_eq": 1e3 * cpu / max(nconv, 1), "wall_ms_per_eq": 1e3 * wall / a.n,
+        "newton_iterations_mean": float(eq.iterations.mean()), "newton_iterations_max": int(eq.iterations.max()),
+        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
+    }
+    print(f"{'n':>6} {'converged':>9} {'cpu ms/eq':>10} {'wall ms/eq':>10} {'iters mean':>10} {'iters max':>9}")
+    print(f"{a.n:>6} {nconv:>9} {row['cpu_ms_per_converged_eq']:>10.1f} {row['wall_ms_per_eq']:>10.1f} "
+          f"{row['newton_iterations_mean']:>10.1f} {row['newton_iterations_max']:>9}")
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(row, indent=2))
+
+
+if __name__ == "__main__":
+    main()

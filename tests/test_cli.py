@@ -1,0 +1,59 @@
+import os
+
+import numpy as np
+import pytest
+
+from tensegrax import cli, data
+
+
+def test_collect_writes_a_complete_dataset(tmp_path):
+    out = tmp_path / "d.npz"
+    assert cli.main(["collect", "--n", "6", "--seed", "3", "--out", str(out), "--chunk", "4", "--quiet",
+                     "--threads", "2"]) == 0
+    d = data.load_dataset(out)
+    assert d["u"].shape == (6, 40) and d["y"].shape == (6, 3) and d["nodes"].shape == (6, 40, 3)
+    assert d["converged"].all() and d["config"]["seed"] == 3 and len(d["model_hash"]) == 16
+    lo = np.repeat([0.3, 0.2, 0.1, 0.1, 0.1], 8)
+    assert np.all(d["u"] >= lo) and np.all(d["u"] <= 0.6)
+    assert sorted(os.listdir(tmp_path)) == ["d.npz"]  # no temp or partial files left
+
+
+def test_collect_resumes_from_partial(tmp_path, monkeypatch):
+    out = tmp_path / "d.npz"
+    full = tmp_path / "full.npz"
+    cli.main(["collect", "--n", "6", "--seed", "5", "--out", str(full), "--chunk", "3", "--quiet"])
+    # interrupt after the first chunk
+    from tensegrax.sim import mujoco_c
+
+    calls = {"n": 0}
+    orig = mujoco_c.MujocoSettler.settle
+
+    def flaky(self, u, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return orig(self, u, **kw)
+
+    monkeypatch.setattr(mujoco_c.MujocoSettler, "settle", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["collect", "--n", "6", "--seed", "5", "--out", str(out), "--chunk", "3", "--quiet"])
+    assert (tmp_path / "d.npz.partial.npz").exists() and not out.exists()
+    monkeypatch.setattr(mujoco_c.MujocoSettler, "settle", orig)
+    cli.main(["collect", "--n", "6", "--seed", "5", "--out", str(out), "--chunk", "3", "--quiet"])
+    a, b = data.load_dataset(out), data.load_dataset(full)
+    for k in data.FIELDS:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_load_rejects_foreign_files(tmp_path):
+    p = tmp_path / "x.npz"
+    np.savez(p, a=np.zeros(3))
+    with pytest.raises(ValueError, match="missing"):
+        data.load_dataset(p)
+    with pytest.raises(FileNotFoundError):
+        data.load_dataset(tmp_path / "nope.npz")
+
+
+def test_collect_rejects_bad_n(tmp_path):
+    with pytest.raises(SystemExit):
+        cli.main(["collect", "--n", "0", "--out", str(tmp_path / "x.npz")])

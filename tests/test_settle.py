@@ -1,0 +1,89 @@
+import mujoco
+import numpy as np
+import pytest
+
+from tensegrax import geometry as geo
+from tensegrax import robot
+
+
+def _tilt_deg(tip):
+    return np.degrees(np.arctan2(np.linalg.norm(tip[:, :2], axis=1), tip[:, 2]))
+
+
+def _coordinated(formfound, topo):
+    """One side of the tower at max pressure and the opposite side at min, for 8 azimuths."""
+    mid = 0.5 * (formfound.nodes[topo.cylinders[:, 0]] + formfound.nodes[topo.cylinders[:, 1]])
+    az = np.arctan2(mid[:, 1], mid[:, 0])
+    lo, hi = robot.paper_bounds()
+    return np.array([np.where(np.cos(az - phi) > 0, hi, lo) for phi in np.radians(np.arange(0, 360, 45))])
+
+
+def test_stands_at_mid_pressure(settler):
+    lo, hi = robot.paper_bounds()
+    eq = settler.settle((lo + hi) / 2)
+    assert eq.converged[0]
+    assert 1.15 <= eq.tip[0, 2] <= 1.40
+    m = settler.model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    assert np.all(d.ten_length[40:] > m.tendon_lengthspring[40:, 1])  # all cables taut
+    L = eq.cylinder_length[0]
+    assert np.all(L > m.tendon_range[:40, 0] + 1e-3) and np.all(L < m.tendon_range[:40, 1] - 1e-3)
+
+
+def test_random_inputs_converge_within_stroke(settler, random_batch):
+    u, eq = random_batch
+    assert eq.converged.mean() >= 0.995
+    r = settler.model.tendon_range[:40]
+    beyond = np.maximum(eq.cylinder_length - r[:, 1], r[:, 0] - eq.cylinder_length)
+    assert beyond.max() <= 1e-3
+    assert np.all(eq.residual[eq.converged] < settler.tol)
+
+
+def test_tip_cloud_is_a_cap_near_the_axis(settler, random_batch, formfound, topo):
+    _, eq = random_batch
+    eqc = settler.settle(_coordinated(formfound, topo))
+    assert eqc.converged.all()
+    tilt_c = _tilt_deg(eqc.tip)
+    assert tilt_c.min() >= 25.0
+    tilt_r = _tilt_deg(eq.tip[eq.converged])
+    assert np.median(tilt_r) <= tilt_c.max() / 3
+
+
+def test_redundancy_same_tip_different_posture(random_batch):
+    _, eq = random_batch
+    tip, mid = eq.tip[eq.converged], eq.nodes[eq.converged][:, 16:24]  # stage-2 nodes
+    d = np.linalg.norm(tip[:, None] - tip[None], axis=-1)
+    i, j = np.nonzero(np.triu(d < 0.005, 1))
+    assert len(i) > 0
+    posture = np.linalg.norm(mid[i] - mid[j], axis=-1).max(axis=1)
+    assert posture.max() >= 0.020
+
+
+def test_newton_matches_damped_dynamics(settler):
+    """The static solve and plain damped time stepping reach the same equilibrium."""
+    m = settler.model
+    u = robot.sample_uniform(np.random.default_rng(7), 2)
+    eq = settler.settle(u)
+    d = mujoco.MjData(m)
+    for k in range(2):
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        d.ctrl[:] = u[k]
+        for _ in range(30000):
+            mujoco.mj_step(m, d)
+        tip = d.site_xpos[settler.site_ids[36:]].mean(axis=0)
+        assert np.linalg.norm(tip - eq.tip[k]) < 1e-3
+        assert np.abs(d.site_xpos[settler.site_ids] - eq.nodes[k]).max() < 2e-3
+
+
+def test_dynamics_hold_a_newton_equilibrium(settler):
+    u = robot.sample_uniform(np.random.default_rng(3), 1)
+    eq, q = settler.settle(u, return_qpos=True)
+    m = settler.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = q[0]
+    d.ctrl[:] = u[0]
+    for _ in range(400):
+        mujoco.mj_step(m, d)
+    assert np.abs(d.site_xpos[settler.site_ids] - eq.nodes[0]).max() < 1e-5
