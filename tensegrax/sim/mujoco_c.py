@@ -55,6 +55,25 @@ class MujocoSettler:
         spin = [m.jnt_dofadr[j] + 2 for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL]
         assert len(spin) == geo.N_STRUTS
         self.keep = np.setdiff1d(np.arange(m.nv), spin)
+        # The stiffness at the start pose is affine in the pressures (actuator force = gain * ctrl), so
+        # the first Jacobian of every sample comes from 41 precomputed ones: K(u) = K0 + sum_c u_c Kc.
+        self._K0, self._Kc = self._reference_jacobians(d)
+
+    def _reference_jacobians(self, d):
+        m, keep = self.model, self.keep
+        K = np.zeros((m.nv, m.nv))
+
+        def jac(ctrl):
+            d.qpos[:] = self.qpos_ref
+            d.ctrl[:] = ctrl
+            self.residual(d)
+            mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
+            A = K[np.ix_(keep, keep)]
+            return 0.5 * (A + A.T)
+
+        K0 = jac(np.zeros(m.nu))
+        Kc = np.stack([jac(np.eye(m.nu)[c]) - K0 for c in range(m.nu)])
+        return K0, Kc
 
     def _data(self) -> mujoco.MjData:
         d = getattr(self._local, "d", None)
@@ -80,6 +99,9 @@ class MujocoSettler:
         r = self.residual(d)
         res = np.abs(r[keep]).max()
         A, lu, fresh = None, None, False
+        if np.array_equal(qpos0, self.qpos_ref):
+            A = self._K0 + np.tensordot(u, self._Kc, axes=1)
+            lu, fresh = scipy.linalg.lu_factor(A, check_finite=False), True
         it = 0
         while res >= self.tol and it < self.max_iter:
             it += 1
