@@ -71,8 +71,6 @@ class TowerParams:
     # Cable axial rigidity EA [N]; stiffness per cable is EA / L0.
     cable_EA: float = 4000.0
     min_cable_tension: float = 10.0
-    # End stops: a stiff deadband spring outside the stroke [N/m].
-    stop_stiffness: float = 2.0e5
 
     design_pressure: tuple | None = None  # pressure per layer of the reference pose; default mid-range
 

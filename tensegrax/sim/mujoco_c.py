@@ -5,9 +5,9 @@ orders of magnitude softer than its cables, so damped time stepping needs >10^4 
 10-20k steps of 0.5 ms, 0.6-1.2 s of CPU per equilibrium). The equilibrium is a root of the
 generalised force at rest, ``r(q) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``
 (gravity, tendon springs, cylinder pulls and the soft end-stop constraints, all from ``mj_inverse``);
-Newton with MuJoCo's finite-difference Jacobian ``mjd_inverseFD`` finds it in ~5-15 iterations.
-A Levenberg shift handles the strut-spin null space, a trust region and backtracking keep large
-moves safe, and the final tangent stiffness must be positive (apart from the 20 spin modes) for a
+Newton with MuJoCo's finite-difference Jacobian ``mjd_inverseFD`` finds it in ~10-20 iterations.
+The strut-spin dofs (no stiffness) are left out of the linear solves, a trust region and
+backtracking keep large moves safe, and the final tangent stiffness must be positive (apart from the 20 spin modes) for a
 sample to count as converged: unstable equilibria are flagged, never returned as good.
 """
 from __future__ import annotations
@@ -47,7 +47,6 @@ class MujocoSettler:
         d = mujoco.MjData(m)
         mujoco.mj_resetDataKeyframe(m, d, 0)
         self.qpos_ref = d.qpos.copy()
-        self.ctrl_ref = d.ctrl.copy()
         self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()
         self.ctrl_hi = m.actuator_ctrlrange[:, 1].copy()
         self._local = threading.local()
