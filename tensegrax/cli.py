@@ -57,6 +57,54 @@ def _collect(a) -> int:
     return 0
 
 
+def _train(a) -> int:
+    import pathlib
+
+    import jax
+    from tqdm import tqdm
+
+    from . import data, robot, train, vae
+
+    d = data.load_dataset(a.data)
+    ok = d["converged"] & np.isfinite(d["y"]).all(1)
+    cfg = vae.VAEConfig(hidden=tuple(int(h) for h in a.hidden.split(",")), activation=a.activation)
+    tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size, learning_rate=a.lr, gamma=a.gamma)
+    ds = train.make_dataset(d["u"], d["y"], mask=ok, n_u=cfg.n_u, n_y=cfg.n_y)  # checks before compiling
+    key = jax.random.PRNGKey(a.seed)
+    kinit, key = jax.random.split(key)
+    params = vae.init(cfg, kinit, robot.paper_bounds(), d["y"], mask=ok)
+    opt_state = train.init_opt_state(tc, params)
+    chunk = min(a.chunk_epochs, a.epochs)
+    fns = {}
+    out = pathlib.Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    mfile = out / "metrics.jsonl"
+    mfile.write_text("")
+    t0, done = time.time(), 0
+    with tqdm(total=a.epochs, unit="epoch", desc="train", disable=a.quiet) as bar, mfile.open("a") as mf:
+        while done < a.epochs:
+            e = min(chunk, a.epochs - done)
+            if e not in fns:
+                fns[e] = jax.jit(train.make_train_fn(cfg, tc, epochs=e))
+            key, k = jax.random.split(key)
+            params, opt_state, m = fns[e](params, opt_state, ds, k)
+            m = jax.tree_util.tree_map(np.asarray, m)
+            for i in range(e):
+                row = {"epoch": done + i + 1, **{n: float(m[n][i]) for n in ("loss", "recon", "kl", "task", "u_mse")},
+                       "kl_units": [round(float(x), 5) for x in m["kl_units"][i]]}
+                mf.write(json.dumps(row) + "\n")
+            mf.flush()
+            done += e
+            bar.update(e)
+            bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}", active=int((m["kl_units"][-1] > 0.1).sum()))
+    train.save_checkpoint(out / "checkpoint", a.epochs, params, opt_state, cfg, tc,
+                          extra={"data": str(a.data), "seed": a.seed, "n_valid": int(ok.sum())})
+    print(json.dumps({"out": str(out), "epochs": a.epochs, "n_valid": int(ok.sum()), "final_loss": float(m["loss"][-1]),
+                      "active_units(kl>0.1)": int((m["kl_units"][-1] > 0.1).sum()),
+                      "seconds": round(time.time() - t0, 2)}))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="tensegrax", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -64,11 +112,25 @@ def main(argv=None) -> int:
     c.add_argument("--n", type=int, default=200)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--out", default="runs/collect.npz")
-    c.add_argument("--backend", default="auto", choices=["auto", "mujoco"])
+    c.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"],
+                   help="auto: MJX on an accelerator, C MuJoCo on CPU")
     c.add_argument("--threads", type=int, default=None)
     c.add_argument("--chunk", type=int, default=64)
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_collect)
+    t = sub.add_parser("train", help="train the VAE kinematics model on a dataset (checkpoint + metrics.jsonl)")
+    t.add_argument("--data", required=True, help="dataset .npz from `tensegrax collect`")
+    t.add_argument("--epochs", type=int, default=500)
+    t.add_argument("--batch-size", type=int, default=100)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--gamma", type=float, default=1.0, help="KL weight of eq. 7")
+    t.add_argument("--hidden", default="512,256,128", help="encoder widths (decoder mirrored)")
+    t.add_argument("--activation", default="elu")
+    t.add_argument("--chunk-epochs", type=int, default=10, help="epochs per compiled call (progress granularity)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", default="runs/train")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_train)
     a = ap.parse_args(argv)
     return a.func(a)
 

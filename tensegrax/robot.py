@@ -52,7 +52,7 @@ class SimRobot:
     """The simulated tower behind the :class:`Robot` interface.
 
     Args:
-      backend: "mujoco" (C MuJoCo, CPU threads) or "mjx"/"auto" where available.
+      backend: "mujoco" (C MuJoCo, CPU threads), "mjx" (JAX, sharded over devices) or "auto".
     """
 
     def __init__(self, backend: str = "mujoco", **kw):

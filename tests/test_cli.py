@@ -57,3 +57,24 @@ def test_load_rejects_foreign_files(tmp_path):
 def test_collect_rejects_bad_n(tmp_path):
     with pytest.raises(SystemExit):
         cli.main(["collect", "--n", "0", "--out", str(tmp_path / "x.npz")])
+
+
+def test_train_command_writes_metrics_and_checkpoint(tmp_path):
+    import json
+
+    from tensegrax import cli, data, robot, train
+
+    rng = np.random.default_rng(0)
+    u = robot.sample_uniform(rng, 120)
+    y = np.stack([u[:, :8].mean(1), u[:, 8:16].mean(1), 1.2 + u[:, 16:].mean(1)], 1)
+    y[5] = np.nan  # a non-converged row: masked out, not an error
+    conv = np.isfinite(y).all(1)
+    f = data.save_dataset(tmp_path / "d.npz", u, y, np.zeros((120, 40, 3)), conv, np.zeros(120),
+                          config={"t": 1}, model_hash="x")
+    out = tmp_path / "run"
+    assert cli.main(["train", "--data", str(f), "--epochs", "3", "--batch-size", "32", "--chunk-epochs", "2",
+                     "--hidden", "32,32", "--out", str(out), "--quiet"]) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3] and len(rows[0]["kl_units"]) == 37
+    params, _, cfg, tc, meta = train.load_checkpoint(out / "checkpoint")
+    assert cfg.hidden == (32, 32) and tc.epochs == 3 and meta["n_valid"] == 119

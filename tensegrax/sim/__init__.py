@@ -3,16 +3,30 @@ from __future__ import annotations
 
 from .common import TOP_NODES, Equilibrium, validate_pressures
 
-BACKENDS = ("mujoco", "auto")
+BACKENDS = ("mjx", "mujoco", "auto")
 
 
-def make_settler(backend: str = "auto", **kw):
-    """Return a settler. ``auto``: C MuJoCo (the MJX backend is added by the MJX settle work)."""
+def resolve_backend(backend: str = "auto") -> str:
+    """``auto``: MJX when JAX has an accelerator, C MuJoCo (CPU threads) otherwise."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    if backend == "auto":
+        import jax
+
+        return "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    return backend
+
+
+def make_settler(backend: str = "auto", nthread: int | None = None, **kw):
+    """Return a settler for ``backend``. ``nthread`` applies to C MuJoCo only; other keywords go to the backend."""
+    backend = resolve_backend(backend)
+    if backend == "mjx":
+        from .mjx import MjxSettler
+
+        return MjxSettler(**kw)
     from .mujoco_c import MujocoSettler
 
-    return MujocoSettler(**kw)
+    return MujocoSettler(nthread=nthread, **kw)
 
 
-__all__ = ["Equilibrium", "TOP_NODES", "make_settler", "validate_pressures", "BACKENDS"]
+__all__ = ["Equilibrium", "TOP_NODES", "make_settler", "resolve_backend", "validate_pressures", "BACKENDS"]

@@ -70,8 +70,10 @@ class MujocoSettler:
             A = K[np.ix_(keep, keep)]
             return 0.5 * (A + A.T)
 
+        # Probe with a pressure inside the control range (MuJoCo clamps ctrl to ctrlrange).
+        probe = 0.5 * (self.ctrl_lo + self.ctrl_hi)
         K0 = jac(np.zeros(m.nu))
-        Kc = np.stack([jac(np.eye(m.nu)[c]) - K0 for c in range(m.nu)])
+        Kc = np.stack([(jac(probe[c] * np.eye(m.nu)[c]) - K0) / probe[c] for c in range(m.nu)])
         return K0, Kc
 
     def _data(self) -> mujoco.MjData:

@@ -1,0 +1,109 @@
+"""Converged equilibria per second: MJX (all local accelerators) vs C MuJoCo (all CPU cores), one run.
+
+    python scripts/bench_settle.py --batches 1024,8192,32768,131072 --c-samples 4000
+
+Prints a table and writes JSON (default runs/bench_settle.json). Every MJX row is timed on a second
+call with fresh random inputs (the first call compiles; compile time is reported separately).
+Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import time
+
+import jax
+import numpy as np
+
+from tensegrax import robot
+from tensegrax.sim.mjx import MjxSettler
+from tensegrax.sim.mujoco_c import MujocoSettler
+
+
+def _commit() -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batches", default="1024,8192")
+    ap.add_argument("--c-samples", type=int, default=400)
+    ap.add_argument("--agree", type=int, default=64)
+    ap.add_argument("--mode", default="chord", choices=("chord", "newton"))
+    ap.add_argument("--jac-chunk", type=int, default=8192)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/bench_settle.json")
+    a = ap.parse_args()
+    rng = np.random.default_rng(a.seed)
+    dev = jax.devices()[0]
+    meta = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "commit": _commit(),
+            "jax": jax.__version__, "device": f"{len(jax.devices())} x {dev.device_kind}",
+            "cpu_cores": os.cpu_count(), "mode": a.mode}
+    print(meta, flush=True)
+    t0 = time.perf_counter()
+    mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk)
+    meta["mjx_init_s"] = time.perf_counter() - t0
+    c = MujocoSettler()  # all cores
+
+    rows = []
+    # C MuJoCo on all cores
+    u = robot.sample_uniform(rng, a.c_samples)
+    c.settle(u[:32])
+    t = time.perf_counter()
+    ec = c.settle(u)
+    dt = time.perf_counter() - t
+    rows.append({"backend": f"mujoco C, {c.nthread} threads", "batch": a.c_samples, "seconds": dt,
+                 "converged_frac": float(ec.converged.mean()), "eq_per_s": float(ec.converged.sum() / dt),
+                 "iters_mean": float(ec.iterations.mean()), "iters_max": int(ec.iterations.max())})
+    print(rows[-1], flush=True)
+    c_rate = rows[-1]["eq_per_s"]
+
+    # agreement on the accelerator
+    ua = robot.sample_uniform(rng, a.agree)
+    em, ecc = mj.settle(ua), c.settle(ua)
+    both = em.converged & ecc.converged
+    agree = {"n": a.agree, "both_converged": int(both.sum()),
+             "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
+             "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
+    print("agreement", agree, flush=True)
+
+    for B in [int(b) for b in a.batches.split(",")]:
+        try:
+            t = time.perf_counter()
+            jax.block_until_ready(mj.settle(robot.sample_uniform(rng, B)).tip)
+            compile_s = time.perf_counter() - t
+            u = robot.sample_uniform(rng, B)
+            t = time.perf_counter()
+            eq = mj.settle(u)
+            dt = time.perf_counter() - t
+        except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
+            rows.append({"backend": "mjx", "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+            print(rows[-1], flush=True)
+            continue
+        rows.append({"backend": f"mjx ({a.mode})", "batch": B, "seconds": dt, "first_call_s": compile_s,
+                     "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
+                     "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
+                     "relinearisations": mj.last_jacobians.tolist(),
+                     "x_c_mujoco": float(eq.converged.sum() / dt / c_rate)})
+        print(rows[-1], flush=True)
+
+    hdr = f"{'backend':<26} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
+    print(hdr)
+    for r in rows:
+        if "error" in r:
+            print(f"{r['backend']:<26} {r['batch']:>7} {r['error']}")
+            continue
+        print(f"{r['backend']:<26} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
+              f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "agreement": agree, "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""VAE training time: E epochs over N points at batch B (paper: 500 epochs, 40,000 points, batch 100).
+
+Times the compiled epoch loop after a warm-up compile; the data are random paper-range pressures with
+a smooth synthetic 3-D map (speed does not depend on the data). Prints a table, writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import platform
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tensegrax import robot, train, vae
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=40000)
+    ap.add_argument("--epochs", type=int, default=500)
+    ap.add_argument("--batch-size", type=int, default=100)
+    ap.add_argument("--out", default="runs/bench_train.json")
+    a = ap.parse_args()
+    rng = np.random.default_rng(0)
+    u = robot.sample_uniform(rng, a.n)
+    y = np.stack([np.sin(u[:, :10].sum(1)), np.cos(u[:, 10:20].sum(1)), u[:, 20:].mean(1)], 1)
+    cfg = vae.VAEConfig()
+    tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size)
+    p = vae.init(cfg, jax.random.PRNGKey(0), robot.paper_bounds(), y)
+    o = train.init_opt_state(tc, p)
+    ds = train.make_dataset(u, y)
+    fn = jax.jit(train.make_train_fn(cfg, tc))
+    t = time.perf_counter()
+    jax.block_until_ready(fn.lower(p, o, ds, jax.random.PRNGKey(1)).compile())
+    comp = time.perf_counter() - t
+    t = time.perf_counter()
+    p2, _, m = fn(p, o, ds, jax.random.PRNGKey(1))
+    jax.block_until_ready(m["loss"])
+    dt = time.perf_counter() - t
+    steps = a.epochs * -(-a.n // a.batch_size)
+    row = {"date": datetime.date.today().isoformat(), "machine": platform.node(),
+           "device": f"{jax.devices()[0].device_kind}", "jax": jax.__version__,
+           "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
+           "n": a.n, "epochs": a.epochs, "batch_size": a.batch_size, "steps": steps, "compile_s": comp,
+           "train_s": dt, "us_per_step": 1e6 * dt / steps, "final_loss": float(m["loss"][-1]),
+           "hidden": list(cfg.hidden)}
+    print(f"{'device':<22} {'N':>7} {'epochs':>6} {'batch':>5} {'compile s':>9} {'train s':>8} {'us/step':>8}")
+    print(f"{row['device']:<22} {a.n:>7} {a.epochs:>6} {a.batch_size:>5} {comp:>9.1f} {dt:>8.1f} {row['us_per_step']:>8.1f}")
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(row, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,355 @@
+"""MJX settle: batched static equilibria as one jit-compiled, vmapped, device-sharded Newton solve.
+
+The same root as the C backend (:mod:`tensegrax.sim.mujoco_c`): the generalised force needed to hold
+the tower at rest, ``r(q, u) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``, evaluated by MJX
+itself (kinematics, tendons, tendon springs, gravity via RNE, the soft end-stop constraints through
+MJX's inverse constraint model, cylinder pulls through the actuator model). Why Newton and not damped
+time stepping: measured on the C backend, time stepping needs 10-20k steps of 0.5 ms (1 ms is unstable
+with the cable stiffness) because the sway modes are ~10^5 times softer than the cables; Newton needs
+~10.
+
+* Coordinates: Newton works in the tangent space of qpos without the 20 strut-spin dofs (no
+  stiffness): slides move additively, ball joints by a right-multiplied exponential map (the body-frame
+  convention of ``mj_integratePos``), written here with a series-safe sinc so ``jax.jacfwd`` through it
+  is exact at zero.
+* Jacobian: forward mode (``jax.jacfwd``, 92 tangent directions at once) of MJX's residual. The first
+  Jacobian of every sample is affine in the pressures at the reference pose, ``K0 + sum_c u_c K_c``,
+  precomputed once; afterwards a chord scheme re-linearises only when a step fails or converges slowly.
+  The re-linearisation decision is made for the whole local batch (``lax.cond`` on a scalar), so its
+  cost is paid only on iterations that need it.
+* Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
+  iteration budget is spent; converged samples are frozen (masks, fixed shapes).
+* Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
+* Convergence: max |r| < ``tol`` (float32 floor measured at ~5e-3 N at a float64 solution, hence the
+  default 1e-2 N) AND a positive-definite tangent stiffness at the returned state (Cholesky of a
+  fresh Jacobian), so unstable equilibria are flagged, never returned as good.
+* Devices: the batch axis is split over all local devices with ``jax.shard_map``; each device runs its
+  own loop (no cross-device synchronisation per iteration). Batches are padded to a multiple of the
+  device count with mid-range pressures and the padding is dropped from the result.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from .. import assets
+from .. import geometry as geo
+from .common import TOP_NODES, Equilibrium, validate_pressures
+
+try:  # jax >= 0.7
+    _shard_map = jax.shard_map
+except AttributeError:  # pragma: no cover - older jax
+    from jax.experimental.shard_map import shard_map as _shard_map
+
+from mujoco import mjx
+from mujoco.mjx._src import constraint as _constraint
+from mujoco.mjx._src import inverse as _inverse
+from mujoco.mjx._src import passive as _passive
+from mujoco.mjx._src import smooth as _smooth
+
+
+JACOBIAN_MODES = ("chord", "newton")
+
+
+@struct.dataclass
+class _Const:
+    """Model-derived constants traced into the solver (pytree of arrays)."""
+
+    qpos_ref: jax.Array  # [nq]
+    K0: jax.Array  # [nk, nk] tangent stiffness at the reference pose with u = 0
+    Kc: jax.Array  # [nu, nk, nk] its change per MPa of each cylinder
+
+
+class _Layout:
+    """Index maps between qpos, dofs and the reduced (spin-free) tangent space. Static numpy."""
+
+    def __init__(self, m: mujoco.MjModel):
+        slide_q, slide_v, ball_q, ball_v, spin = [], [], [], [], []
+        for j in range(m.njnt):
+            qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+                slide_q.append(qa)
+                slide_v.append(va)
+            elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+                ball_q.append(range(qa, qa + 4))
+                ball_v.append(range(va, va + 3))
+                spin.append(va + 2)
+            else:  # pragma: no cover - the asset only has slides and balls
+                raise ValueError(f"unsupported joint type {m.jnt_type[j]}")
+        self.slide_q, self.slide_v = np.array(slide_q), np.array(slide_v)
+        self.ball_q, self.ball_v = np.array(ball_q), np.array(ball_v)
+        self.keep = np.setdiff1d(np.arange(m.nv), spin)
+        self.nv, self.nk = m.nv, len(self.keep)
+        # Structural sparsity of the stiffness: two dofs couple only if they move the same kinematic
+        # tree (a strut and, for base struts, its slider) or trees that share a tendon (no contacts). A greedy distance-2 colouring of the
+        # columns lets one forward-mode pass per colour recover the whole Jacobian (40 passes, not 92).
+        body = m.body_rootid[m.dof_bodyid[self.keep]]
+        coupled = np.eye(m.nbody, dtype=bool)
+        for t in range(m.ntendon):
+            adr, num = m.tendon_adr[t], m.tendon_num[t]
+            bodies = {int(m.body_rootid[m.site_bodyid[m.wrap_objid[w]]]) for w in range(adr, adr + num)
+                      if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_SITE}
+            for a in bodies:
+                for b in bodies:
+                    coupled[a, b] = True
+        self.pattern = coupled[np.ix_(body, body)]
+        self.color = _colour_columns(self.pattern)
+        self.ncolor = int(self.color.max()) + 1
+        self.seeds = (self.color[:, None] == np.arange(self.ncolor)[None]).astype(np.float32)  # [nk, ncolor]
+
+
+def _colour_columns(pattern: np.ndarray) -> np.ndarray:
+    """Greedy colouring so that no row has nonzeros in two columns of one colour."""
+    n = pattern.shape[1]
+    color = -np.ones(n, int)
+    for j in range(n):
+        rows = pattern[:, j]
+        used = {color[k] for k in range(j) if (pattern[rows, k]).any()}
+        c = 0
+        while c in used:
+            c += 1
+        color[j] = c
+    return color
+
+
+def _exp_quat(w: jax.Array) -> jax.Array:
+    """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
+    t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
+    small = t2 < 1e-6
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
+    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)  # sin(t/2)/t
+    return jnp.concatenate([c, s * w], axis=-1)
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
+    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
+    return jnp.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+class MjxSettler:
+    """Batched static equilibria with MJX (JAX backend), jit-compiled and sharded over local devices.
+
+    Args:
+      xml: MJCF text (default: the committed asset).
+      tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2).
+      max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
+      max_step: per-iteration cap on any tangent coordinate [m or rad].
+      devices: devices to shard the batch over (default: all local devices of the default backend).
+    """
+
+    def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
+                 max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
+                 check_stability: bool = True, colored: bool = True, jac_chunk: int = 8192,
+                 devices=None):
+        if jacobian_mode not in JACOBIAN_MODES:
+            raise ValueError(f"jacobian_mode must be one of {JACOBIAN_MODES}; got {jacobian_mode!r}")
+        self.jacobian_mode = jacobian_mode
+        self.refresh_ratio, self.check_stability = float(refresh_ratio), bool(check_stability)
+        self.colored, self.jac_chunk = bool(colored), int(jac_chunk)
+        self.xml = xml or assets.model_xml()
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        m = self.model
+        self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
+        self.layout = _Layout(m)
+        self.mx = mjx.put_model(m)
+        self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
+        self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
+        self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()
+        self.ctrl_hi = m.actuator_ctrlrange[:, 1].copy()
+        self.u_mid = 0.5 * (self.ctrl_lo + self.ctrl_hi)
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        self.devices = list(devices) if devices is not None else jax.local_devices()
+        self.mesh = Mesh(np.array(self.devices), ("batch",))
+        self._d0 = mjx.make_data(self.mx)
+        qref = jnp.asarray(d.qpos, jnp.float32)
+        # The reference Jacobians come from C MuJoCo's finite differences (same model, float64, same
+        # tangent convention), which costs ~0.1 s instead of compiling a 41-way jacfwd.
+        from .mujoco_c import MujocoSettler
+        ref = MujocoSettler(xml=self.xml, nthread=1)
+        assert np.array_equal(ref.keep, self.layout.keep)
+        self.const = _Const(qpos_ref=qref, K0=jnp.asarray(ref._K0, jnp.float32),
+                            Kc=jnp.asarray(ref._Kc, jnp.float32))
+        spec = P("batch")
+        solve = _shard_map(lambda u: self.solve_batch(self.const, u), mesh=self.mesh, in_specs=spec,
+                           out_specs=spec, check_vma=False)
+        self._solve = jax.jit(solve)
+        self._in_sharding = NamedSharding(self.mesh, spec)
+
+    # ----------------------------------------------------------------------------- physics (pure)
+    def integrate(self, qpos: jax.Array, dx: jax.Array) -> jax.Array:
+        """qpos [nq] moved by a reduced tangent vector dx [nk] (m for slides, rad for balls)."""
+        L = self.layout
+        v = jnp.zeros(L.nv, dx.dtype).at[L.keep].set(dx)
+        q = qpos.at[L.slide_q].add(v[L.slide_v])
+        quat = _quat_mul(qpos[L.ball_q], _exp_quat(v[L.ball_v]))
+        return q.at[L.ball_q].set(quat)
+
+    def _data(self, qpos, u):
+        d = self._d0
+        return d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), qacc=jnp.zeros_like(d.qacc),
+                         ctrl=u.astype(d.ctrl.dtype))
+
+    def residual_full(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
+        """Generalised rest force r [nv] (N, N m) at qpos [nq] under pressures u [40] MPa.
+
+        ``mjx.inverse`` at v = 0, a = 0 minus the actuator force, restricted to the stages that
+        matter at rest (kinematics, tendons, constraint rows, springs, inverse constraint forces,
+        gravity via RNE, actuation): 2.5x cheaper than the whole ``mjx.inverse`` and equal to it
+        (``residual_reference``; a test compares them).
+        """
+        mx, d = self.mx, self._data(qpos, u)
+        d = _smooth.kinematics(mx, d)
+        d = _smooth.com_pos(mx, d)
+        d = _smooth.tendon(mx, d)
+        d = _constraint.make_constraint(mx, d)
+        d = _smooth.transmission(mx, d)
+        d = _passive.passive(mx, d)
+        d = _inverse.inv_constraint(mx, d)
+        d = _smooth.rne(mx, d)
+        d = mjx.fwd_actuation(mx, d)
+        return d.qfrc_bias - d.qfrc_passive - d.qfrc_constraint - d.qfrc_actuator
+
+    def residual_reference(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
+        """The same residual through the whole public ``mjx.inverse`` (for checks)."""
+        d = mjx.inverse(self.mx, self._data(qpos, u))
+        d = mjx.fwd_actuation(self.mx, d)
+        return d.qfrc_inverse - d.qfrc_actuator
+
+    def residual(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
+        """Reduced residual [nk] (spin dofs dropped)."""
+        return self.residual_full(qpos, u)[self.layout.keep]
+
+    def jacobian(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
+        """Symmetrised tangent stiffness [nk, nk] = d residual / d tangent at qpos (forward mode)."""
+        L = self.layout
+        f = lambda dx: self.residual(self.integrate(qpos, dx), u)
+        x0 = jnp.zeros(L.nk, qpos.dtype)
+        if self.colored:  # one JVP per colour, then scatter by the structural pattern
+            JS = jax.vmap(lambda v: jax.jvp(f, (x0,), (v,))[1])(jnp.asarray(L.seeds.T, qpos.dtype))
+            J = jnp.where(L.pattern, JS[L.color].T, 0.0)
+        else:
+            J = jax.jacfwd(f)(x0)
+        return 0.5 * (J + J.T)
+
+    def nodes(self, qpos: jax.Array):
+        """Node positions [40, 3] m and cylinder lengths [40] m at qpos [nq]."""
+        d = self._d0.replace(qpos=qpos)
+        d = mjx.kinematics(self.mx, d)
+        d = mjx.tendon(self.mx, d)
+        return d.site_xpos[self.site_ids], d.ten_length[self.cyl_ids]
+
+    # ----------------------------------------------------------------------------- solver (pure)
+    def solve_batch(self, const: _Const, u: jax.Array):
+        """Pure batched settle of u [B, 40] MPa on the current device(s); traceable (no checks).
+
+        Returns (Equilibrium of jax arrays, qpos [B, nq], re-linearisation count [1]).
+        Matrix products are traced at full float32 precision (no TF32 on GPUs).
+        """
+        with jax.default_matmul_precision("highest"):
+            return self._solve_batch(const, u)
+
+    def _jac_batched(self, q, u):
+        """Jacobians [B, nk, nk], in sequential chunks of ``jac_chunk`` samples to bound memory."""
+        f = jax.vmap(self.jacobian)
+        if q.shape[0] <= self.jac_chunk:
+            return f(q, u)
+        return jax.lax.map(lambda a: self.jacobian(*a), (q, u), batch_size=self.jac_chunk)
+
+    def _solve_batch(self, const: _Const, u: jax.Array):
+        B = u.shape[0]
+        res_b = jax.vmap(self.residual)
+        int_b = jax.vmap(self.integrate)
+        jac_b = self._jac_batched
+        newton = self.jacobian_mode == "newton"
+        q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
+        r = res_b(q, u)
+        # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
+        Kinv = jnp.linalg.inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
+        state = dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
+                     stale=jnp.full(B, newton), scale=jnp.ones(B),
+                     it=jnp.zeros(B, jnp.int32), nj=jnp.int32(0), k=jnp.int32(0))
+
+        def relinearise(s, need):
+            return jnp.where(need[:, None, None], jnp.linalg.inv(jac_b(s["q"], u)), s["Kinv"])
+
+        def cond(s):
+            return (s["k"] < self.max_iter) & jnp.any(s["rmax"] >= self.tol)
+
+        def body(s):
+            active = s["rmax"] >= self.tol
+            need = s["stale"] & active
+            Kinv = jax.lax.cond(jnp.any(need), lambda: relinearise(s, need), lambda: s["Kinv"])
+            dx = -jnp.einsum("bij,bj->bi", Kinv, s["r"])
+            smax = jnp.max(jnp.abs(dx), axis=-1)
+            cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
+            dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
+            q_new = int_b(s["q"], dx)
+            r_new = res_b(q_new, u)
+            n_old = jnp.linalg.norm(s["r"], axis=-1)
+            n_new = jnp.linalg.norm(r_new, axis=-1)
+            ok = active & (n_new < n_old) & jnp.all(jnp.isfinite(r_new), axis=-1)
+            sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+            q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
+            # Re-linearise after a failed step or a contraction slower than refresh_ratio.
+            stale = active & (newton | ~ok | (n_new > self.refresh_ratio * n_old))
+            scale = jnp.where(active & ~ok, 0.5 * s["scale"], 1.0)
+            return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale,
+                        scale=scale, it=s["it"] + active.astype(jnp.int32),
+                        nj=s["nj"] + jnp.any(need).astype(jnp.int32), k=s["k"] + 1)
+
+        s = jax.lax.while_loop(cond, body, state)
+        if self.check_stability:  # a fresh tangent stiffness at the returned state must be PD
+            chol = jnp.linalg.cholesky(jac_b(s["q"], u))
+            stable = jnp.all(jnp.isfinite(chol), axis=(-2, -1))
+        else:
+            stable = jnp.ones(B, bool)
+        nodes, cyl = jax.vmap(self.nodes)(s["q"])
+        eq = Equilibrium(
+            tip=nodes[:, list(TOP_NODES)].mean(axis=1),
+            nodes=nodes,
+            cylinder_length=cyl,
+            converged=(s["rmax"] < self.tol) & stable,
+            residual=s["rmax"],
+            iterations=s["it"],
+        )
+        return eq, s["q"], s["nj"][None]
+
+    # ----------------------------------------------------------------------------- public API
+    def settle(self, u, clip: bool = False, return_qpos: bool = False):
+        """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium` (numpy).
+
+        Validates u (shape, NaN, range; see :func:`validate_pressures`) before anything is compiled.
+        """
+        u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
+        B = u.shape[0]
+        n = len(self.devices)
+        # Pad to a power of two (and a multiple of the device count) so a stream of odd batch sizes
+        # compiles a handful of shapes, not one per size; padding rows are mid-range pressures.
+        pad = max(int(2 ** np.ceil(np.log2(B))), n)
+        pad = -(-pad // n) * n - B
+        if pad:
+            u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
+        uj = jax.device_put(jnp.asarray(u, jnp.float32), self._in_sharding)
+        eq, q, nj = self._solve(uj)
+        self.last_jacobians = np.asarray(nj)  # re-linearisations per device in the last call
+        eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
+        eq = eq.replace(tip=eq.tip.astype(float), nodes=eq.nodes.astype(float),
+                        cylinder_length=eq.cylinder_length.astype(float), residual=eq.residual.astype(float))
+        if return_qpos:
+            return eq, np.asarray(q)[:B].astype(float)
+        return eq

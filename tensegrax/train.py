@@ -1,0 +1,188 @@
+"""Training the VAE: E epochs over a fixed-capacity masked dataset in one compiled call; orbax checkpoints.
+
+The compiled function is a nested ``lax.scan`` (epochs outside, minibatches inside), as brax's
+``training/agents/bc``. Per epoch the valid rows are shuffled to the front (a random key per row,
++inf for padding, argsort), so a minibatch holds valid rows first and padding last; padded rows get
+weight 0 and their values are replaced before use, and minibatches without valid rows skip the
+update (parameters and Adam state unchanged). Changing padded rows therefore changes nothing, and
+one compilation serves every dataset of the same capacity (active learning grows/replaces rows in a
+fixed-size buffer).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from . import vae
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7)."""
+
+    epochs: int = 500
+    batch_size: int = 100
+    learning_rate: float = 1e-3
+    gamma: float = 1.0
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0:
+            raise ValueError(f"invalid training config {self}")
+
+
+@struct.dataclass
+class Dataset:
+    """Fixed-capacity dataset. u: [N, n] MPa, y: [N, m] m, mask: [N] bool (False = empty slot)."""
+
+    u: jax.Array
+    y: jax.Array
+    mask: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.u.shape[0]
+
+
+def make_dataset(u, y, mask=None, capacity: int | None = None, n_u: int | None = None,
+                 n_y: int | None = None) -> Dataset:
+    """Check and pad a dataset to ``capacity`` rows. Raises ValueError on bad data (before any compile).
+
+    Rows with ``mask`` False are padding and may hold anything; valid rows must be finite.
+    """
+    u, y = np.asarray(u, np.float32), np.asarray(y, np.float32)
+    if u.ndim != 2 or y.ndim != 2 or u.shape[0] != y.shape[0]:
+        raise ValueError(f"u and y must be [N, n] and [N, m] with the same N; got {u.shape} and {y.shape}")
+    if n_u is not None and u.shape[1] != n_u:
+        raise ValueError(f"u must have {n_u} columns; got {u.shape[1]}")
+    if n_y is not None and y.shape[1] != n_y:
+        raise ValueError(f"y must have {n_y} columns; got {y.shape[1]}")
+    m = np.ones(len(u), bool) if mask is None else np.asarray(mask, bool)
+    if m.shape != (len(u),):
+        raise ValueError(f"mask must be [{len(u)}]; got {m.shape}")
+    if not m.any():
+        raise ValueError("dataset is empty (no valid rows)")
+    bad = ~(np.isfinite(u).all(1) & np.isfinite(y).all(1)) & m
+    if bad.any():
+        raise ValueError(f"non-finite values in valid rows {np.nonzero(bad)[0][:8].tolist()}"
+                         f"{' ...' if bad.sum() > 8 else ''}; mask them out or drop them")
+    cap = len(u) if capacity is None else int(capacity)
+    if cap < len(u):
+        raise ValueError(f"capacity {cap} < {len(u)} rows")
+    pad = cap - len(u)
+    if pad:
+        u = np.concatenate([u, np.zeros((pad, u.shape[1]), np.float32)])
+        y = np.concatenate([y, np.zeros((pad, y.shape[1]), np.float32)])
+        m = np.concatenate([m, np.zeros(pad, bool)])
+    return Dataset(u=jnp.asarray(u), y=jnp.asarray(y), mask=jnp.asarray(m))
+
+
+def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
+    return optax.adam(tc.learning_rate)
+
+
+def init_opt_state(tc: TrainConfig, params):
+    return make_optimizer(tc).init(params["net"])
+
+
+def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None):
+    """A pure function ``train(params, opt_state, data, key) -> (params, opt_state, metrics)``.
+
+    Runs ``epochs`` (default tc.epochs) epochs; metrics are per epoch: loss, recon, kl, task, u_mse
+    ([E]) and kl_units ([E, d]), each averaged over the epoch's valid rows. The normalisation in
+    ``params["norm"]`` is fixed (not trained). Not jitted here: wrap with ``jax.jit`` or trace it into a
+    larger compiled step (active learning).
+    """
+    E = tc.epochs if epochs is None else int(epochs)
+    opt = make_optimizer(tc)
+    bs = tc.batch_size
+
+    def step(carry, xs):
+        net, opt_state, key, data, norm = carry
+        idx, valid = xs
+        key, k = jax.random.split(key)
+        w = valid.astype(jnp.float32)
+        u = jnp.where(valid[:, None], data.u[idx], 0.5 * (norm["u_lo"] + norm["u_hi"]))
+        y = jnp.where(valid[:, None], data.y[idx], norm["y_mean"])
+
+        def f(net_):
+            return vae.loss_terms(cfg, {"net": net_, "norm": norm}, k, u, y, w, tc.gamma)
+
+        (_, terms), g = jax.value_and_grad(f, has_aux=True)(net)
+        upd, new_opt = opt.update(g, opt_state, net)
+        new_net = optax.apply_updates(net, upd)
+        has = w.sum() > 0  # a minibatch of padding only leaves parameters and Adam state alone
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(has, a, b), new, old)
+        terms = jax.tree_util.tree_map(lambda t: t * w.sum(), terms)  # weighted sums -> epoch means
+        return (keep(new_net, net), keep(new_opt, opt_state), key, data, norm), (terms, w.sum())
+
+    def epoch(carry, key):
+        net, opt_state, data, norm = carry
+        N = data.capacity
+        nb = -(-N // bs)
+        kp, ks = jax.random.split(key)
+        order = jnp.argsort(jnp.where(data.mask, jax.random.uniform(kp, (N,)), jnp.inf))  # valid first
+        idx = jnp.concatenate([order, jnp.zeros(nb * bs - N, order.dtype)]).reshape(nb, bs)
+        valid = (data.mask[idx] & (jnp.arange(nb * bs) < N).reshape(nb, bs))
+        (net, opt_state, _, _, _), (terms, wsum) = jax.lax.scan(step, (net, opt_state, ks, data, norm), (idx, valid))
+        W = jnp.maximum(wsum.sum(), 1e-12)
+        metrics = jax.tree_util.tree_map(lambda t: t.sum(0) / W, terms)
+        return (net, opt_state, data, norm), metrics
+
+    def train(params, opt_state, data: Dataset, key):
+        keys = jax.random.split(key, E)
+        (net, opt_state, _, _), metrics = jax.lax.scan(epoch, (params["net"], opt_state, data, params["norm"]), keys)
+        return {"net": net, "norm": params["norm"]}, opt_state, metrics
+
+    return train
+
+
+# ------------------------------------------------------------------------------ checkpoints (orbax)
+def save_checkpoint(directory, step: int, params, opt_state, cfg: vae.VAEConfig, tc: TrainConfig,
+                    extra: dict | None = None, keep: int = 3):
+    """Save params (incl. normalisation), optimiser state and configs under ``directory/step``."""
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).absolute()
+    meta = {"vae": dataclasses.asdict(cfg), "train": dataclasses.asdict(tc), **(extra or {})}
+    with ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep)) as mgr:
+        mgr.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave({"params": params, "opt_state": opt_state}),
+            meta=ocp.args.JsonSave(meta)))
+        mgr.wait_until_finished()
+
+
+def latest_step(directory) -> int | None:
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).absolute()
+    if not directory.exists():
+        return None
+    with ocp.CheckpointManager(directory) as mgr:
+        return mgr.latest_step()
+
+
+def load_checkpoint(directory, step: int | None = None):
+    """Returns (params, opt_state, VAEConfig, TrainConfig, meta) of ``step`` (default: latest)."""
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).absolute()
+    with ocp.CheckpointManager(directory) as mgr:
+        step = mgr.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {directory}")
+        meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["vae"].items()})
+        tc = TrainConfig(**meta["train"])
+        params0 = vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
+                           np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))
+        target = {"params": params0, "opt_state": init_opt_state(tc, params0)}
+        state = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
+    return state["params"], state["opt_state"], cfg, tc, meta

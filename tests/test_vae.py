@@ -1,0 +1,131 @@
+"""VAE and training: loss by hand, masking, compile-once, bad data, the toy arm's null space, checkpoints."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tensegrax import toy, train, vae
+
+CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(64, 64, 64), activation="elu")
+
+
+def _params(key=0, n=64):
+    u, y = toy.sample(np.random.default_rng(key), n)
+    return vae.init(CFG, jax.random.PRNGKey(key), toy.BOUNDS, y), u, y
+
+
+def test_loss_terms_match_hand_computation():
+    p, u, y = _params(n=4)
+    key = jax.random.PRNGKey(7)
+    w = jnp.array([1.0, 1.0, 0.0, 1.0])
+    loss, t = vae.loss_terms(CFG, p, key, jnp.asarray(u, jnp.float32), jnp.asarray(y, jnp.float32), w, gamma=0.5)
+    # by hand, numpy, same noise
+    un = 2 * (u - toy.BOUNDS[0]) / (toy.BOUNDS[1] - toy.BOUNDS[0]) - 1
+    yn = (y - np.asarray(p["norm"]["y_mean"])) / np.asarray(p["norm"]["y_std"])
+    my, sy, mz, sz = (np.asarray(a, float) for a in vae.encode_n(CFG, p, jnp.asarray(un, jnp.float32)))
+    ky, kz, _ = jax.random.split(key, 3)
+    ys = my + sy * np.asarray(jax.random.normal(ky, my.shape))
+    zs = mz + sz * np.asarray(jax.random.normal(kz, mz.shape))
+    mu, su = (np.asarray(a, float) for a in vae.decode_n(CFG, p, jnp.asarray(ys, jnp.float32), jnp.asarray(zs, jnp.float32)))
+    logn = lambda x, m, s: -0.5 * ((x - m) / s) ** 2 - np.log(s) - 0.5 * np.log(2 * np.pi)
+    recon = logn(un, mu, su).sum(1)
+    klu = 0.5 * (mz ** 2 + sz ** 2 - 1) - np.log(sz)
+    task = logn(yn, my, sy).sum(1)
+    wm = lambda x: (np.asarray(w) * x).sum() / 3.0
+    np.testing.assert_allclose(float(t["recon"]), wm(recon), rtol=1e-4)
+    np.testing.assert_allclose(float(t["kl"]), wm(np.abs(klu.sum(1))), rtol=1e-4)
+    np.testing.assert_allclose(float(t["task"]), wm(task), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(t["kl_units"]), (np.asarray(w)[:, None] * klu).sum(0) / 3, rtol=1e-4)
+    np.testing.assert_allclose(float(loss), -(wm(recon) - 0.5 * wm(np.abs(klu.sum(1))) + wm(task)), rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def small_train():
+    tc = train.TrainConfig(epochs=2, batch_size=16)
+    return tc, jax.jit(train.make_train_fn(CFG, tc))
+
+
+def test_masking_and_compile_once(small_train):
+    tc, fn = small_train
+    p, u, y = _params(n=50)
+    d1 = train.make_dataset(u, y, capacity=80)
+    rng = np.random.default_rng(1)
+    junk_u = np.concatenate([u, rng.normal(size=(30, 3)) * 1e3])
+    junk_y = np.concatenate([y, np.full((30, 2), np.nan)])
+    d2 = train.make_dataset(junk_u, junk_y, mask=np.arange(80) < 50)
+    o = train.init_opt_state(tc, p)
+    k = jax.random.PRNGKey(3)
+    p1, _, m1 = fn(p, o, d1, k)
+    p2, _, m2 = fn(p, o, d2, k)
+    assert fn._cache_size() == 1  # same capacity: one compilation
+    for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(m1["loss"]), np.asarray(m2["loss"]))
+    assert np.all(np.isfinite(np.asarray(m1["loss"])))
+    assert m1["kl_units"].shape == (2, CFG.n_z)
+    # warm start continues from the given state, again without recompiling
+    fn(p1, o, d1, k)
+    assert fn._cache_size() == 1
+
+
+def test_bad_data_is_refused_before_compiling():
+    u, y = toy.sample(np.random.default_rng(0), 10)
+    y[3, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        train.make_dataset(u, y)
+    with pytest.raises(ValueError, match="columns"):
+        train.make_dataset(u[:, :2], y, n_u=3)
+    with pytest.raises(ValueError, match="same N"):
+        train.make_dataset(u[:5], y)
+    with pytest.raises(ValueError, match="empty"):
+        train.make_dataset(u, y, mask=np.zeros(10, bool))
+    with pytest.raises(ValueError):
+        train.TrainConfig(batch_size=0)
+    with pytest.raises(ValueError):
+        vae.VAEConfig(activation="sine")
+
+
+@pytest.fixture(scope="module")
+def toy_model():
+    """Train on 4,000 arm samples (about 30 s on 2 CPU cores)."""
+    rng = np.random.default_rng(0)
+    u, y = toy.sample(rng, 4000)
+    tc = train.TrainConfig(epochs=150, batch_size=100, learning_rate=2e-3, gamma=1.5)
+    p = vae.init(CFG, jax.random.PRNGKey(0), toy.BOUNDS, y)
+    fn = jax.jit(train.make_train_fn(CFG, tc))
+    p, o, m = fn(p, train.init_opt_state(tc, p), train.make_dataset(u, y), jax.random.PRNGKey(1))
+    return p, m, u, y
+
+
+def test_toy_arm_forward_inverse_and_null_space(toy_model):
+    p, m, u, y = toy_model
+    ut, yt = toy.sample(np.random.default_rng(99), 500)
+    mu_y, _ = vae.forward(CFG, p, jnp.asarray(ut, jnp.float32))
+    fwd = np.linalg.norm(np.asarray(mu_y) - yt, axis=1).mean()
+    # reach 2.4 m: a mean forward error under 5 cm is 2 % of the reach
+    assert fwd < 0.05, fwd
+    mean, cov = vae.fit_z_prior(CFG, p, jnp.asarray(u, jnp.float32))
+    z = vae.sample_z(jax.random.PRNGKey(2), mean, cov, 500)
+    resim = lambda z: np.linalg.norm(toy.fk(np.clip(np.asarray(
+        vae.inverse(CFG, p, jnp.asarray(yt, jnp.float32), z)[0], float), *toy.BOUNDS)) - yt, axis=1).mean()
+    blind = np.linalg.norm(toy.fk(toy.sample(np.random.default_rng(5), 500)[0]) - yt, axis=1).mean()
+    _, _, mz, _ = vae.encode(CFG, p, jnp.asarray(ut, jnp.float32))
+    # measured (seed 0): forward 0.019 m, inverse with the encoder's z 0.14 m, with sampled z* 0.20 m,
+    # y-blind baseline (random joints) ~1.3 m. z* ignores which null coordinates a given y allows,
+    # hence the gap to the encoder's z.
+    assert resim(mz) < 0.2 and resim(mz) < 0.2 * blind
+    assert resim(z) < 0.25 and resim(z) < 0.25 * blind, (resim(z), blind)
+    kl = np.sort(np.asarray(m["kl_units"][-1]))[::-1]
+    assert kl[0] > 0.5 and np.all(kl[1:] < 0.05), kl  # the one null unit is active, the rest collapse
+
+
+def test_checkpoint_roundtrip(toy_model, tmp_path):
+    p, _, _, _ = toy_model
+    tc = train.TrainConfig(epochs=3)
+    o = train.init_opt_state(tc, p)
+    train.save_checkpoint(tmp_path / "ck", 7, p, o, CFG, tc, extra={"note": "x"})
+    assert train.latest_step(tmp_path / "ck") == 7
+    p2, o2, cfg2, tc2, meta = train.load_checkpoint(tmp_path / "ck")
+    assert cfg2 == CFG and tc2 == tc and meta["note"] == "x"
+    for a, b in zip(jax.tree_util.tree_leaves((p, o)), jax.tree_util.tree_leaves((p2, o2))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
