@@ -1,0 +1,115 @@
+"""Acquisition (eq. 9), a vectorised cross-entropy method, and Algorithm 1's selection and replacement.
+
+All functions are pure and fixed-shape (masks instead of variable-length lists), so they trace into
+the compiled active-learning round.
+
+F(u) = Ky sigma_y + Kz sigma_z + Ku sigma_u (eq. 9). sigma_y, sigma_z come from the encoder at u;
+sigma_u from decoding (mu_y, mu_z) deterministically, as the paper does. Per-dimension sigmas are
+reduced to a scalar by the mean over dimensions in normalised units (u scaled to [-1, 1] by the
+control bounds, y by the dataset std, z is already unit-scaled), so no dimension dominates by its
+physical unit.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from . import vae
+
+
+@dataclasses.dataclass(frozen=True)
+class AcqConfig:
+    """Weights of eq. 9, CEM settings, and Algorithm 1's distance threshold ``a`` (normalised u)."""
+
+    Ky: float = 1.0
+    Kz: float = 1.0
+    Ku: float = 1.0
+    populations: int = 16  # independent CEM runs in parallel
+    samples: int = 256  # candidates per population and iteration
+    elites: int = 16
+    iterations: int = 10
+    smoothing: float = 0.7  # weight of the new elite statistics
+    init_std: float = 0.5  # normalised units
+    min_std: float = 0.02
+    a: float = 0.3  # acceptance distance, normalised control space (Euclidean)
+
+
+def acquisition(cfg: vae.VAEConfig, params, u, ac: AcqConfig):
+    """F(u) [B] for u [B, n] MPa (eq. 9), sigmas averaged over dimensions in normalised units."""
+    un = vae.norm_u(params, u)
+    my, sy, mz, sz = vae.encode_n(cfg, params, un)
+    _, su = vae.decode_n(cfg, params, my, mz)
+    return ac.Ky * sy.mean(-1) + ac.Kz * sz.mean(-1) + ac.Ku * su.mean(-1)
+
+
+def cem(key, f, lo, hi, ac: AcqConfig, L: int):
+    """Maximise f over the box [lo, hi] with ``ac.populations`` CEM runs in parallel.
+
+    f: [B, n] -> [B] (batched). lo, hi: [n]. Returns (x [L, n], fx [L]): the L best points seen in
+    the final iteration of all populations, best first. Sampling is Gaussian, clipped to the box.
+    """
+    n = lo.shape[0]
+    P, N, E = ac.populations, ac.samples, ac.elites
+    span = hi - lo
+    k0, key = jax.random.split(key)
+    mean = lo + span * jax.random.uniform(k0, (P, n))
+    std = jnp.broadcast_to(ac.init_std * span / 2.0, (P, n))
+
+    def draw(key, mean, std):
+        x = mean[:, None] + std[:, None] * jax.random.normal(key, (P, N, n))
+        x = jnp.clip(x, lo, hi)
+        return x, f(x.reshape(P * N, n)).reshape(P, N)
+
+    def it(carry, key):
+        mean, std = carry
+        x, fx = draw(key, mean, std)
+        _, top = jax.lax.top_k(fx, E)  # [P, E]
+        el = jnp.take_along_axis(x, top[..., None], axis=1)
+        m2, s2 = el.mean(1), el.std(1)
+        a = ac.smoothing
+        mean = a * m2 + (1 - a) * mean
+        std = jnp.maximum(a * s2 + (1 - a) * std, ac.min_std * span / 2.0)
+        return (mean, std), None
+
+    keys = jax.random.split(key, ac.iterations + 1)
+    (mean, std), _ = jax.lax.scan(it, (mean, std), keys[:-1])
+    x, fx = draw(keys[-1], mean, std)
+    x = jnp.concatenate([x.reshape(P * N, n), mean], 0)  # the final means are candidates too
+    fx = jnp.concatenate([fx.reshape(P * N), f(mean)], 0)
+    fb, idx = jax.lax.top_k(fx, L)
+    return x[idx], fb
+
+
+def greedy_accept(cand, cand_mask, existing, existing_mask, a: float, capacity: int):
+    """Algorithm 1, lines 4-9, in fixed shapes: scan candidates best first, accept one if it is farther
+    than ``a`` from every existing point and every point accepted so far.
+
+    cand: [L, n] (normalised, best first), cand_mask: [L]; existing: [M, n], existing_mask: [M].
+    Returns (new [capacity, n], new_mask [capacity]) with at most ``capacity`` accepted points.
+    """
+    d_exist = jnp.sqrt(((cand[:, None] - existing[None]) ** 2).sum(-1))  # [L, M]
+    far_exist = jnp.all(jnp.where(existing_mask[None], d_exist > a, True), axis=1)
+
+    def step(carry, i):
+        new, mask, k = carry
+        c = cand[i]
+        d = jnp.sqrt(((new - c) ** 2).sum(-1))
+        ok = cand_mask[i] & far_exist[i] & jnp.all(jnp.where(mask, d > a, True)) & (k < capacity)
+        slot = jnp.minimum(k, capacity - 1)
+        new = jnp.where(ok, new.at[slot].set(c), new)
+        mask = jnp.where(ok, mask.at[slot].set(True), mask)
+        return (new, mask, k + ok.astype(jnp.int32)), None
+
+    init = (jnp.zeros((capacity, cand.shape[1]), cand.dtype), jnp.zeros(capacity, bool), jnp.int32(0))
+    (new, mask, _), _ = jax.lax.scan(step, init, jnp.arange(cand.shape[0]))
+    return new, mask
+
+
+def replace_lowest(F_train, train_mask, n_new):
+    """Algorithm 1, lines 12-13: a mask [N] of the ``n_new`` valid rows with the smallest F (ties by index)."""
+    N = F_train.shape[0]
+    order = jnp.argsort(jnp.where(train_mask, F_train, jnp.inf))
+    rank = jnp.zeros(N, jnp.int32).at[order].set(jnp.arange(N, dtype=jnp.int32))
+    return train_mask & (rank < n_new)
