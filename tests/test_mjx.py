@@ -149,10 +149,11 @@ np.savez(sys.argv[2], tip=eq.tip, nodes=eq.nodes, converged=eq.converged)
 """
 
 
-@pytest.mark.skip(reason="KNOWN ISSUE: on XLA:CPU with --xla_force_host_platform_device_count=4 the sharded "
-                  "settle compiles but its execution never finishes (hang, no CPU use; seen with jax 0.10.2, "
-                  "mujoco-mjx 3.17.0, 2 cores). The residual and node kernels alone run sharded; the hang is "
-                  "not yet isolated. Kept here so the check runs again once it is fixed.")
+@pytest.mark.skip(reason="KNOWN ISSUE: with --xla_force_host_platform_device_count=4 on a 2-core CPU, "
+                  "jnp.linalg.inv of the [B, 92, 92] stiffness inside shard_map never finishes (LAPACK "
+                  "custom call; jax 0.10.2). The residual, node and coloured-Jacobian kernels and a "
+                  "lax.cond around the Jacobian all run sharded (blocking) in ~3-25 s. Fix: a pure-JAX "
+                  "batched solve on multi-device CPU. Kept so the check runs again once fixed.")
 def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, tmp_path):
     eq, _ = mjx_batch
     np.save(tmp_path / "u.npy", agree_inputs)
