@@ -9,24 +9,17 @@ Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
 import pathlib
-import platform
-import subprocess
 import time
 
 import jax
 import numpy as np
 
 from tensegrax import robot
+from tensegrax.benchmeta import run_meta
 from tensegrax.sim.mjx import MjxSettler
 from tensegrax.sim.mujoco_c import MujocoSettler
-
-
-def _commit() -> str:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
 
 
 def main():
@@ -40,10 +33,7 @@ def main():
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
-    dev = jax.devices()[0]
-    meta = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "commit": _commit(),
-            "jax": jax.__version__, "device": f"{len(jax.devices())} x {dev.device_kind}",
-            "cpu_cores": os.cpu_count(), "mode": a.mode}
+    meta = {**run_meta(), "mode": a.mode}
     print(meta, flush=True)
     t0 = time.perf_counter()
     mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk)

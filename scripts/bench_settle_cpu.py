@@ -8,16 +8,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core: no BLAS threads
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
-import datetime
 import json
 import pathlib
-import platform
-import subprocess
 import time
 
 import numpy as np
 
 from tensegrax import robot
+from tensegrax.benchmeta import run_meta
 from tensegrax.sim.mujoco_c import MujocoSettler
 
 
@@ -35,11 +33,9 @@ def main():
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     nconv = int(eq.converged.sum())
     row = {
-        "date": datetime.date.today().isoformat(), "machine": platform.node(), "cpu": platform.processor() or platform.machine(),
-        "cores_visible": os.cpu_count(), "n": a.n, "converged": nconv,
+        **run_meta(), "n": a.n, "converged": nconv,
         "cpu_ms_per_converged_eq": 1e3 * cpu / max(nconv, 1), "wall_ms_per_eq": 1e3 * wall / a.n,
         "newton_iterations_mean": float(eq.iterations.mean()), "newton_iterations_max": int(eq.iterations.max()),
-        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
     }
     print(f"{'n':>6} {'converged':>9} {'cpu ms/eq':>10} {'wall ms/eq':>10} {'iters mean':>10} {'iters max':>9}")
     print(f"{a.n:>6} {nconv:>9} {row['cpu_ms_per_converged_eq']:>10.1f} {row['wall_ms_per_eq']:>10.1f} "

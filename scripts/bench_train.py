@@ -6,18 +6,15 @@ a smooth synthetic 3-D map (speed does not depend on the data). Prints a table, 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import pathlib
-import platform
-import subprocess
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from tensegrax import robot, train, vae
+from tensegrax.benchmeta import run_meta
 
 
 def main():
@@ -44,10 +41,7 @@ def main():
     jax.block_until_ready(m["loss"])
     dt = time.perf_counter() - t
     steps = a.epochs * -(-a.n // a.batch_size)
-    row = {"date": datetime.date.today().isoformat(), "machine": platform.node(),
-           "device": f"{jax.devices()[0].device_kind}", "jax": jax.__version__,
-           "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
-           "n": a.n, "epochs": a.epochs, "batch_size": a.batch_size, "steps": steps, "compile_s": comp,
+    row = {**run_meta(), "n": a.n, "epochs": a.epochs, "batch_size": a.batch_size, "steps": steps, "compile_s": comp,
            "train_s": dt, "us_per_step": 1e6 * dt / steps, "final_loss": float(m["loss"][-1]),
            "hidden": list(cfg.hidden)}
     print(f"{'device':<22} {'N':>7} {'epochs':>6} {'batch':>5} {'compile s':>9} {'train s':>8} {'us/step':>8}")

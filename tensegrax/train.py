@@ -11,8 +11,6 @@ fixed-size buffer).
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import pathlib
 
 import jax

@@ -1,7 +1,5 @@
 """MJX settle: MJX's own residual, its Jacobian, agreement with C MuJoCo, compile-once, sharding."""
-import json
 import os
-import pathlib
 import subprocess
 import sys
 

@@ -1,8 +1,6 @@
 import mujoco
 import numpy as np
-import pytest
 
-from tensegrax import geometry as geo
 from tensegrax import robot
 
 

@@ -10,6 +10,11 @@ from .. import geometry as geo
 TOP_NODES = tuple(range(36, 40))
 
 
+def tip_of(nodes):
+    """Task-space point y [..., 3] m: centroid of the top-ring nodes of nodes [..., 40, 3] (numpy or jax)."""
+    return nodes[..., list(TOP_NODES), :].mean(axis=-2)
+
+
 @struct.dataclass
 class Equilibrium:
     """Static equilibria of a batch. Shapes for batch B.

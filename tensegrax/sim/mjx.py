@@ -29,7 +29,6 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
 """
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +39,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from .. import assets
 from .. import geometry as geo
-from .common import TOP_NODES, Equilibrium, validate_pressures
+from .common import Equilibrium, tip_of, validate_pressures
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -320,7 +319,7 @@ class MjxSettler:
             stable = jnp.ones(B, bool)
         nodes, cyl = jax.vmap(self.nodes)(s["q"])
         eq = Equilibrium(
-            tip=nodes[:, list(TOP_NODES)].mean(axis=1),
+            tip=tip_of(nodes),
             nodes=nodes,
             cylinder_length=cyl,
             converged=(s["rmax"] < self.tol) & stable,

@@ -22,7 +22,7 @@ import scipy.linalg
 
 from .. import assets
 from .. import geometry as geo
-from .common import TOP_NODES, Equilibrium, validate_pressures
+from .common import Equilibrium, tip_of, validate_pressures
 
 
 class MujocoSettler:
@@ -59,22 +59,26 @@ class MujocoSettler:
         self._K0, self._Kc = self._reference_jacobians(d)
 
     def _reference_jacobians(self, d):
-        m, keep = self.model, self.keep
+        m = self.model
         K = np.zeros((m.nv, m.nv))
 
         def jac(ctrl):
             d.qpos[:] = self.qpos_ref
             d.ctrl[:] = ctrl
             self.residual(d)
-            mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
-            A = K[np.ix_(keep, keep)]
-            return 0.5 * (A + A.T)
+            return self.tangent_stiffness(d, K)
 
         # Probe with a pressure inside the control range (MuJoCo clamps ctrl to ctrlrange).
         probe = 0.5 * (self.ctrl_lo + self.ctrl_hi)
         K0 = jac(np.zeros(m.nu))
         Kc = np.stack([(jac(probe[c] * np.eye(m.nu)[c]) - K0) / probe[c] for c in range(m.nu)])
         return K0, Kc
+
+    def tangent_stiffness(self, d: mujoco.MjData, K: np.ndarray) -> np.ndarray:
+        """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch)."""
+        mujoco.mjd_inverseFD(self.model, d, 1e-7, True, K, None, None, None, None, None, None)
+        A = K[np.ix_(self.keep, self.keep)]
+        return 0.5 * (A + A.T)
 
     def _data(self) -> mujoco.MjData:
         d = getattr(self._local, "d", None)
@@ -107,9 +111,7 @@ class MujocoSettler:
         while res >= self.tol and it < self.max_iter:
             it += 1
             if lu is None:  # (re)linearise; otherwise reuse the last Jacobian (chord Newton)
-                mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
-                A = K[np.ix_(keep, keep)]
-                A = 0.5 * (A + A.T)  # tangent stiffness without the spin dofs
+                A = self.tangent_stiffness(d, K)
                 lu, fresh = scipy.linalg.lu_factor(A, check_finite=False), True
             dq = np.zeros(m.nv)
             dq[keep] = -scipy.linalg.lu_solve(lu, r[keep], check_finite=False)
@@ -162,11 +164,7 @@ class MujocoSettler:
         return nodes, d.ten_length[self.cyl_ids].copy(), stable, float(res), it, d.qpos.copy()
 
     def _stable(self, d, K) -> bool:
-        m = self.model
-        mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
-        A = K[np.ix_(self.keep, self.keep)]
-        ev = np.linalg.eigvalsh(0.5 * (A + A.T))
-        return bool(ev[0] > 0.0)
+        return bool(np.linalg.eigvalsh(self.tangent_stiffness(d, K))[0] > 0.0)
 
     def settle(self, u, clip: bool = False, qpos0: np.ndarray | None = None, return_qpos: bool = False):
         """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium`."""
@@ -180,7 +178,7 @@ class MujocoSettler:
                 outs = list(ex.map(lambda i: self._solve_one(u[i], q0), range(B)))
         nodes = np.stack([o[0] for o in outs])
         eq = Equilibrium(
-            tip=nodes[:, list(TOP_NODES)].mean(axis=1),
+            tip=tip_of(nodes),
             nodes=nodes,
             cylinder_length=np.stack([o[1] for o in outs]),
             converged=np.array([o[2] for o in outs]),
