@@ -41,6 +41,13 @@ def main():
     c = MujocoSettler()  # all cores
 
     rows = []
+    agree = {}
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def dump():  # after every row, so a run cut short by a time limit keeps what it measured
+        out.write_text(json.dumps({"meta": meta, "agreement": agree, "rows": rows}, indent=2))
+
     # C MuJoCo on all cores
     u = robot.sample_uniform(rng, a.c_samples)
     c.settle(u[:32])
@@ -51,6 +58,7 @@ def main():
                  "converged_frac": float(ec.converged.mean()), "eq_per_s": float(ec.converged.sum() / dt),
                  "iters_mean": float(ec.iterations.mean()), "iters_max": int(ec.iterations.max())})
     print(rows[-1], flush=True)
+    dump()
     c_rate = rows[-1]["eq_per_s"]
 
     # agreement on the accelerator
@@ -61,6 +69,7 @@ def main():
              "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
              "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
     print("agreement", agree, flush=True)
+    dump()
 
     for B in [int(b) for b in a.batches.split(",")]:
         try:
@@ -74,6 +83,7 @@ def main():
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
             rows.append({"backend": "mjx", "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
             print(rows[-1], flush=True)
+            dump()
             continue
         rows.append({"backend": f"mjx ({a.mode})", "batch": B, "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
@@ -81,6 +91,7 @@ def main():
                      "relinearisations": mj.last_jacobians.tolist(),
                      "x_c_mujoco": float(eq.converged.sum() / dt / c_rate)})
         print(rows[-1], flush=True)
+        dump()
 
     hdr = f"{'backend':<26} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
     print(hdr)
@@ -90,9 +101,7 @@ def main():
             continue
         print(f"{r['backend']:<26} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
               f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
-    out = pathlib.Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "agreement": agree, "rows": rows}, indent=2))
+    dump()
 
 
 if __name__ == "__main__":

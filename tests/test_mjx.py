@@ -11,6 +11,7 @@ import pytest
 
 from tensegrax import robot
 from tensegrax.sim import make_settler, resolve_backend
+from tensegrax.sim.mjx import MjxSettler
 
 
 @pytest.fixture(scope="session")
@@ -136,6 +137,24 @@ def test_backend_choice():
         make_settler("bullet")
 
 
+def test_plain_jax_linalg_matches_lapack():
+    from tensegrax.sim.mjx import _inv_gauss_jordan, _is_pd_elimination
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(92, 92)).astype(np.float32)
+    Ainv = np.asarray(_inv_gauss_jordan(jnp.asarray(A)))
+    np.testing.assert_allclose(Ainv @ A, np.eye(92), atol=5e-4)
+    P = np.eye(6, dtype=np.float32)[[3, 0, 5, 1, 4, 2]]  # zero diagonal: needs the row pivoting
+    np.testing.assert_array_equal(np.asarray(_inv_gauss_jordan(jnp.asarray(P))), P.T)
+    S = A @ A.T + np.eye(92, dtype=np.float32)
+    assert bool(_is_pd_elimination(jnp.asarray(S)))
+    S2 = S.copy()
+    S2[40, 40] = -1.0  # one negative diagonal entry: indefinite
+    assert np.linalg.eigvalsh(S2.astype(float)).min() < 0 and not bool(_is_pd_elimination(jnp.asarray(S2)))
+    with pytest.raises(ValueError, match="linalg"):
+        MjxSettler(linalg="cusolver")
+
+
 _SHARDED = r"""
 import json, sys, numpy as np, jax
 from tensegrax import robot
@@ -143,15 +162,10 @@ from tensegrax.sim.mjx import MjxSettler
 assert len(jax.devices()) == 4, jax.devices()
 s = MjxSettler()
 eq = s.settle(np.load(sys.argv[1]))
-np.savez(sys.argv[2], tip=eq.tip, nodes=eq.nodes, converged=eq.converged)
+np.savez(sys.argv[2], tip=eq.tip, nodes=eq.nodes, converged=eq.converged, linalg=s.linalg)
 """
 
 
-@pytest.mark.skip(reason="KNOWN ISSUE: with --xla_force_host_platform_device_count=4 on a 2-core CPU, "
-                  "jnp.linalg.inv of the [B, 92, 92] stiffness inside shard_map never finishes (LAPACK "
-                  "custom call; jax 0.10.2). The residual, node and coloured-Jacobian kernels and a "
-                  "lax.cond around the Jacobian all run sharded (blocking) in ~3-25 s. Fix: a pure-JAX "
-                  "batched solve on multi-device CPU. Kept so the check runs again once fixed.")
 def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, tmp_path):
     eq, _ = mjx_batch
     np.save(tmp_path / "u.npy", agree_inputs)
@@ -159,9 +173,13 @@ def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs,
     subprocess.run([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz")],
                    env=env, check=True, timeout=900)
     o = np.load(tmp_path / "o.npz")
+    assert str(o["linalg"]) == "jax"  # LAPACK hangs inside shard_map on forced host devices
     np.testing.assert_array_equal(o["converged"], eq.converged)
-    np.testing.assert_allclose(o["tip"], eq.tip, atol=2e-5)
-    np.testing.assert_allclose(o["nodes"], eq.nodes, atol=2e-5)
+    # Not bit-equal: per-device batches of 16 vectorise differently and use the plain-JAX inverse,
+    # so the float32 iterates differ and stop at different points inside the tolerance |r| < 1e-2 N;
+    # over the ~100 N/m sway stiffness that is ~0.1 mm (measured 0.09 mm on 16 inputs).
+    np.testing.assert_allclose(o["tip"], eq.tip, atol=5e-4)
+    np.testing.assert_allclose(o["nodes"], eq.nodes, atol=5e-4)
 
 
 @pytest.mark.gpu

@@ -54,6 +54,7 @@ from mujoco.mjx._src import smooth as _smooth
 
 
 JACOBIAN_MODES = ("chord", "newton")
+LINALG_MODES = ("auto", "lapack", "jax")
 
 
 @struct.dataclass
@@ -117,6 +118,46 @@ def _colour_columns(pattern: np.ndarray) -> np.ndarray:
     return color
 
 
+def _inv_gauss_jordan(A: jax.Array) -> jax.Array:
+    """Inverse of A [n, n] by Gauss-Jordan elimination with partial pivoting, in plain JAX ops.
+
+    Used instead of ``jnp.linalg.inv`` where the LAPACK custom call is not usable: inside
+    ``shard_map`` over several forced host (CPU) devices it never returns (jax 0.10, 2 cores).
+    Singular input gives non-finite entries, like LAPACK.
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], axis=-1)
+
+    def step(k, M):
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
+        rk, rp = M[k], M[p]
+        M = M.at[k].set(rp).at[p].set(rk)
+        row = M[k] / M[k, k]
+        M = M - jnp.outer(M[:, k], row)
+        return M.at[k].set(row)
+
+    return jax.lax.fori_loop(0, n, step, M)[:, n:]
+
+
+def _is_pd_elimination(A: jax.Array) -> jax.Array:
+    """Whether the symmetric A [n, n] is positive definite: all pivots of unpivoted elimination > 0.
+
+    Plain-JAX stand-in for a Cholesky (same criterion) where LAPACK is not usable (see above).
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+
+    def step(k, c):
+        M, ok = c
+        piv = M[k, k]
+        ok = ok & (piv > 0)
+        M = M - jnp.where((rows > k)[:, None], jnp.outer(M[:, k], M[k]) / piv, 0.0)
+        return M, ok
+
+    return jax.lax.fori_loop(0, n, step, (A, jnp.bool_(True)))[1]
+
+
 def _exp_quat(w: jax.Array) -> jax.Array:
     """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
     t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
@@ -148,12 +189,17 @@ class MjxSettler:
       max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
       max_step: per-iteration cap on any tangent coordinate [m or rad].
       devices: devices to shard the batch over (default: all local devices of the default backend).
+      linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
+        inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
+        where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
     """
 
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 8192,
-                 devices=None):
+                 devices=None, linalg: str = "auto"):
+        if linalg not in LINALG_MODES:
+            raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
             raise ValueError(f"jacobian_mode must be one of {JACOBIAN_MODES}; got {jacobian_mode!r}")
         self.jacobian_mode = jacobian_mode
@@ -174,6 +220,10 @@ class MjxSettler:
         mujoco.mj_resetDataKeyframe(m, d, 0)
         self.devices = list(devices) if devices is not None else jax.local_devices()
         self.mesh = Mesh(np.array(self.devices), ("batch",))
+        if linalg == "auto":
+            multi_cpu = len(self.devices) > 1 and self.devices[0].platform == "cpu"
+            linalg = "jax" if multi_cpu else "lapack"
+        self.linalg = linalg
         self._d0 = mjx.make_data(self.mx)
         qref = jnp.asarray(d.qpos, jnp.float32)
         # The reference Jacobians come from C MuJoCo's finite differences (same model, float64, same
@@ -186,6 +236,7 @@ class MjxSettler:
         spec = P("batch")
         solve = _shard_map(lambda u: self.solve_batch(self.const, u), mesh=self.mesh, in_specs=spec,
                            out_specs=spec, check_vma=False)
+        self._solve_sharded = solve
         self._solve = jax.jit(solve)
         self._in_sharding = NamedSharding(self.mesh, spec)
 
@@ -269,6 +320,16 @@ class MjxSettler:
             return f(q, u)
         return jax.lax.map(lambda a: self.jacobian(*a), (q, u), batch_size=self.jac_chunk)
 
+    def _inv(self, A: jax.Array) -> jax.Array:
+        """Batched inverse [B, n, n]."""
+        return jnp.linalg.inv(A) if self.linalg == "lapack" else jax.vmap(_inv_gauss_jordan)(A)
+
+    def _is_pd(self, A: jax.Array) -> jax.Array:
+        """Batched positive-definiteness [B] of symmetric A [B, n, n]."""
+        if self.linalg == "lapack":
+            return jnp.all(jnp.isfinite(jnp.linalg.cholesky(A)), axis=(-2, -1))
+        return jax.vmap(_is_pd_elimination)(A)
+
     def _solve_batch(self, const: _Const, u: jax.Array):
         B = u.shape[0]
         res_b = jax.vmap(self.residual)
@@ -278,13 +339,13 @@ class MjxSettler:
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
         r = res_b(q, u)
         # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
-        Kinv = jnp.linalg.inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
+        Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
         state = dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
                      stale=jnp.full(B, newton), scale=jnp.ones(B),
                      it=jnp.zeros(B, jnp.int32), nj=jnp.int32(0), k=jnp.int32(0))
 
         def relinearise(s, need):
-            return jnp.where(need[:, None, None], jnp.linalg.inv(jac_b(s["q"], u)), s["Kinv"])
+            return jnp.where(need[:, None, None], self._inv(jac_b(s["q"], u)), s["Kinv"])
 
         def cond(s):
             return (s["k"] < self.max_iter) & jnp.any(s["rmax"] >= self.tol)
@@ -313,8 +374,7 @@ class MjxSettler:
 
         s = jax.lax.while_loop(cond, body, state)
         if self.check_stability:  # a fresh tangent stiffness at the returned state must be PD
-            chol = jnp.linalg.cholesky(jac_b(s["q"], u))
-            stable = jnp.all(jnp.isfinite(chol), axis=(-2, -1))
+            stable = self._is_pd(jac_b(s["q"], u))
         else:
             stable = jnp.ones(B, bool)
         nodes, cyl = jax.vmap(self.nodes)(s["q"])
@@ -327,6 +387,23 @@ class MjxSettler:
             iterations=s["it"],
         )
         return eq, s["q"], s["nj"][None]
+
+    def measure_fn(self):
+        """A pure, traceable robot: ``f(u [S, 40] MPa) -> (tip [S, 3] m, converged [S])``.
+
+        Sharded over the settler's devices (S must be a multiple of their count); no input checks
+        (traced callers keep u inside the control box themselves). Active learning traces it into
+        its compiled round.
+        """
+        n = len(self.devices)
+
+        def f(u):
+            if u.shape[0] % n:
+                raise ValueError(f"batch {u.shape[0]} is not a multiple of the {n} devices")
+            eq, _, _ = self._solve_sharded(u.astype(jnp.float32))
+            return eq.tip, eq.converged
+
+        return f
 
     # ----------------------------------------------------------------------------- public API
     def settle(self, u, clip: bool = False, return_qpos: bool = False):
