@@ -44,11 +44,14 @@ def acquisition(cfg: vae.VAEConfig, params, u, ac: AcqConfig):
     return ac.Ky * sy.mean(-1) + ac.Kz * sz.mean(-1) + ac.Ku * su.mean(-1)
 
 
-def cem(key, f, lo, hi, ac: AcqConfig, L: int):
+def cem(key, f, lo, hi, ac: AcqConfig, L: int, per_population: bool = False):
     """Maximise f over the box [lo, hi] with ``ac.populations`` CEM runs in parallel.
 
-    f: [B, n] -> [B] (batched). lo, hi: [n]. Returns (x [L, n], fx [L]): the L best points seen in
-    the final iteration of all populations, best first. Sampling is Gaussian, clipped to the box.
+    f: [B, n] -> [B] (batched). lo, hi: [n]. Returns (x [L, n], fx [L]): the L best points of the
+    final iteration (samples and means) of all populations, best first. Sampling is Gaussian,
+    clipped to the box. ``per_population``: instead the best L // P of each population, rank by
+    rank (every population's best, best first, then every second best, ...), so candidates spread
+    over the maxima the populations found rather than crowding the highest one.
     """
     n = lo.shape[0]
     P, N, E = ac.populations, ac.samples, ac.elites
@@ -76,17 +79,27 @@ def cem(key, f, lo, hi, ac: AcqConfig, L: int):
     keys = jax.random.split(key, ac.iterations + 1)
     (mean, std), _ = jax.lax.scan(it, (mean, std), keys[:-1])
     x, fx = draw(keys[-1], mean, std)
-    x = jnp.concatenate([x.reshape(P * N, n), mean], 0)  # the final means are candidates too
-    fx = jnp.concatenate([fx.reshape(P * N), f(mean)], 0)
-    fb, idx = jax.lax.top_k(fx, L)
-    return x[idx], fb
+    x = jnp.concatenate([x, mean[:, None]], 1)  # the final means are candidates too: [P, N + 1, n]
+    fx = jnp.concatenate([fx, f(mean)[:, None]], 1)
+    if per_population:
+        k = max(L // P, 1)
+        fk, ik = jax.lax.top_k(fx, k)  # [P, k]
+        xk = jnp.take_along_axis(x, ik[..., None], axis=1)  # [P, k, n]
+        order = jnp.argsort(-fk.T, axis=1)  # [k, P]: within each rank, best population first
+        xr = jnp.take_along_axis(jnp.swapaxes(xk, 0, 1), order[..., None], axis=1)
+        fr = jnp.take_along_axis(fk.T, order, axis=1)
+        return xr.reshape(k * P, n)[:L], fr.reshape(k * P)[:L]
+    fb, idx = jax.lax.top_k(fx.reshape(-1), L)
+    return x.reshape(-1, n)[idx], fb
 
 
-def greedy_accept(cand, cand_mask, existing, existing_mask, a: float, capacity: int):
+def greedy_accept(cand, cand_mask, existing, existing_mask, a: float, capacity: int, init=None):
     """Algorithm 1, lines 4-9, in fixed shapes: scan candidates best first, accept one if it is farther
     than ``a`` from every existing point and every point accepted so far.
 
     cand: [L, n] (normalised, best first), cand_mask: [L]; existing: [M, n], existing_mask: [M].
+    init: optional (new [capacity, n], new_mask [capacity]) accepted by earlier CEM runs (valid
+    rows first); new points are appended after them.
     Returns (new [capacity, n], new_mask [capacity]) with at most ``capacity`` accepted points.
     """
     d_exist = jnp.sqrt(((cand[:, None] - existing[None]) ** 2).sum(-1))  # [L, M]
@@ -102,8 +115,10 @@ def greedy_accept(cand, cand_mask, existing, existing_mask, a: float, capacity: 
         mask = jnp.where(ok, mask.at[slot].set(True), mask)
         return (new, mask, k + ok.astype(jnp.int32)), None
 
-    init = (jnp.zeros((capacity, cand.shape[1]), cand.dtype), jnp.zeros(capacity, bool), jnp.int32(0))
-    (new, mask, _), _ = jax.lax.scan(step, init, jnp.arange(cand.shape[0]))
+    if init is None:
+        init = (jnp.zeros((capacity, cand.shape[1]), cand.dtype), jnp.zeros(capacity, bool))
+    carry = (init[0], init[1], init[1].sum().astype(jnp.int32))
+    (new, mask, _), _ = jax.lax.scan(step, carry, jnp.arange(cand.shape[0]))
     return new, mask
 
 

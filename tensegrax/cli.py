@@ -105,6 +105,27 @@ def _train(a) -> int:
     return 0
 
 
+def _robot(a):
+    """The robot named by --robot (sim: C MuJoCo or MJX by --backend)."""
+    from . import robot
+
+    if a.robot == "sim":
+        return robot.SimRobot(backend=a.backend), f"sim:{a.backend}"
+    raise SystemExit(f"unknown robot {a.robot!r}")
+
+
+def _active_learn(a) -> int:
+    from . import pipeline
+
+    overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
+    preset = pipeline.get_preset(a.preset, **overrides)
+    rob, name = _robot(a)
+    summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
+                                           traced=None if a.traced else False, progress=not a.quiet)
+    print(json.dumps(summary))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="tensegrax", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -131,6 +152,19 @@ def main(argv=None) -> int:
     t.add_argument("--out", default="runs/train")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_train)
+    al = sub.add_parser("active-learn", help="active learning (Algorithms 1-2): D0, model 0, T rounds; "
+                        "checkpoints every round and resumes")
+    al.add_argument("--preset", default="small", choices=["small", "paper"])
+    al.add_argument("--rounds", type=int, default=None, help="override the preset's round limit")
+    al.add_argument("--n-initial", type=int, default=None, help="override the preset's |D0|")
+    al.add_argument("--robot", default="sim", choices=["sim"])
+    al.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    al.add_argument("--no-traced", dest="traced", action="store_false",
+                    help="with --backend mjx: measure on the host instead of inside the compiled round")
+    al.add_argument("--seed", type=int, default=0)
+    al.add_argument("--out", default="runs/active")
+    al.add_argument("--quiet", action="store_true")
+    al.set_defaults(func=_active_learn)
     a = ap.parse_args(argv)
     return a.func(a)
 

@@ -61,6 +61,12 @@ class SimRobot:
         self.settler = make_settler(backend, **kw)
         self.bounds = paper_bounds()
 
+    @property
+    def traceable(self):
+        """``f(u) -> (y, settled)`` traceable by JAX (MJX backend), else None (measure on the host)."""
+        fn = getattr(self.settler, "measure_fn", None)
+        return fn() if fn is not None else None
+
     def settle(self, u: np.ndarray, clip: bool = False) -> Equilibrium:
         return self.settler.settle(u, clip=clip)
 

@@ -143,21 +143,18 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
 
 
 # ------------------------------------------------------------------------------ checkpoints (orbax)
-def save_checkpoint(directory, step: int, params, opt_state, cfg: vae.VAEConfig, tc: TrainConfig,
-                    extra: dict | None = None, keep: int = 3):
-    """Save params (incl. normalisation), optimiser state and configs under ``directory/step``."""
+def save_tree(directory, step: int, tree, meta: dict, keep: int = 3):
+    """Save a pytree of arrays and a JSON ``meta`` under ``directory/step`` (orbax; atomic per step)."""
     import orbax.checkpoint as ocp
 
     directory = pathlib.Path(directory).absolute()
-    meta = {"vae": dataclasses.asdict(cfg), "train": dataclasses.asdict(tc), **(extra or {})}
     with ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep)) as mgr:
-        mgr.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave({"params": params, "opt_state": opt_state}),
-            meta=ocp.args.JsonSave(meta)))
+        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
         mgr.wait_until_finished()
 
 
 def latest_step(directory) -> int | None:
+    """The newest complete step in ``directory`` (None if there is none)."""
     import orbax.checkpoint as ocp
 
     directory = pathlib.Path(directory).absolute()
@@ -167,8 +164,8 @@ def latest_step(directory) -> int | None:
         return mgr.latest_step()
 
 
-def load_checkpoint(directory, step: int | None = None):
-    """Returns (params, opt_state, VAEConfig, TrainConfig, meta) of ``step`` (default: latest)."""
+def restore_meta(directory, step: int | None = None) -> tuple[int, dict]:
+    """(step, meta) of ``step`` (default: latest). Raises FileNotFoundError if there is no checkpoint."""
     import orbax.checkpoint as ocp
 
     directory = pathlib.Path(directory).absolute()
@@ -176,11 +173,40 @@ def load_checkpoint(directory, step: int | None = None):
         step = mgr.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {directory}")
-        meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["vae"].items()})
-        tc = TrainConfig(**meta["train"])
-        params0 = vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
-                           np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))
-        target = {"params": params0, "opt_state": init_opt_state(tc, params0)}
-        state = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
+        return step, mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
+
+def restore_tree(directory, target, step: int):
+    """The pytree saved at ``step``, restored into the structure, shapes and dtypes of ``target``."""
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).absolute()
+    with ocp.CheckpointManager(directory) as mgr:
+        return mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
+
+
+def save_checkpoint(directory, step: int, params, opt_state, cfg: vae.VAEConfig, tc: TrainConfig,
+                    extra: dict | None = None, keep: int = 3):
+    """Save params (incl. normalisation), optimiser state and configs under ``directory/step``."""
+    meta = {"vae": dataclasses.asdict(cfg), "train": dataclasses.asdict(tc), **(extra or {})}
+    save_tree(directory, step, {"params": params, "opt_state": opt_state}, meta, keep=keep)
+
+
+def configs_from_meta(meta: dict) -> tuple[vae.VAEConfig, TrainConfig]:
+    cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["vae"].items()})
+    return cfg, TrainConfig(**meta["train"])
+
+
+def params_template(cfg: vae.VAEConfig):
+    """Parameters of the right structure and shapes (values meaningless), a restore target."""
+    return vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
+                    np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))
+
+
+def load_checkpoint(directory, step: int | None = None):
+    """Returns (params, opt_state, VAEConfig, TrainConfig, meta) of ``step`` (default: latest)."""
+    step, meta = restore_meta(directory, step)
+    cfg, tc = configs_from_meta(meta)
+    params0 = params_template(cfg)
+    state = restore_tree(directory, {"params": params0, "opt_state": init_opt_state(tc, params0)}, step)
     return state["params"], state["opt_state"], cfg, tc, meta

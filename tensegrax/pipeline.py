@@ -1,0 +1,234 @@
+"""End-to-end runs: initial data, initial training, active-learning rounds; checkpoints, resume, logs.
+
+``run_active_learning(out, preset, robot)`` writes into ``out``:
+
+* ``initial.npz``: D_0 (u, y, settled), collected through ``robot.measure`` in chunks, each chunk
+  saved as it arrives (``initial.partial.npz``) so an interrupted collection resumes;
+* ``ckpt/<t>``: orbax checkpoint of the whole active-learning state after round t (t = 0: after the
+  initial training), plus the run's configuration; a rerun with the same arguments resumes from the
+  newest complete round and reproduces the uninterrupted run (same keys, same data);
+* ``rounds.jsonl``: one line a round (acceptance, F statistics, training loss terms, coverage, timing);
+* ``final.npz``: the final dataset D_T (u, y).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from . import acquisition as acq
+from . import active, evaluate, train, vae
+from .data import save_npz_atomic
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """A complete experiment configuration.
+
+    n_initial: |D_0| (random paper-range pressures); initial_epochs: training of model 0;
+    max_rounds / adopt_total: stop after this many rounds or once this many points were adopted.
+    """
+
+    name: str
+    n_initial: int
+    initial_epochs: int
+    max_rounds: int
+    adopt_total: int
+    vae: vae.VAEConfig
+    train: train.TrainConfig
+    acq: acq.AcqConfig
+    al: active.ALConfig
+    chunk: int = 64  # points per robot call while collecting D_0
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {
+    # Minutes on a 2-core CPU with the C MuJoCo robot: the README's main job.
+    "small": Preset(
+        name="small", n_initial=600, initial_epochs=100, max_rounds=6, adopt_total=10 ** 9,
+        vae=vae.VAEConfig(hidden=(256, 128, 64)),
+        train=train.TrainConfig(epochs=100, batch_size=100),
+        acq=acq.AcqConfig(populations=16, samples=64, elites=8, iterations=6, a=0.5),
+        al=active.ALConfig(new_per_round=48, cem_budget=3, candidates=64, epochs_per_round=10)),
+    # The paper (section IV): 40,000 initial points, 500 epochs at batch 100, ~170 new points a round
+    # until 30,000 were adopted (~176 rounds). Training per round is a short warm-started fine-tune
+    # (the paper trained for the ~5 min the robot needed for 170 points).
+    "paper": Preset(
+        name="paper", n_initial=40000, initial_epochs=500, max_rounds=400, adopt_total=30000,
+        vae=vae.VAEConfig(),
+        train=train.TrainConfig(epochs=500, batch_size=100),
+        acq=acq.AcqConfig(populations=64, samples=256, elites=16, iterations=10, a=0.5),
+        al=active.ALConfig(new_per_round=176, cem_budget=8, candidates=512, epochs_per_round=5),
+        chunk=8192),
+}
+
+
+def get_preset(name: str, **overrides) -> Preset:
+    """A preset by name, with top-level fields replaced (e.g. ``max_rounds=3``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], **overrides)
+
+
+# ------------------------------------------------------------------------------ initial data
+def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True) -> dict:
+    """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
+
+    Every chunk is appended to ``<path>.partial.npz`` as it arrives; a rerun with the same u picks up
+    where it stopped; the finished set goes to ``path`` atomically.
+    """
+    from tqdm import tqdm
+
+    path = pathlib.Path(path)
+    if path.exists():
+        d = dict(np.load(path))
+        if not np.array_equal(d["u"], u):
+            raise ValueError(f"{path} holds other inputs than this run's; use a fresh output folder")
+        return d
+    partial = path.with_suffix(".partial.npz")
+    ys, ok, done = [], [], 0
+    if partial.exists():
+        d = dict(np.load(partial))
+        if np.array_equal(d["u"], u[: len(d["u"])]):
+            ys, ok, done = [d["y"]], [d["settled"]], len(d["u"])
+    with tqdm(total=len(u), initial=done, unit="pt", desc="collect D0", disable=not progress) as bar:
+        while done < len(u):
+            sl = slice(done, min(done + chunk, len(u)))
+            m = robot.measure(u[sl])
+            ys.append(np.asarray(m.y, float))
+            ok.append(np.asarray(m.settled, bool))
+            done = sl.stop
+            save_npz_atomic(partial, u=u[:done], y=np.concatenate(ys), settled=np.concatenate(ok))
+            bar.update(sl.stop - sl.start)
+    d = {"u": u, "y": np.concatenate(ys), "settled": np.concatenate(ok)}
+    save_npz_atomic(path, **d)
+    partial.unlink()
+    return d
+
+
+# ------------------------------------------------------------------------------ state <-> checkpoint
+def _to_tree(s: active.ALState) -> dict:
+    return {"params": s.params, "opt_state": s.opt_state,
+            "data": {"u": s.data.u, "y": s.data.y, "mask": s.data.mask},
+            "key": s.key, "t": s.t, "adopted": s.adopted}
+
+
+def _from_tree(t: dict) -> active.ALState:
+    d = t["data"]
+    return active.ALState(params=t["params"], opt_state=t["opt_state"],
+                          data=train.Dataset(u=d["u"], y=d["y"], mask=d["mask"]), key=t["key"],
+                          t=t["t"], adopted=t["adopted"])
+
+
+def round_log(state: active.ALState, metrics: dict, timing: dict, y0: np.ndarray) -> dict:
+    """One line of ``rounds.jsonl``: metrics (scalars), coverage of D_t vs D_0, timing."""
+    y = np.asarray(state.data.y)[np.asarray(state.data.mask)]
+    m = {k: (np.asarray(v).round(5).tolist()) for k, v in jax.device_get(metrics).items()}
+    r, r0 = evaluate.radial(y), evaluate.radial(y0)
+    return {"round": int(state.t), "adopted": int(state.adopted), **m,
+            "voxels": evaluate.occupied_voxels(y), "voxels_initial": evaluate.occupied_voxels(y0),
+            "radius_p90": float(np.percentile(r, 90)), "radius_p90_initial": float(np.percentile(r0, 90)),
+            **{k: round(v, 4) for k, v in timing.items()}}
+
+
+# ------------------------------------------------------------------------------ the driver
+def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
+                        traced: bool | None = None, progress: bool = True) -> dict:
+    """Run (or resume) active learning into ``out``; returns a summary dict.
+
+    robot: a :class:`~tensegrax.robot.Robot` (``bounds``, ``measure``); if it offers ``traceable``
+    (the MJX simulator) and ``traced`` is not False, rounds run as one compiled ``al_step`` with
+    the settle inside, else as :class:`~tensegrax.active.HostRound`.
+    """
+    from tqdm import tqdm
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    P = preset
+    cfg, tc, ac, al = P.vae, P.train, P.acq, P.al
+    meta = {"preset": P.to_json(), "seed": int(seed), "robot": robot_name}
+    ck = out / "ckpt"
+    step = train.latest_step(ck)
+    if step is not None:
+        _, old = train.restore_meta(ck, step)
+        if old != json.loads(json.dumps(meta)):
+            raise ValueError(f"{out} holds a run with another configuration ({old}); use a fresh --out")
+
+    rng = np.random.default_rng(seed)
+    lo, hi = (np.asarray(b, float) for b in robot.bounds)
+    u0 = rng.uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
+    d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
+    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
+    if ok0.sum() < 2:
+        raise RuntimeError(f"only {int(ok0.sum())} of {len(ok0)} initial points settled; cannot train")
+    y0 = d0["y"][ok0]
+    data0 = train.make_dataset(d0["u"], d0["y"], mask=ok0, n_u=cfg.n_u, n_y=cfg.n_y)
+
+    key = jax.random.PRNGKey(seed)
+    kinit, ktrain, kal = jax.random.split(key, 3)
+    params = vae.init(cfg, kinit, (lo, hi), d0["y"], mask=ok0)
+    opt_state = train.init_opt_state(tc, params)
+    template = active.init_state(params, opt_state, data0, kal)
+    log_path = out / "rounds.jsonl"
+    t_start = time.time()
+    if step is None:
+        chunk = max(1, min(50, P.initial_epochs))
+        fns = {}
+        with tqdm(total=P.initial_epochs, unit="epoch", desc="train model 0", disable=not progress) as bar:
+            done = 0
+            while done < P.initial_epochs:
+                e = min(chunk, P.initial_epochs - done)
+                if e not in fns:
+                    fns[e] = jax.jit(train.make_train_fn(cfg, tc, epochs=e))
+                ktrain, k = jax.random.split(ktrain)
+                params, opt_state, m = fns[e](params, opt_state, data0, k)
+                done += e
+                bar.update(e)
+                bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}")
+        state = active.init_state(params, opt_state, data0, kal)
+        train.save_tree(ck, 0, _to_tree(state), meta)
+        log_path.write_text("")
+    else:
+        state = _from_tree(train.restore_tree(ck, _to_tree(template), step))
+        lines = log_path.read_text().splitlines() if log_path.exists() else []
+        keep = [ln for ln in lines if ln.strip() and json.loads(ln)["round"] <= step]
+        log_path.write_text("".join(ln + "\n" for ln in keep))
+        if progress:
+            print(f"resuming {out} after round {step}")
+
+    fn = getattr(robot, "traceable", None) if traced is not False else None
+    if fn is not None:
+        step_fn = jax.jit(active.make_al_step(cfg, tc, ac, al, fn))
+
+        def run_round(s):
+            t0 = time.perf_counter()
+            s, m = step_fn(s)
+            jax.block_until_ready(s)
+            return s, m, {"round_s": time.perf_counter() - t0}
+    else:
+        host = active.HostRound(cfg, tc, ac, al)
+        run_round = lambda s: host(s, robot)
+
+    def more(s):
+        return int(s.t) < P.max_rounds and int(s.adopted) < P.adopt_total
+
+    with tqdm(total=P.max_rounds, initial=int(state.t), unit="round", desc="active learning",
+              disable=not progress) as bar, log_path.open("a") as lf:
+        while more(state):
+            state, m, timing = run_round(state)
+            row = round_log(state, m, timing, y0)
+            lf.write(json.dumps(row) + "\n")  # log first: a kill before the save redoes this round
+            lf.flush()
+            train.save_tree(ck, int(state.t), _to_tree(state), meta)
+            bar.update(1)
+            bar.set_postfix(added=row["added"], voxels=row["voxels"], loss=f"{row['train_loss']:.3f}")
+    u, y, mask = (np.asarray(a) for a in (state.data.u, state.data.y, state.data.mask))
+    save_npz_atomic(out / "final.npz", u=u[mask], y=y[mask])
+    return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),
+            "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum())}

@@ -1,0 +1,194 @@
+"""Active learning (Algorithms 1-2) on the 3-link toy arm: fast, and the null space is known."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tensegrax import acquisition as acq
+from tensegrax import active, toy, train, vae
+from tensegrax.robot import Measurement
+
+CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=1, hidden=(64, 32))
+TC = train.TrainConfig(epochs=20, batch_size=50)
+AC = acq.AcqConfig(populations=16, samples=64, elites=8, iterations=5, a=0.2)
+AL = active.ALConfig(new_per_round=16, cem_budget=3, candidates=64, epochs_per_round=3)
+
+
+class ToyRobot:
+    """The arm behind the Robot interface; optional per-point delay; unreachable left half 'fails'."""
+
+    bounds = toy.BOUNDS
+
+    def __init__(self, delay=0.0, fail_left=False):
+        self.delay, self.fail_left = delay, fail_left
+
+    def measure(self, u):
+        time.sleep(self.delay * len(u))
+        y = toy.fk(np.asarray(u, float))
+        ok = ~(self.fail_left & (y[:, 0] < 0)) if self.fail_left else np.ones(len(u), bool)
+        return Measurement(y=np.where(ok[:, None], y, np.nan), settled=ok, info={})
+
+
+def toy_fn(u):
+    return toy.fk(u), jnp.ones(u.shape[0], bool)
+
+
+@pytest.fixture(scope="module")
+def state0():
+    u, y = toy.sample(np.random.default_rng(0), 400)
+    ds = train.make_dataset(u, y)
+    p = vae.init(CFG, jax.random.PRNGKey(0), toy.BOUNDS, y)
+    o = train.init_opt_state(TC, p)
+    p, o, _ = jax.jit(train.make_train_fn(CFG, TC))(p, o, ds, jax.random.PRNGKey(1))
+    return active.init_state(p, o, ds, jax.random.PRNGKey(2))
+
+
+@pytest.fixture(scope="module")
+def traced_rounds(state0):
+    step = jax.jit(active.make_al_step(CFG, TC, AC, AL, toy_fn))
+    states, metrics = [state0], []
+    for _ in range(3):
+        s, m = step(states[-1])
+        states.append(s)
+        metrics.append(jax.device_get(m))
+    return step, states, metrics
+
+
+def test_al_step_compiles_once_across_rounds(traced_rounds):
+    step, states, metrics = traced_rounds
+    assert step._cache_size() == 1
+    assert [int(s.t) for s in states] == [0, 1, 2, 3]
+    assert int(states[-1].adopted) == sum(int(m["added"]) for m in metrics) > 0
+
+
+def test_round_replaces_exactly_the_lowest_F_rows(traced_rounds):
+    _, states, metrics = traced_rounds
+    s0, s1 = states[0], states[1]
+    ks = active.split_round_key(s0.key)
+    prop = jax.jit(lambda p, d, k: active.propose(CFG, AC, AL, p, d, k))(s0.params, s0.data, ks[2])
+    n = int(prop.mask.sum())
+    assert n == int(metrics[0]["added"]) > 0
+    changed = np.any(np.asarray(s0.data.u) != np.asarray(s1.data.u), axis=1)
+    F = np.asarray(prop.F_train)
+    assert changed.sum() == n
+    assert set(np.nonzero(changed)[0]) == set(np.argsort(F)[:n])  # the n lowest F (model t-1)
+    np.testing.assert_allclose(np.asarray(s1.data.u)[changed], np.asarray(prop.u)[np.asarray(prop.mask)])
+    np.testing.assert_allclose(np.asarray(s1.data.y)[changed], toy.fk(np.asarray(prop.u)[np.asarray(prop.mask)]),
+                               atol=1e-5)
+
+
+def test_accepted_points_are_distanced(state0):
+    ks = active.split_round_key(state0.key)
+    prop = jax.jit(lambda p, d, k: active.propose(CFG, AC, AL, p, d, k))(state0.params, state0.data, ks[2])
+    un = np.asarray(vae.norm_u(state0.params, prop.u))[np.asarray(prop.mask)]
+    ex = np.asarray(vae.norm_u(state0.params, state0.data.u))
+    assert len(un) > 1
+    d_new = np.linalg.norm(un[:, None] - un[None], axis=-1)[~np.eye(len(un), dtype=bool)]
+    assert d_new.min() > AC.a
+    assert np.linalg.norm(un[:, None] - ex[None], axis=-1).min() > AC.a
+    lo, hi = toy.BOUNDS
+    assert np.all(np.asarray(prop.u) >= lo - 1e-6) and np.all(np.asarray(prop.u) <= hi + 1e-6)
+
+
+@pytest.fixture(scope="module")
+def host():
+    return active.HostRound(CFG, TC, AC, AL)
+
+
+def test_host_round_equals_compiled_round(state0, traced_rounds, host):
+    _, states, _ = traced_rounds
+    s = state0
+    for _ in range(3):
+        s, _, _ = host(s, ToyRobot())
+    np.testing.assert_array_equal(np.asarray(s.data.u), np.asarray(states[-1].data.u))
+    np.testing.assert_allclose(np.asarray(s.data.y), np.asarray(states[-1].data.y), atol=1e-6)
+    # the same training compiled into two different programs: equal up to float32 rounding
+    for a, b in zip(jax.tree_util.tree_leaves(s.params), jax.tree_util.tree_leaves(states[-1].params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_points_that_do_not_settle_are_never_added(state0, host):
+    s, m, _ = host(state0, ToyRobot(fail_left=True))
+    y = np.asarray(s.data.y)
+    assert np.all(np.isfinite(y))
+    new_rows = np.any(np.asarray(s.data.u) != np.asarray(state0.data.u), axis=1)
+    assert int(m["added"]) == new_rows.sum() < int(m["accepted"])  # some proposals failed
+    assert np.all(y[new_rows, 0] >= 0)
+
+
+def test_training_overlaps_measurement(state0):
+    """Round time ~ max(train, measure), not their sum: a robot stub with a per-point delay."""
+    tc = train.TrainConfig(epochs=20, batch_size=8)  # a slower training (50 minibatches an epoch)
+    al = active.ALConfig(new_per_round=16, cem_budget=3, candidates=64, epochs_per_round=30)
+    host = active.HostRound(CFG, tc, AC, al)
+    train_fn = host.train
+    s = state0
+    s, _, _ = host(s, ToyRobot())  # compile
+    t = time.perf_counter()
+    jax.block_until_ready(train_fn(s.params, s.opt_state, s.data, jax.random.PRNGKey(0)))
+    t_train = time.perf_counter() - t
+    n = int(np.asarray(host.propose(s.params, s.data, active.split_round_key(s.key)[2]).mask).sum())
+    assert n > 0
+    delay = t_train / n  # measuring takes as long as training
+    s2, _, timing = host(s, ToyRobot(delay=delay))
+    t_meas = timing["measure_s"]
+    assert t_meas >= 0.9 * t_train
+    assert timing["round_s"] < 0.8 * (t_train + t_meas + timing["propose_s"]), (t_train, timing)
+
+
+_TOY_RUN = r"""
+import sys, time, numpy as np
+sys.path.insert(0, {tests!r})
+from test_active import ToyRobot, CFG, TC, AC, AL
+from tensegrax import pipeline
+p = pipeline.Preset(name="toy", n_initial=300, initial_epochs=10, max_rounds=5, adopt_total=10**9,
+                    vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+print(pipeline.run_active_learning(sys.argv[1], p, ToyRobot(delay=float(sys.argv[2])), seed=3, robot_name="toy",
+                                   progress=False), flush=True)
+"""
+
+
+def _run_toy(out, delay=0.0, kill_after_round=None):
+    code = _TOY_RUN.format(tests=os.path.dirname(__file__))
+    # the three runs share XLA's persistent compilation cache (compiles dominate a toy run)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(out.parent / "xla_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    p = subprocess.Popen([sys.executable, "-c", code, str(out), str(delay)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if kill_after_round is None:
+        o, _ = p.communicate(timeout=600)
+        assert p.returncode == 0, o
+        return
+    log = out / "rounds.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 600:
+        rows = log.read_text().splitlines() if log.exists() else []
+        if len(rows) >= kill_after_round:
+            break
+        assert p.poll() is None, p.stdout.read()
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+
+
+def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
+    _run_toy(tmp_path / "a")
+    # the slow robot keeps round 3 in flight when the log shows round 2: killed mid-round
+    _run_toy(tmp_path / "b", delay=0.05, kill_after_round=2)
+    rows = (tmp_path / "b" / "rounds.jsonl").read_text().splitlines()
+    assert 2 <= len(rows) < 5 and not (tmp_path / "b" / "final.npz").exists()
+    _run_toy(tmp_path / "b")
+    a, b = np.load(tmp_path / "a" / "final.npz"), np.load(tmp_path / "b" / "final.npz")
+    np.testing.assert_array_equal(a["u"], b["u"])
+    np.testing.assert_array_equal(a["y"], b["y"])
+    ra = [json.loads(x) for x in (tmp_path / "a" / "rounds.jsonl").read_text().splitlines()]
+    rb = [json.loads(x) for x in (tmp_path / "b" / "rounds.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rb] == [1, 2, 3, 4, 5]
+    assert [r["added"] for r in ra] == [r["added"] for r in rb]
