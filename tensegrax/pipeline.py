@@ -163,7 +163,9 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     rng = np.random.default_rng(seed)
     lo, hi = (np.asarray(b, float) for b in robot.bounds)
     u0 = rng.uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
+    t_start = time.time()
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
+    phases = {"collect_s": time.time() - t_start}
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     if ok0.sum() < 2:
         raise RuntimeError(f"only {int(ok0.sum())} of {len(ok0)} initial points settled; cannot train")
@@ -176,7 +178,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     opt_state = train.init_opt_state(tc, params)
     template = active.init_state(params, opt_state, data0, kal)
     log_path = out / "rounds.jsonl"
-    t_start = time.time()
+    t_phase = time.time()
     if step is None:
         chunk = max(1, min(50, P.initial_epochs))
         fns = {}
@@ -191,6 +193,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
                 done += e
                 bar.update(e)
                 bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}")
+        jax.block_until_ready(params)
+        phases["initial_train_s"] = time.time() - t_phase
         state = active.init_state(params, opt_state, data0, kal)
         train.save_tree(ck, 0, _to_tree(state), meta)
         log_path.write_text("")
@@ -231,4 +235,5 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     u, y, mask = (np.asarray(a) for a in (state.data.u, state.data.y, state.data.mask))
     save_npz_atomic(out / "final.npz", u=u[mask], y=y[mask])
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),
-            "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum())}
+            "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum()),
+            "mode": "traced" if fn is not None else "host", **{k: round(v, 2) for k, v in phases.items()}}

@@ -1,0 +1,59 @@
+"""Active-learning round time: the paper preset (or another) for R rounds, projected to the full run.
+
+    python scripts/bench_al.py --preset paper --rounds 6 --backend mjx --out runs/bench_al_gpu.json
+
+Runs the real driver (``pipeline.run_active_learning``: D0 through the robot, model 0, rounds with
+checkpoints) into a scratch folder and reads its per-round log. The first round includes compiling
+the round; the projection is collect + initial training + first round + (rounds_full - 1) x the mean
+of the later rounds. Prints a table and writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import tempfile
+
+import numpy as np
+
+from tensegrax import pipeline, robot
+from tensegrax.benchmeta import run_meta
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="paper", choices=sorted(pipeline.PRESETS))
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--n-initial", type=int, default=None)
+    ap.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    ap.add_argument("--full-rounds", type=int, default=176, help="rounds of the full run to project to")
+    ap.add_argument("--out", default="runs/bench_al.json")
+    a = ap.parse_args()
+    over = {"max_rounds": a.rounds, **({"n_initial": a.n_initial} if a.n_initial else {})}
+    preset = pipeline.get_preset(a.preset, **over)
+    scratch = pathlib.Path(tempfile.mkdtemp(prefix="bench_al_"))
+    try:
+        rob = robot.SimRobot(backend=a.backend)
+        s = pipeline.run_active_learning(scratch / "run", preset, rob, robot_name=f"sim:{a.backend}", progress=True)
+        rows = [json.loads(x) for x in (scratch / "run" / "rounds.jsonl").read_text().splitlines()]
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    rt = np.array([r["round_s"] for r in rows])
+    later = float(rt[1:].mean()) if len(rt) > 1 else float(rt[0])
+    proj = s["collect_s"] + s["initial_train_s"] + float(rt[0]) + (a.full_rounds - 1) * later
+    res = {**run_meta(), "preset": a.preset, "n_initial": preset.n_initial, "new_per_round": preset.al.new_per_round,
+           "epochs_per_round": preset.al.epochs_per_round, "summary": s, "round_s": rt.tolist(),
+           "added": [r["added"] for r in rows], "later_round_mean_s": later, "full_rounds": a.full_rounds,
+           "projected_full_run_s": proj}
+    print(f"{'preset':<7} {'mode':<7} {'collect s':>9} {'train0 s':>8} {'round1 s':>8} {'round s':>8} "
+          f"{'added/rd':>8} {'full run (proj) s':>17}")
+    print(f"{a.preset:<7} {s['mode']:<7} {s['collect_s']:>9.1f} {s['initial_train_s']:>8.1f} {rt[0]:>8.2f} "
+          f"{later:>8.3f} {np.mean(res['added']):>8.1f} {proj:>17.1f}")
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
