@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import sys
 import time
 
@@ -58,8 +59,6 @@ def _collect(a) -> int:
 
 
 def _train(a) -> int:
-    import pathlib
-
     import jax
     from tqdm import tqdm
 
@@ -74,29 +73,24 @@ def _train(a) -> int:
     kinit, key = jax.random.split(key)
     params = vae.init(cfg, kinit, robot.paper_bounds(), d["y"], mask=ok)
     opt_state = train.init_opt_state(tc, params)
-    chunk = min(a.chunk_epochs, a.epochs)
-    fns = {}
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     mfile = out / "metrics.jsonl"
     mfile.write_text("")
-    t0, done = time.time(), 0
+    t0 = time.time()
     with tqdm(total=a.epochs, unit="epoch", desc="train", disable=a.quiet) as bar, mfile.open("a") as mf:
-        while done < a.epochs:
-            e = min(chunk, a.epochs - done)
-            if e not in fns:
-                fns[e] = jax.jit(train.make_train_fn(cfg, tc, epochs=e))
-            key, k = jax.random.split(key)
-            params, opt_state, m = fns[e](params, opt_state, ds, k)
-            m = jax.tree_util.tree_map(np.asarray, m)
+        def log(done, m):
+            e = len(m["loss"])
             for i in range(e):
-                row = {"epoch": done + i + 1, **{n: float(m[n][i]) for n in ("loss", "recon", "kl", "task", "u_mse")},
+                row = {"epoch": done - e + i + 1, **{n: float(m[n][i]) for n in ("loss", "recon", "kl", "task", "u_mse")},
                        "kl_units": [round(float(x), 5) for x in m["kl_units"][i]]}
                 mf.write(json.dumps(row) + "\n")
             mf.flush()
-            done += e
             bar.update(e)
             bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}", active=int((m["kl_units"][-1] > 0.1).sum()))
+
+        params, opt_state, m = train.fit(cfg, tc, params, opt_state, ds, key, a.epochs,
+                                         chunk=min(a.chunk_epochs, a.epochs), on_chunk=log)
     train.save_checkpoint(out / "checkpoint", a.epochs, params, opt_state, cfg, tc,
                           extra={"data": str(a.data), "seed": a.seed, "n_valid": int(ok.sum())})
     print(json.dumps({"out": str(out), "epochs": a.epochs, "n_valid": int(ok.sum()), "final_loss": float(m["loss"][-1]),
@@ -123,6 +117,18 @@ def _active_learn(a) -> int:
     summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
                                            traced=None if a.traced else False, progress=not a.quiet)
     print(json.dumps(summary))
+    return 0
+
+
+def _reproduce(a) -> int:
+    from . import pipeline
+
+    overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
+    preset = pipeline.get_preset(a.preset, **overrides)
+    rob, name = _robot(a)
+    res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet)
+    print((pathlib.Path(a.out) / "report.md").read_text())
+    print(json.dumps({"out": a.out, "seconds": res["seconds"]}))
     return 0
 
 
@@ -165,6 +171,17 @@ def main(argv=None) -> int:
     al.add_argument("--out", default="runs/active")
     al.add_argument("--quiet", action="store_true")
     al.set_defaults(func=_active_learn)
+    r = sub.add_parser("reproduce", help="section V: active learning, random vs active model, evaluation, "
+                       "figures and report.md")
+    r.add_argument("--preset", default="small", choices=["small", "paper"])
+    r.add_argument("--rounds", type=int, default=None)
+    r.add_argument("--n-initial", type=int, default=None)
+    r.add_argument("--robot", default="sim", choices=["sim"])
+    r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", default="runs/reproduce")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=_reproduce)
     a = ap.parse_args(argv)
     return a.func(a)
 

@@ -5,6 +5,8 @@ Pure functions over numpy arrays, a model and a robot. Tip clouds are y [N, 3] m
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 VOXEL = 0.03  # m; default voxel edge for coverage
@@ -52,3 +54,167 @@ def coverage(y, ref_y, voxel: float = VOXEL, ref_mask=None) -> float:
         return 0.0
     both = np.intersect1d(rk.view([("", np.int64)] * 3), yk.view([("", np.int64)] * 3))
     return float(len(both) / len(rk))
+
+
+# ------------------------------------------------------------------------------ reference reachable set
+def cylinder_azimuths(nodes, cylinders) -> np.ndarray:
+    """Azimuth [40] rad of each cylinder's midpoint about the tower axis; nodes [40, 3] m, cylinders [40, 2]."""
+    mid = 0.5 * (nodes[cylinders[:, 0]] + nodes[cylinders[:, 1]])
+    return np.arctan2(mid[:, 1], mid[:, 0])
+
+
+def coordinated_pressures(phi, amp, bounds, az, sharp: float = 3.0) -> np.ndarray:
+    """Pressures [K, 40] MPa that bend towards azimuth phi [K] rad with amplitude amp [K] in [0, 1].
+
+    Cylinder c gets mid + amp * half-range * clip(sharp * cos(az_c - phi), -1, 1): the cylinders on
+    one side pull harder, the opposite side relaxes (a smooth bang-bang pattern; cylinders pull).
+    """
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    w = np.clip(sharp * np.cos(az[None] - np.asarray(phi, float)[:, None]), -1.0, 1.0)
+    return 0.5 * (lo + hi) + np.asarray(amp, float)[:, None] * 0.5 * (hi - lo) * w
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceSet:
+    """Reachable tips built without the learner: y [N, 3] m, u [N, 40] MPa, kind [N] (0 random, 1 coordinated)."""
+
+    y: np.ndarray
+    u: np.ndarray
+    kind: np.ndarray
+
+    @property
+    def shell(self) -> np.ndarray:
+        return shell_points(self.y)
+
+
+def reference_set(settler, bounds, az, rng, n_random: int = 2000, n_azimuth: int = 32, n_amp: int = 8,
+                  sharp=(1.0, 3.0)) -> ReferenceSet:
+    """Dense random paper-range samples plus coordinated bends (every azimuth, amplitudes up to the
+    box edge, two pattern sharpnesses) that reach the periphery random samples rarely reach.
+    Only converged equilibria are kept. ``settler.settle(u) -> Equilibrium``.
+    """
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    u_r = rng.uniform(lo, hi, size=(n_random, lo.shape[0]))
+    phi, amp = np.meshgrid(np.linspace(-np.pi, np.pi, n_azimuth, endpoint=False), np.linspace(1.0 / n_amp, 1.0, n_amp))
+    u_c = np.concatenate([coordinated_pressures(phi.ravel(), amp.ravel(), (lo, hi), az, s) for s in sharp])
+    u = np.concatenate([u_r, u_c])
+    eq = settler.settle(u)
+    ok = np.asarray(eq.converged)
+    kind = np.r_[np.zeros(len(u_r), int), np.ones(len(u_c), int)]
+    return ReferenceSet(y=np.asarray(eq.tip)[ok], u=u[ok], kind=kind[ok])
+
+
+def max_tilt_by_azimuth(y, bins: int = 16) -> np.ndarray:
+    """Largest radial distance [bins] m of tips y [N, 3] in each azimuth sector (0 where empty)."""
+    y = np.asarray(y, float)
+    y = y[np.all(np.isfinite(y), axis=1)]
+    sec = np.clip(np.floor((np.arctan2(y[:, 1], y[:, 0]) + np.pi) / (2 * np.pi) * bins).astype(int), 0, bins - 1)
+    out = np.zeros(bins)
+    np.maximum.at(out, sec, radial(y))
+    return out
+
+
+# ------------------------------------------------------------------------------ feedforward IK (Fig. 5)
+def ik_targets(ref: ReferenceSet, n_centre: int = 8, n_periphery: int = 8, centre_frac: float = 0.3,
+               periphery_frac: float = 0.85):
+    """Targets like the paper's 16: ``n_centre`` near the axis and ``n_periphery`` near the rim, one per
+    azimuth sector, each a reachable tip of the reference set (the one whose radial distance is nearest
+    to ``frac`` x the sector's largest). Returns (targets [T, 3] m, u that reached them [T, 40], periphery [T])."""
+    r = radial(ref.y)
+    az = np.arctan2(ref.y[:, 1], ref.y[:, 0])
+    ts, us, per = [], [], []
+    for n, frac, flag in ((n_centre, centre_frac, False), (n_periphery, periphery_frac, True)):
+        off = 0.0 if not flag else np.pi / n  # periphery sectors between the centre ones
+        sec = np.floor(((az - off + np.pi) % (2 * np.pi)) / (2 * np.pi) * n).astype(int) % n
+        for k in range(n):
+            idx = np.nonzero(sec == k)[0]
+            if len(idx) == 0:
+                raise ValueError(f"reference set has no tips in azimuth sector {k} of {n}")
+            i = idx[np.argmin(np.abs(r[idx] - frac * r[idx].max()))]
+            ts.append(ref.y[i]), us.append(ref.u[i]), per.append(flag)
+    return np.array(ts), np.array(us), np.array(per)
+
+
+def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100):
+    """The paper's feedforward IK: u = mu_u(y*, z*), z* ~ N(mean, cov) of the encoder means over a dataset.
+
+    Returns f(targets [T, 3] m, key) -> u [T, n_samples, 40] MPa.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from . import vae
+
+    mean, cov = vae.fit_z_prior(cfg, params, jnp.asarray(u_data, jnp.float32), mask)
+
+    @jax.jit
+    def f(targets, key):
+        T = targets.shape[0]
+        z = vae.sample_z(key, mean, cov, T * n_samples)
+        y = jnp.repeat(jnp.asarray(targets, jnp.float32), n_samples, axis=0)
+        return vae.inverse(cfg, params, y, z)[0].reshape(T, n_samples, -1)
+
+    return f
+
+
+def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
+    """Decode, settle, compare (section V-B). inverse_fn(targets [T, 3], key) -> u [T, S, 40] MPa.
+
+    Decoded pressures are clipped to the control box (the valves' range). Per target: the mean reached
+    tip over the S settled samples, its error per axis and as a norm [mm], the mean per-sample error [mm].
+    """
+    targets = np.asarray(targets, float)
+    u = np.asarray(inverse_fn(targets, key), float)
+    T, S, n = u.shape
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    u = np.clip(u, lo, hi)
+    eq = settler.settle(u.reshape(T * S, n))
+    tip = np.where(np.asarray(eq.converged)[:, None], eq.tip, np.nan).reshape(T, S, 3)
+    ok = np.all(np.isfinite(tip), axis=-1)
+    with np.errstate(invalid="ignore"):
+        mean_tip = np.nanmean(np.where(ok[..., None], tip, np.nan), axis=1)
+    err = 1e3 * (mean_tip - targets)
+    per_sample = 1e3 * np.linalg.norm(tip - targets[:, None], axis=-1)
+    return {"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
+            "sample_error_mm": np.nanmean(np.where(ok, per_sample, np.nan), axis=1),
+            "settled_fraction": ok.mean(axis=1), "u": u}
+
+
+# ------------------------------------------------------------------------------ null space (Figs. 6, 7)
+ACTIVE_KL = 0.1  # nats: a unit of z is active when its mean KL to N(0, 1) exceeds this
+
+
+def active_units(kl_units, threshold: float = ACTIVE_KL) -> int:
+    """Number of latent units with KL [d] (nats, a training epoch's mean) above ``threshold``."""
+    return int((np.asarray(kl_units) > threshold).sum())
+
+
+def null_space_sweep(cfg, params, target, settler, bounds, unit: int, values=np.linspace(-3, 3, 13),
+                     mid_nodes=None) -> dict:
+    """Vary z[unit] over ``values`` with the other units at 0, decode at the fixed ``target`` [3] m, settle.
+
+    Returns tips [V, 3], nodes [V, 40, 3], tip drift [mm] (largest distance of a tip from the v=0 one,
+    and from the target) and posture change [mm] (largest motion of the mid-body nodes ``mid_nodes``
+    relative to v=0).
+    """
+    import jax.numpy as jnp
+
+    from . import vae
+
+    values = np.asarray(values, float)
+    z = np.zeros((len(values), cfg.n_z), np.float32)
+    z[:, unit] = values
+    y = np.broadcast_to(np.asarray(target, np.float32), (len(values), cfg.n_y))
+    u = np.asarray(vae.inverse(cfg, params, jnp.asarray(y), jnp.asarray(z))[0], float)
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    u = np.clip(u, lo, hi)
+    eq = settler.settle(u)
+    ok = np.asarray(eq.converged)
+    i0 = int(np.argmin(np.abs(values)))
+    tips, nodes = np.asarray(eq.tip), np.asarray(eq.nodes)
+    mid = np.arange(nodes.shape[1]) if mid_nodes is None else np.asarray(mid_nodes)
+    d_tip = 1e3 * np.linalg.norm(tips - tips[i0], axis=-1)
+    d_mid = 1e3 * np.linalg.norm(nodes[:, mid] - nodes[i0, mid], axis=-1).max(axis=1)
+    return {"unit": unit, "values": values, "u": u, "tips": tips, "nodes": nodes, "converged": ok,
+            "tip_drift_mm": float(d_tip[ok].max()), "target_error_mm": 1e3 * np.linalg.norm(tips - target, axis=-1),
+            "posture_change_mm": float(d_mid[ok].max()), "mid_motion_mm": d_mid}

@@ -43,6 +43,11 @@ class Preset:
     acq: acq.AcqConfig
     al: active.ALConfig
     chunk: int = 64  # points per robot call while collecting D_0
+    # evaluation (tensegrax reproduce)
+    ref_random: int = 2000  # random samples in the reference reachable set
+    ref_azimuths: int = 32  # coordinated bends: azimuths x amplitudes x 2 sharpnesses
+    ref_amplitudes: int = 8
+    ik_samples: int = 100  # z* samples per IK target (paper: 100)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -55,7 +60,8 @@ PRESETS = {
         vae=vae.VAEConfig(hidden=(256, 128, 64)),
         train=train.TrainConfig(epochs=100, batch_size=100),
         acq=acq.AcqConfig(populations=16, samples=64, elites=8, iterations=6, a=0.5),
-        al=active.ALConfig(new_per_round=48, cem_budget=3, candidates=64, epochs_per_round=10)),
+        al=active.ALConfig(new_per_round=48, cem_budget=3, candidates=64, epochs_per_round=10),
+        ref_random=400, ref_azimuths=16, ref_amplitudes=4, ik_samples=16),
     # The paper (section IV): 40,000 initial points, 500 epochs at batch 100, ~170 new points a round
     # until 30,000 were adopted (~176 rounds). Training per round is a short warm-started fine-tune
     # (the paper trained for the ~5 min the robot needed for 170 points).
@@ -65,7 +71,7 @@ PRESETS = {
         train=train.TrainConfig(epochs=500, batch_size=100),
         acq=acq.AcqConfig(populations=64, samples=256, elites=16, iterations=10, a=0.5),
         al=active.ALConfig(new_per_round=176, cem_budget=8, candidates=512, epochs_per_round=5),
-        chunk=8192),
+        chunk=8192, ref_random=20000, ref_azimuths=64, ref_amplitudes=16, ik_samples=100),
 }
 
 
@@ -180,19 +186,13 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     log_path = out / "rounds.jsonl"
     t_phase = time.time()
     if step is None:
-        chunk = max(1, min(50, P.initial_epochs))
-        fns = {}
         with tqdm(total=P.initial_epochs, unit="epoch", desc="train model 0", disable=not progress) as bar:
-            done = 0
-            while done < P.initial_epochs:
-                e = min(chunk, P.initial_epochs - done)
-                if e not in fns:
-                    fns[e] = jax.jit(train.make_train_fn(cfg, tc, epochs=e))
-                ktrain, k = jax.random.split(ktrain)
-                params, opt_state, m = fns[e](params, opt_state, data0, k)
-                done += e
-                bar.update(e)
+            def tick(done, m):
+                bar.update(done - bar.n)
                 bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}")
+
+            params, opt_state, _ = train.fit(cfg, tc, params, opt_state, data0, ktrain, P.initial_epochs,
+                                             on_chunk=tick)
         jax.block_until_ready(params)
         phases["initial_train_s"] = time.time() - t_phase
         state = active.init_state(params, opt_state, data0, kal)
@@ -237,3 +237,135 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),
             "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum()),
             "mode": "traced" if fn is not None else "host", **{k: round(v, 2) for k, v in phases.items()}}
+
+
+# ------------------------------------------------------------------------------ reproduce (section V)
+PAPER = {"periphery_z_error_mm": (295.0, 41.0), "active_units": (7, 8)}
+
+
+def _fmt(v, nd=1):
+    return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True) -> dict:
+    """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
+    trained from scratch alike, both evaluated (coverage, feedforward IK, null space); figures,
+    ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``)."""
+    from . import assets, plots
+    from . import geometry as geo
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    say = print if progress else (lambda *a, **k: None)
+    al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress)
+    d0 = dict(np.load(out / "active" / "initial.npz"))
+    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
+    dT = dict(np.load(out / "active" / "final.npz"))
+    sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"])}
+    cfg, tc = preset.vae, preset.train
+    bounds = tuple(np.asarray(b, float) for b in robot.bounds)
+    settler = robot.settler
+    models = {}
+    for name, (u, y) in sets.items():  # same seed, same epochs: only the data differ
+        say(f"training the {name} model from scratch on {len(u)} points")
+        kinit, kt = jax.random.split(jax.random.PRNGKey(seed + 101))
+        params = vae.init(cfg, kinit, bounds, y)
+        ds = train.make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
+        params, _, m = train.fit(cfg, tc, params, train.init_opt_state(tc, params), ds, kt, preset.initial_epochs)
+        models[name] = (params, m)
+
+    say("reference reachable set")
+    mid = settler.settle(0.5 * (bounds[0] + bounds[1])[None])
+    az = evaluate.cylinder_azimuths(np.asarray(mid.nodes[0]), geo.build_topology().cylinders)
+    ref = evaluate.reference_set(settler, bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
+                                 preset.ref_azimuths, preset.ref_amplitudes)
+    targets, _, periph = evaluate.ik_targets(ref)
+    z_ref = np.asarray(mid.nodes[0])[:, 2]
+    mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
+    res = {"preset": preset.name, "seed": seed, "robot": robot_name, "active_learning": al_sum,
+           "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
+           "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}}
+    sweeps = {}
+    for name, (params, m) in models.items():
+        say(f"evaluating the {name} model")
+        u, y = sets[name]
+        inv = evaluate.vae_inverse_fn(cfg, params, u, n_samples=preset.ik_samples)
+        ik = evaluate.feedforward_ik(inv, targets, settler, bounds, jax.random.PRNGKey(seed + 11))
+        kl = np.asarray(m["kl_units"])
+        unit = int(np.argmax(kl[-1]))
+        sw = evaluate.null_space_sweep(cfg, params, targets[0], settler, bounds, unit, mid_nodes=mid_nodes)
+        sweeps[name] = sw
+        e = ik["error_xyz_mm"]
+        res["models"][name] = {
+            "n_train": int(len(u)),
+            "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
+            "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
+            "periphery_z_error_mm": float(np.nanmean(np.abs(e[periph, 2]))),
+            "periphery_error_mm": float(np.nanmean(ik["error_mm"][periph])),
+            "centre_error_mm": float(np.nanmean(ik["error_mm"][~periph])),
+            "centre_z_error_mm": float(np.nanmean(np.abs(e[~periph, 2]))),
+            "sample_error_mm": float(np.nanmean(ik["sample_error_mm"])),
+            "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
+            "error_xyz_mm": e.tolist(), "error_mm": ik["error_mm"].tolist(),
+            "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
+            "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]),
+            "sweep": {"unit": unit, "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
+                      "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
+                      "target_error_mm": sw["target_error_mm"].round(2).tolist()},
+        }
+        res["models"][name]["_ik"] = ik
+
+    say("figures")
+    plots.tip_clouds(sets["random"][1], sets["active"][1], ref.y, out / "fig4_tip_clouds.png")
+    plots.ik_errors(res["models"]["random"].pop("_ik"), res["models"]["active"].pop("_ik"), out / "fig5_ik_errors.png")
+    plots.kl_curves(models["random"][1]["kl_units"], models["active"][1]["kl_units"], out / "fig7_kl.png",
+                    threshold=evaluate.ACTIVE_KL)
+    sw = sweeps["active"]
+    pick = np.linspace(0, len(sw["values"]) - 1, 5).round().astype(int)
+    eqq = settler.settle(sw["u"][pick], return_qpos=True)
+    renderer = plots.postures(getattr(settler, "xml", None) or assets.model_xml(), eqq[1], np.asarray(eqq[0].nodes),
+                              [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
+    res["figures"] = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
+                      "fig7": "fig7_kl.png", "fig6_renderer": renderer}
+    res["seconds"] = round(time.time() - t0, 1)
+    from .benchmeta import run_meta
+
+    res["meta"] = run_meta()
+    (out / "results.json").write_text(json.dumps(res, indent=1))
+    (out / "report.md").write_text(_report(res))
+    return res
+
+
+def _report(r: dict) -> str:
+    a, b = r["models"]["random"], r["models"]["active"]
+    rows = [
+        ("training points", None, None, a["n_train"], b["n_train"]),
+        ("periphery z error of mean tip [mm]", *PAPER["periphery_z_error_mm"], a["periphery_z_error_mm"], b["periphery_z_error_mm"]),
+        ("periphery error norm [mm]", None, None, a["periphery_error_mm"], b["periphery_error_mm"]),
+        ("centre error norm [mm]", None, None, a["centre_error_mm"], b["centre_error_mm"]),
+        ("mean per-sample error [mm]", None, None, a["sample_error_mm"], b["sample_error_mm"]),
+        ("active units (KL > 0.1 nats)", *PAPER["active_units"], a["active_units"], b["active_units"]),
+        ("coverage of reference voxels", None, None, a["coverage"], b["coverage"]),
+        ("coverage of outer-shell voxels", None, None, a["coverage_shell"], b["coverage_shell"]),
+        ("tip radius, 90th percentile [m]", None, None, a["radius_p90_m"], b["radius_p90_m"]),
+        ("null-space sweep: tip drift [mm]", None, None, a["sweep"]["tip_drift_mm"], b["sweep"]["tip_drift_mm"]),
+        ("null-space sweep: mid-body motion [mm]", None, None, a["sweep"]["posture_change_mm"], b["sweep"]["posture_change_mm"]),
+    ]
+    m, s = r["meta"], r["active_learning"]
+    lines = [f"# tensegrax reproduce: preset `{r['preset']}`", "",
+             f"{m.get('date', '')}, {m.get('device', '')}, jax {m.get('jax', '')}, commit {m.get('commit', '')}; "
+             f"seed {r['seed']}, robot {r['robot']}; {r['seconds']} s in all.", "",
+             f"Active learning: {s['rounds']} rounds, {s['adopted']} points adopted; reference reachable set "
+             f"{r['reference']['n']} tips ({r['reference']['shell']} in the outer shell), voxels "
+             f"{r['reference']['voxel_m'] * 100:.0f} cm. Both models trained from scratch with the same seed and epochs; "
+             f"IK: {len(r['targets'])} targets (1-8 centre, 9-16 periphery), z* from the encoder-mean normal.", "",
+             "| metric | paper, random | paper, active | ours, random (D0) | ours, active (DT) |",
+             "|---|---:|---:|---:|---:|"]
+    for name, pa, pb, oa, ob in rows:
+        nd = 3 if isinstance(oa, float) and abs(oa) < 2 else 1
+        lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | {_fmt(oa, nd)} | {_fmt(ob, nd)} |")
+    lines += ["", "Figures: [tip clouds](fig4_tip_clouds.png), [IK errors](fig5_ik_errors.png), "
+              f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png). "
+              "All numbers: `results.json`.", ""]
+    return "\n".join(lines)

@@ -142,6 +142,31 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
     return train
 
 
+def fit(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, key, epochs: int,
+        chunk: int = 50, on_chunk=None, _cache: dict = {}):  # noqa: B006 - compiled-function cache
+    """Train ``epochs`` epochs in compiled chunks of ``chunk`` epochs (for progress and logging).
+
+    on_chunk(epochs_done, metrics_of_chunk) is called after every chunk (metrics as numpy, per epoch).
+    Returns (params, opt_state, metrics concatenated over all epochs). Compiled functions are cached
+    per (config, chunk length), so repeated fits of the same shapes compile once.
+    """
+    done, parts = 0, []
+    while done < epochs:
+        e = min(chunk, epochs - done)
+        ck = (cfg, tc, e)
+        if ck not in _cache:
+            _cache[ck] = jax.jit(make_train_fn(cfg, tc, epochs=e))
+        key, k = jax.random.split(key)
+        params, opt_state, m = _cache[ck](params, opt_state, data, k)
+        m = jax.tree_util.tree_map(np.asarray, m)
+        parts.append(m)
+        done += e
+        if on_chunk is not None:
+            on_chunk(done, m)
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    return params, opt_state, metrics
+
+
 # ------------------------------------------------------------------------------ checkpoints (orbax)
 def save_tree(directory, step: int, tree, meta: dict, keep: int = 3):
     """Save a pytree of arrays and a JSON ``meta`` under ``directory/step`` (orbax; atomic per step)."""

@@ -1,0 +1,128 @@
+"""Figures of the paper's experiments (matplotlib, Agg; PNG) and posture renders (MuJoCo offscreen).
+
+Posture renders use ``mujoco.Renderer`` (set ``MUJOCO_GL=egl`` or ``osmesa`` on a headless machine);
+where no OpenGL context can be made they fall back to a matplotlib wireframe of the same equilibria,
+and say so in the figure title.
+"""
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def tip_clouds(y0, yT, ref_y, path, labels=("initial D0 (random)", "final DT (active)")):
+    """Fig. 4: the two tip clouds, top view and radial distance vs height, over the reference set."""
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 5))
+    for y, c, lab in ((ref_y, "0.85", "reference reachable set"), (y0, "tab:blue", labels[0]), (yT, "tab:orange", labels[1])):
+        y = np.asarray(y)
+        s = 2 if c != "0.85" else 1
+        ax[0].scatter(y[:, 0], y[:, 1], s=s, c=c, label=lab, alpha=0.6, lw=0)
+        ax[1].scatter(np.hypot(y[:, 0], y[:, 1]), y[:, 2], s=s, c=c, label=lab, alpha=0.6, lw=0)
+    ax[0].set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="tip positions, top view")
+    ax[1].set(xlabel="distance from axis [m]", ylabel="z [m]", title="tip positions, side")
+    ax[0].legend(markerscale=6, fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def ik_errors(res_a, res_b, path, labels=("random model", "active model")):
+    """Fig. 5: per-target error of the mean reached tip, by axis and as a norm [mm]."""
+    plt = _plt()
+    T = len(res_a["error_mm"])
+    x = np.arange(1, T + 1)
+    fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    names = ["x", "y", "z"]
+    for k in range(4):
+        for off, r, lab, c in ((-0.2, res_a, labels[0], "tab:blue"), (0.2, res_b, labels[1], "tab:orange")):
+            v = np.abs(r["error_xyz_mm"][:, k]) if k < 3 else r["error_mm"]
+            ax[k].bar(x + off, v, width=0.4, color=c, label=lab)
+        ax[k].set_ylabel(f"|e_{names[k]}| [mm]" if k < 3 else "|e| [mm]")
+    ax[0].legend(fontsize=8)
+    ax[-1].set_xlabel("target (1-8 centre, 9-16 periphery)")
+    ax[-1].set_xticks(x)
+    fig.suptitle("feedforward IK: error of the mean reached tip")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def kl_curves(kl_a, kl_b, path, labels=("random model", "active model"), threshold=None):
+    """Fig. 7: per-unit KL of z [nats] over training epochs for both models."""
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for a, kl, lab in ((ax[0], kl_a, labels[0]), (ax[1], kl_b, labels[1])):
+        kl = np.asarray(kl)
+        a.plot(np.arange(1, len(kl) + 1), kl, lw=0.8)
+        if threshold is not None:
+            a.axhline(threshold, c="k", ls=":", lw=0.8)
+        a.set(xlabel="epoch", title=f"{lab}: KL per unit of z", yscale="symlog")
+    ax[0].set_ylabel("KL(q(z|u) || N(0,1)) [nats]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _wireframe(nodes_list, titles, path, note):
+    from . import geometry as geo
+
+    plt = _plt()
+    topo = geo.build_topology()
+    fig = plt.figure(figsize=(3 * len(nodes_list), 4.5))
+    for i, (x, t) in enumerate(zip(nodes_list, titles)):
+        ax = fig.add_subplot(1, len(nodes_list), i + 1, projection="3d")
+        for edges, c, lw in ((topo.struts, "k", 2.0), (topo.cylinders, "tab:red", 1.0), (topo.cables, "0.5", 0.5)):
+            for a, b in edges:
+                ax.plot(*zip(x[a], x[b]), c=c, lw=lw)
+        ax.set(xlim=(-0.7, 0.7), ylim=(-0.7, 0.7), zlim=(0, 1.4), title=t)
+        ax.view_init(elev=10, azim=-60)
+    fig.suptitle(note, fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
+    """Render equilibria (qpos [V, nq], nodes [V, 40, 3] for the fallback) side by side into one PNG.
+
+    Returns "mujoco" or "wireframe" (which renderer made the picture).
+    """
+    path = pathlib.Path(path)
+    try:
+        import mujoco
+
+        m = mujoco.MjModel.from_xml_string(xml)
+        d = mujoco.MjData(m)
+        cam = mujoco.MjvCamera()
+        cam.lookat[:] = (0.0, 0.0, 0.7)
+        cam.distance, cam.elevation, cam.azimuth = 1.9, -5.0, 120.0
+        imgs = []
+        with mujoco.Renderer(m, size[1], size[0]) as r:
+            for q in qpos:
+                d.qpos[:] = q
+                mujoco.mj_forward(m, d)
+                r.update_scene(d, camera=cam)
+                imgs.append(r.render().copy())
+        plt = _plt()
+        fig, ax = plt.subplots(1, len(imgs), figsize=(2.6 * len(imgs), 3.2))
+        for a, im, t in zip(np.atleast_1d(ax), imgs, titles):
+            a.imshow(im)
+            a.set_title(t, fontsize=9)
+            a.axis("off")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        return "mujoco"
+    except Exception as e:  # noqa: BLE001 - no OpenGL context here: draw the same equilibria as lines
+        _wireframe(nodes, titles, path, f"matplotlib wireframe (MuJoCo renderer unavailable: {type(e).__name__})")
+        return "wireframe"
