@@ -1,0 +1,100 @@
+"""Evaluation metrics on cases with known answers, and the small-preset reproduce end to end."""
+import json
+
+import numpy as np
+import pytest
+
+from tensegrax import cli, evaluate as ev, geometry as geo, robot
+
+
+def _grid(n=10, voxel=ev.VOXEL):
+    """Tips at the centres of an n x n x 2 block of voxels."""
+    i, j, k = np.meshgrid(np.arange(n), np.arange(n), np.arange(2), indexing="ij")
+    return (np.stack([i, j, k], -1).reshape(-1, 3) + 0.5) * voxel
+
+
+def test_coverage_of_half_the_reference_set_is_one_half():
+    ref = _grid()
+    half = ref[ref[:, 0] < 5 * ev.VOXEL]  # 5 of 10 columns
+    dup = np.concatenate([half, half + 0.1 * ev.VOXEL, [[np.nan, 0, 0]]])  # duplicates and NaN change nothing
+    assert ev.coverage(dup, ref) == pytest.approx(0.5)
+    assert ev.coverage(ref, ref) == 1.0 and ev.coverage(ref + 100.0, ref) == 0.0
+    assert ev.occupied_voxels(dup) == len(half)
+    with pytest.raises(ValueError, match="empty"):
+        ev.coverage(half, ref[:0])
+
+
+def test_shell_is_the_periphery_in_every_azimuth():
+    rng = np.random.default_rng(0)
+    phi, r = rng.uniform(-np.pi, np.pi, 4000), np.sqrt(rng.uniform(0, 1, 4000)) * 0.5
+    y = np.stack([r * np.cos(phi), r * np.sin(phi), np.ones_like(r)], 1)
+    sh = ev.shell_points(y, frac=0.75)
+    assert ev.radial(y[sh]).min() >= 0.75 * 0.45 and ev.radial(y[~sh]).max() < 0.5
+    assert 0.3 < sh.mean() < 0.5  # area fraction of the ring 0.75..1: 1 - 0.5625
+    only_centre = y[~sh]
+    # the centre points reach only the shell voxels on the shell's inner boundary
+    key = lambda a: {tuple(v) for v in np.floor(a / ev.VOXEL).astype(int)}
+    boundary = len(key(y[sh]) & key(only_centre)) / len(key(y[sh]))
+    assert ev.coverage(only_centre, y, ref_mask=sh) == pytest.approx(boundary) and boundary < 0.2
+    assert ev.coverage(only_centre, y) == pytest.approx(len(key(only_centre)) / len(key(y)))
+
+
+@pytest.fixture(scope="module")
+def small_ref(settler):
+    b = robot.paper_bounds()
+    mid = settler.settle(0.5 * (b[0] + b[1])[None])
+    az = ev.cylinder_azimuths(mid.nodes[0], geo.build_topology().cylinders)
+    return ev.reference_set(settler, b, az, np.random.default_rng(1), n_random=48, n_azimuth=8, n_amp=2), az
+
+
+def test_reference_set_reaches_beyond_random_samples(small_ref):
+    ref, _ = small_ref
+    r = ev.radial(ref.y)
+    assert ref.kind.sum() == 32 and len(ref.y) == 80  # all converged
+    assert r[ref.kind == 1].max() > 1.5 * r[ref.kind == 0].max()
+
+
+def test_perfect_inverse_model_has_no_ik_error(small_ref, settler):
+    """An 'inverse model' that returns the pressures that reached each target, from the simulator itself."""
+    ref, _ = small_ref
+    targets, u_true, periph = ev.ik_targets(ref, n_centre=4, n_periphery=4)
+    assert periph.sum() == 4 and ev.radial(targets[periph]).min() > ev.radial(targets[~periph]).max()
+    perfect = lambda y, key: np.repeat(u_true[:, None], 3, axis=1)
+    res = ev.feedforward_ik(perfect, targets, settler, robot.paper_bounds(), key=None)
+    assert res["error_mm"].max() < 1e-3 and res["sample_error_mm"].max() < 1e-3
+    assert np.all(res["settled_fraction"] == 1.0)
+    # a biased model: every decoded pressure vector is the mid-range one -> error = distance to that tip
+    b = robot.paper_bounds()
+    mid = lambda y, key: np.broadcast_to(0.5 * (b[0] + b[1]), (len(y), 2, 40))
+    res = ev.feedforward_ik(mid, targets, settler, b, key=None)
+    tip_mid = settler.settle(0.5 * (b[0] + b[1])[None]).tip[0]
+    np.testing.assert_allclose(res["error_mm"], 1e3 * np.linalg.norm(tip_mid - targets, axis=1), rtol=1e-6)
+
+
+def test_active_units_threshold():
+    assert ev.active_units([0.0, 0.05, 0.2, 3.0]) == 2
+    assert ev.active_units([0.0, 0.05, 0.2, 3.0], threshold=0.01) == 3
+
+
+@pytest.mark.slow
+def test_reproduce_small_preset_end_to_end(tmp_path):
+    """The README's main job with fewer rounds: coverage rises above the equal-size random D0."""
+    out = tmp_path / "rep"
+    assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--backend", "mujoco", "--quiet",
+                     "--out", str(out)]) == 0
+    rows = [json.loads(x) for x in (out / "active" / "rounds.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [1, 2, 3]
+    vox = [r["voxels"] for r in rows]
+    assert vox[-1] > rows[0]["voxels_initial"] and vox == sorted(vox)  # spreads round by round
+    rad = [r["radius_p90"] for r in rows]
+    assert rad[-1] > rows[0]["radius_p90_initial"]
+    assert all(r["added"] > 0 and np.isfinite(r["F_new_mean"]) for r in rows)
+    res = json.loads((out / "results.json").read_text())
+    for m in ("random", "active"):
+        assert res["models"][m]["n_train"] == 600
+        assert len(res["models"][m]["error_mm"]) == 16
+    assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
+    report = (out / "report.md").read_text()
+    assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
+    for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png"):
+        assert (out / f).stat().st_size > 10_000
