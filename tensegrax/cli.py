@@ -105,17 +105,53 @@ def _robot(a):
 
     if a.robot == "sim":
         return robot.SimRobot(backend=a.backend), f"sim:{a.backend}"
+    if a.robot == "hardware":
+        try:
+            from .hw import config as hwc
+            from .hw.robot import HardwareRobot
+        except ImportError as e:
+            raise SystemExit(f"--robot hardware needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
+        log = a.hw_log or os.path.join(a.out, "hardware")
+        return HardwareRobot(hwc.load(a.hw_config), armed=a.arm, log_dir=log, domain=a.domain), "hardware"
     raise SystemExit(f"unknown robot {a.robot!r}")
+
+
+def _add_robot_args(p):
+    p.add_argument("--robot", default="sim", choices=["sim", "hardware"])
+    p.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"], help="simulator backend")
+    p.add_argument("--hw-config", default=None, help="hardware TOML (default: the packaged default.toml)")
+    p.add_argument("--arm", action="store_true", help="hardware: allow sending commands (nothing is sent without it)")
+    p.add_argument("--domain", type=int, default=None, help="DDS domain (default: config, then ROS_DOMAIN_ID)")
+    p.add_argument("--hw-log", default=None, help="hardware: command/pose/measurement logs (default: OUT/hardware)")
+
+
+def _emulate(a) -> int:
+    from .hw import config as hwc
+    from .hw.emulator import Emulator
+
+    em = Emulator(hwc.load(a.hw_config), domain=a.domain, log_path=a.log, seed=a.seed)
+    print(json.dumps({"emulating": True, "domain": em.domain, "command_topic": em.cfg.command_topic,
+                      "pose_topic": em.cfg.pose_topic}), flush=True)
+    em.run_forever()
+    return 0
 
 
 def _active_learn(a) -> int:
     from . import pipeline
 
+    import dataclasses
+
     overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
     preset = pipeline.get_preset(a.preset, **overrides)
+    if a.new_per_round is not None:
+        preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
     rob, name = _robot(a)
-    summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
-                                           traced=None if a.traced else False, progress=not a.quiet)
+    try:
+        summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
+                                               traced=None if a.traced else False, progress=not a.quiet)
+    finally:
+        if hasattr(rob, "close"):
+            rob.close()
     print(json.dumps(summary))
     return 0
 
@@ -163,8 +199,8 @@ def main(argv=None) -> int:
     al.add_argument("--preset", default="small", choices=["small", "paper"])
     al.add_argument("--rounds", type=int, default=None, help="override the preset's round limit")
     al.add_argument("--n-initial", type=int, default=None, help="override the preset's |D0|")
-    al.add_argument("--robot", default="sim", choices=["sim"])
-    al.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    al.add_argument("--new-per-round", type=int, default=None, help="override the preset's S")
+    _add_robot_args(al)
     al.add_argument("--no-traced", dest="traced", action="store_false",
                     help="with --backend mjx: measure on the host instead of inside the compiled round")
     al.add_argument("--seed", type=int, default=0)
@@ -176,12 +212,18 @@ def main(argv=None) -> int:
     r.add_argument("--preset", default="small", choices=["small", "paper"])
     r.add_argument("--rounds", type=int, default=None)
     r.add_argument("--n-initial", type=int, default=None)
-    r.add_argument("--robot", default="sim", choices=["sim"])
     r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    r.set_defaults(robot="sim")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default="runs/reproduce")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_reproduce)
+    em = sub.add_parser("emulate", help="serve the simulated tower behind the hardware's DDS topics (until SIGINT)")
+    em.add_argument("--hw-config", default=None)
+    em.add_argument("--domain", type=int, default=None)
+    em.add_argument("--log", default=None, help="JSONL event log (vents, watchdog, bad commands)")
+    em.add_argument("--seed", type=int, default=0)
+    em.set_defaults(func=_emulate)
     a = ap.parse_args(argv)
     return a.func(a)
 

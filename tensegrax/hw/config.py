@@ -1,0 +1,93 @@
+"""Hardware configuration (TOML): topics, frame transform, tip offset, safety limits, settle detection."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import tomllib
+
+import numpy as np
+
+DEFAULT = pathlib.Path(__file__).with_name("default.toml")
+
+
+@dataclasses.dataclass(frozen=True)
+class HardwareConfig:
+    command_topic: str
+    pose_topic: str
+    frame_id: str
+    domain_id: int | None
+    p_min: np.ndarray  # [40] MPa
+    p_max: np.ndarray  # [40] MPa
+    clip: bool
+    slew_mpa_per_s: float
+    keepalive_hz: float
+    stale_pose_s: float
+    window_s: float
+    spread_m: float
+    drift_m: float
+    min_wait_s: float
+    max_wait_s: float
+    rotation: np.ndarray  # [3, 3] mocap -> base
+    translation: np.ndarray  # [3] m
+    tip_offset: np.ndarray  # [3] m, rigid-body frame
+    pressure_tau_s: float
+    noise_m: float
+    pose_hz: float
+    watchdog_s: float
+
+    def to_base(self, p_mocap, q_xyzw) -> np.ndarray:
+        """Tip [3] m in the robot base frame from a mocap rigid-body pose."""
+        return self.rotation @ (np.asarray(p_mocap, float) + quat_rotate(q_xyzw, self.tip_offset)) + self.translation
+
+    def to_mocap(self, tip_base) -> np.ndarray:
+        """Inverse of :meth:`to_base` for an identity body orientation (the emulator's pose)."""
+        return self.rotation.T @ (np.asarray(tip_base, float) - self.translation) - self.tip_offset
+
+
+def quat_rotate(q_xyzw, v) -> np.ndarray:
+    x, y, z, w = (float(c) for c in q_xyzw)
+    u = np.array([x, y, z])
+    v = np.asarray(v, float)
+    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+
+
+def load(path=None, **overrides) -> HardwareConfig:
+    """Read a TOML config (default: the packaged ``default.toml``); keyword overrides win (flat names)."""
+    path = pathlib.Path(path) if path is not None else DEFAULT
+    if not path.exists():
+        raise FileNotFoundError(f"hardware config {path} does not exist")
+    with path.open("rb") as f:
+        c = tomllib.load(f)
+    try:
+        d, s, st, fr, em = c["dds"], c["safety"], c["settle"], c["frame"], c["emulator"]
+        lo, hi = (np.repeat(np.asarray(s[k], float), 8) for k in ("layer_min", "layer_max"))
+        kw = dict(command_topic=d["command_topic"], pose_topic=d["pose_topic"], frame_id=d.get("frame_id", "base"),
+                  domain_id=d.get("domain_id"), p_min=lo, p_max=hi, clip=bool(s.get("clip", False)),
+                  slew_mpa_per_s=float(s["slew_mpa_per_s"]), keepalive_hz=float(s["keepalive_hz"]),
+                  stale_pose_s=float(s["stale_pose_s"]), window_s=float(st["window_s"]),
+                  spread_m=float(st["spread_m"]), drift_m=float(st["drift_m"]), min_wait_s=float(st["min_wait_s"]),
+                  max_wait_s=float(st["max_wait_s"]), rotation=np.asarray(fr["rotation"], float),
+                  translation=np.asarray(fr["translation"], float), tip_offset=np.asarray(fr["tip_offset"], float),
+                  pressure_tau_s=float(em["pressure_tau_s"]), noise_m=float(em["noise_m"]),
+                  pose_hz=float(em["pose_hz"]), watchdog_s=float(em["watchdog_s"]))
+    except KeyError as e:
+        raise ValueError(f"hardware config {path} lacks {e}") from None
+    kw.update(overrides)
+    cfg = HardwareConfig(**kw)
+    _check(cfg, path)
+    return cfg
+
+
+def _check(c: HardwareConfig, path):
+    problems = []
+    if c.p_min.shape != (40,) or c.p_max.shape != (40,) or np.any(c.p_min > c.p_max) or np.any(c.p_min < 0):
+        problems.append("pressure limits must be 5 layers with 0 <= min <= max")
+    R = c.rotation
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        problems.append("frame.rotation must be a proper 3x3 rotation")
+    for k in ("slew_mpa_per_s", "keepalive_hz", "stale_pose_s", "window_s", "spread_m", "drift_m", "max_wait_s",
+              "pressure_tau_s", "pose_hz", "watchdog_s"):
+        if not getattr(c, k) > 0:
+            problems.append(f"{k} must be positive")
+    if problems:
+        raise ValueError(f"hardware config {path}: " + "; ".join(problems))
