@@ -88,6 +88,8 @@ class Emulator:
         while not self._stop.is_set():
             now = time.monotonic()
             for m in self._reader.take(N=256):
+                if not isinstance(m, msgs.Float64MultiArray):  # e.g. a writer went away (InvalidSample)
+                    continue
                 p = np.asarray(m.data, float)
                 if p.shape != (40,) or not np.all(np.isfinite(p)):
                     self.event("bad_command", n=int(p.size))

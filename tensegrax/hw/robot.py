@@ -69,6 +69,7 @@ class HardwareRobot:
         self._reader = DataReader(self._dp, Topic(self._dp, msgs.ros_topic(c.pose_topic), msgs.PoseStamped),
                                   qos=msgs.qos_pose())
         self._lock = threading.RLock()
+        self._io_lock = threading.Lock()
         self._current = np.zeros(40)
         self._target = np.zeros(40)
         self._poses = collections.deque(maxlen=20000)  # (receipt time, tip in base frame)
@@ -105,7 +106,15 @@ class HardwareRobot:
     # ------------------------------------------------------------------ io
     def _logio(self, kind, **kw):
         if self._io is not None:
-            self._io.write(json.dumps({"t": round(time.time(), 4), "kind": kind, **kw}) + "\n")
+            line = json.dumps({"t": round(time.time(), 4), "kind": kind, **kw}) + "\n"
+            with self._io_lock:  # written from the keep-alive, pose and caller threads
+                if not self._io.closed:
+                    self._io.write(line)
+
+    def _flush_io(self):
+        with self._io_lock:
+            if self._io is not None and not self._io.closed:
+                self._io.flush()
 
     def _publish(self, p):
         if not self.armed:
@@ -128,8 +137,7 @@ class HardwareRobot:
                 except Exception:  # noqa: BLE001 - no reader matched yet: nothing to wait for
                     pass
             self._logio("vent", reason=reason)
-            if self._io is not None:
-                self._io.flush()
+            self._flush_io()
 
     def _on_signal(self, signum, frame):
         self.vent(f"signal {signum}")
@@ -155,9 +163,10 @@ class HardwareRobot:
                 signal.signal(s, h)
             except (ValueError, TypeError):
                 pass
-        for f in (self._io, self._meas):
-            if f is not None:
-                f.close()
+        with self._io_lock:
+            for f in (self._io, self._meas):
+                if f is not None:
+                    f.close()
         try:
             atexit.unregister(self.close)
         except Exception:  # noqa: BLE001
@@ -184,6 +193,7 @@ class HardwareRobot:
         while not self._stop.is_set():
             got = self._reader.take(N=256)
             now = time.monotonic()
+            got = [m for m in got if isinstance(m, msgs.PoseStamped)]  # drop InvalidSample (writer gone)
             for m in got:
                 p, q = m.pose.position, m.pose.orientation
                 tip = self.cfg.to_base((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
@@ -258,8 +268,7 @@ class HardwareRobot:
             self.vent("exception in measure")
             raise
         finally:
-            if self._io is not None:
-                self._io.flush()
+            self._flush_io()
         y = np.array([r["y"] for r in rows], float)
         ok = np.array([r["settled"] for r in rows], bool)
         info = {k: np.array([r[k] for r in rows]) for k in ("spread", "drift", "seconds", "cached")}
