@@ -125,6 +125,28 @@ def _add_robot_args(p):
     p.add_argument("--hw-log", default=None, help="hardware: command/pose/measurement logs (default: OUT/hardware)")
 
 
+def _add_experiment_args(p, out: str):
+    p.add_argument("--preset", default="small", choices=["small", "paper"])
+    p.add_argument("--rounds", type=int, default=None, help="override the preset's round limit")
+    p.add_argument("--n-initial", type=int, default=None, help="override the preset's |D0|")
+    p.add_argument("--new-per-round", type=int, default=None, help="override the preset's S")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=out)
+    p.add_argument("--quiet", action="store_true")
+
+
+def _preset(a):
+    import dataclasses
+
+    from . import pipeline
+
+    overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
+    preset = pipeline.get_preset(a.preset, **overrides)
+    if a.new_per_round is not None:
+        preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
+    return preset
+
+
 def _emulate(a) -> int:
     from .hw import config as hwc
     from .hw.emulator import Emulator
@@ -139,12 +161,7 @@ def _emulate(a) -> int:
 def _active_learn(a) -> int:
     from . import pipeline
 
-    import dataclasses
-
-    overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
-    preset = pipeline.get_preset(a.preset, **overrides)
-    if a.new_per_round is not None:
-        preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
+    preset = _preset(a)
     rob, name = _robot(a)
     try:
         summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
@@ -159,8 +176,7 @@ def _active_learn(a) -> int:
 def _reproduce(a) -> int:
     from . import pipeline
 
-    overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
-    preset = pipeline.get_preset(a.preset, **overrides)
+    preset = _preset(a)
     rob, name = _robot(a)
     res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet)
     print((pathlib.Path(a.out) / "report.md").read_text())
@@ -196,27 +212,16 @@ def main(argv=None) -> int:
     t.set_defaults(func=_train)
     al = sub.add_parser("active-learn", help="active learning (Algorithms 1-2): D0, model 0, T rounds; "
                         "checkpoints every round and resumes")
-    al.add_argument("--preset", default="small", choices=["small", "paper"])
-    al.add_argument("--rounds", type=int, default=None, help="override the preset's round limit")
-    al.add_argument("--n-initial", type=int, default=None, help="override the preset's |D0|")
-    al.add_argument("--new-per-round", type=int, default=None, help="override the preset's S")
+    _add_experiment_args(al, "runs/active")
     _add_robot_args(al)
     al.add_argument("--no-traced", dest="traced", action="store_false",
                     help="with --backend mjx: measure on the host instead of inside the compiled round")
-    al.add_argument("--seed", type=int, default=0)
-    al.add_argument("--out", default="runs/active")
-    al.add_argument("--quiet", action="store_true")
     al.set_defaults(func=_active_learn)
     r = sub.add_parser("reproduce", help="section V: active learning, random vs active model, evaluation, "
                        "figures and report.md")
-    r.add_argument("--preset", default="small", choices=["small", "paper"])
-    r.add_argument("--rounds", type=int, default=None)
-    r.add_argument("--n-initial", type=int, default=None)
+    _add_experiment_args(r, "runs/reproduce")
     r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
     r.set_defaults(robot="sim")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--out", default="runs/reproduce")
-    r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_reproduce)
     em = sub.add_parser("emulate", help="serve the simulated tower behind the hardware's DDS topics (until SIGINT)")
     em.add_argument("--hw-config", default=None)

@@ -257,7 +257,13 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    say = print if progress else (lambda *a, **k: None)
+    timing = {}
+
+    def say(msg):  # progress line and a phase timer (results.json "timing")
+        timing[msg] = round(time.time() - t0, 1)
+        if progress:
+            print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
+
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress)
     d0 = dict(np.load(out / "active" / "initial.npz"))
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
@@ -328,6 +334,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
                               [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
     res["figures"] = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
                       "fig7": "fig7_kl.png", "fig6_renderer": renderer}
+    say("done")
+    res["timing"] = timing
     res["seconds"] = round(time.time() - t0, 1)
     from .benchmeta import run_meta
 

@@ -78,10 +78,10 @@ def test_active_units_threshold():
 
 @pytest.mark.slow
 def test_reproduce_small_preset_end_to_end(tmp_path):
-    """The README's main job with fewer rounds: coverage rises above the equal-size random D0."""
+    """The README's main job, smaller (300 points, 3 rounds): coverage rises above the equal-size random D0."""
     out = tmp_path / "rep"
-    assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--backend", "mujoco", "--quiet",
-                     "--out", str(out)]) == 0
+    assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--n-initial", "300", "--backend", "mujoco",
+                     "--quiet", "--out", str(out)]) == 0
     rows = [json.loads(x) for x in (out / "active" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3]
     vox = [r["voxels"] for r in rows]
@@ -91,7 +91,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert all(r["added"] > 0 and np.isfinite(r["F_new_mean"]) for r in rows)
     res = json.loads((out / "results.json").read_text())
     for m in ("random", "active"):
-        assert res["models"][m]["n_train"] == 600
+        assert res["models"][m]["n_train"] == 300
         assert len(res["models"][m]["error_mm"]) == 16
     assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
     report = (out / "report.md").read_text()
