@@ -209,6 +209,9 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     fn = getattr(robot, "traceable", None) if traced is not False else None
     if fn is not None:
         step_fn = jax.jit(active.make_al_step(cfg, tc, ac, al, fn))
+        place = getattr(getattr(robot, "settler", None), "replicate", None)
+        if place is not None:  # inputs sharded like the round's outputs: one compile for all rounds
+            state = place(state)
 
         def run_round(s):
             t0 = time.perf_counter()

@@ -192,3 +192,32 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     rb = [json.loads(x) for x in (tmp_path / "b" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rb] == [1, 2, 3, 4, 5]
     assert [r["added"] for r in ra] == [r["added"] for r in rb]
+
+
+@pytest.mark.slow
+def test_al_step_with_the_mjx_settle_traced_in(settler):
+    """The tower's round: MJX settle inside the compiled al_step (small sizes; CPU compile ~2 min)."""
+    from tensegrax import robot
+    from tensegrax.sim.mjx import MjxSettler
+
+    cfg = vae.VAEConfig(hidden=(64, 32))
+    tc = train.TrainConfig(epochs=5, batch_size=32)
+    ac = acq.AcqConfig(populations=4, samples=32, elites=4, iterations=3, a=0.5)
+    al = active.ALConfig(new_per_round=8, cem_budget=2, candidates=16, epochs_per_round=2)
+    b = robot.paper_bounds()
+    u = robot.sample_uniform(np.random.default_rng(0), 64)
+    eq = settler.settle(u)
+    ds = train.make_dataset(u, eq.tip)
+    p = vae.init(cfg, jax.random.PRNGKey(0), b, eq.tip)
+    mj = MjxSettler()
+    s = mj.replicate(active.init_state(p, train.init_opt_state(tc, p), ds, jax.random.PRNGKey(2)))
+    step = jax.jit(active.make_al_step(cfg, tc, ac, al, mj.measure_fn()))
+    for _ in range(2):
+        s2, m = step(s)
+        new = np.any(np.asarray(s2.data.u) != np.asarray(s.data.u), axis=1)
+        assert new.sum() == int(m["added"]) > 0
+        ref = settler.settle(np.clip(np.asarray(s2.data.u)[new].astype(float), *b))
+        assert ref.converged.all()
+        np.testing.assert_allclose(np.asarray(s2.data.y)[new], ref.tip, atol=1e-3)  # traced MJX == C MuJoCo
+        s = s2
+    assert step._cache_size() == 1

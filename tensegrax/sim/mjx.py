@@ -388,6 +388,12 @@ class MjxSettler:
         )
         return eq, s["q"], s["nj"][None]
 
+    def replicate(self, tree):
+        """Place a pytree replicated on the settler's mesh, as a compiled round that traces
+        :meth:`measure_fn` returns it (so the round's next call sees the same input shardings and
+        does not compile again)."""
+        return jax.device_put(tree, NamedSharding(self.mesh, P()))
+
     def measure_fn(self):
         """A pure, traceable robot: ``f(u [S, 40] MPa) -> (tip [S, 3] m, converged [S])``.
 
