@@ -28,7 +28,7 @@ def main():
     ap.add_argument("--c-samples", type=int, default=400)
     ap.add_argument("--agree", type=int, default=64)
     ap.add_argument("--mode", default="chord", choices=("chord", "newton"))
-    ap.add_argument("--jac-chunk", type=int, default=8192)
+    ap.add_argument("--jac-chunk", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()

@@ -188,6 +188,9 @@ class MjxSettler:
       tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2).
       max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
       max_step: per-iteration cap on any tangent coordinate [m or rad].
+      jac_chunk: samples per Jacobian evaluation (sequential chunks above it). The coloured forward-mode
+        Jacobian needs ~13.4 MB of working memory per sample (measured: 4,096 samples at once asked XLA
+        for 55 GB on CPU), so 1,024 (~14 GB) bounds it on an 80 GB GPU.
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
@@ -196,7 +199,7 @@ class MjxSettler:
 
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
-                 check_stability: bool = True, colored: bool = True, jac_chunk: int = 8192,
+                 check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
                  devices=None, linalg: str = "auto"):
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
