@@ -2,7 +2,7 @@
 
 It plays the valve box and the motion capture: takes pressure commands (Float64MultiArray), lags
 them by a first-order valve response (``pressure_tau_s``), settles the simulated tower at the
-lagged pressures (C MuJoCo, warm-started from the last equilibrium, in a physics thread), and
+lagged pressures (C MuJoCo, warm-started from the last equilibrium), and
 publishes the tip as the mocap rigid body's PoseStamped in the mocap frame (the config's inverse
 transform, so the adapter's transform recovers it) with Gaussian noise, at ``pose_hz``. Like the
 real box it has a watchdog: when no command arrives for ``watchdog_s`` it vents (all pressures 0).
@@ -43,7 +43,6 @@ class Emulator:
                                   qos=msgs.qos_pose())
         self._rng = np.random.default_rng(seed)
         self._log = open(log_path, "a") if log_path else None
-        self._lock = threading.Lock()
         self.p_cmd = np.zeros(40)
         self.p_act = np.zeros(40)
         self.vented = True
@@ -52,8 +51,7 @@ class Emulator:
         self._tip = np.asarray(eq.tip[0]) if eq.converged[0] else self._mid_tip()
         self._q = q[0] if eq.converged[0] else None
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._io_loop, daemon=True, name="emu-io"),
-                         threading.Thread(target=self._physics_loop, daemon=True, name="emu-physics")]
+        self._threads = [threading.Thread(target=self._loop, daemon=True, name="emu-loop")]
 
     def _mid_tip(self):
         lo, hi = self.settler.ctrl_lo, self.settler.ctrl_hi
@@ -80,13 +78,16 @@ class Emulator:
             self._log.close()
             self._log = None
 
-    def _io_loop(self):
+    def _loop(self):
+        """Commands in, watchdog, valve lag, physics, pose out: one loop, so every published pose is the
+        equilibrium of the pressures at that moment (when a settle takes longer than 1/pose_hz the pose
+        rate drops, like a motion capture dropping frames, instead of publishing a stale tip)."""
         c = self.cfg
-        dt = 1.0 / c.pose_hz
-        a = 1.0 - np.exp(-dt / c.pressure_tau_s)
-        nxt = time.monotonic()
+        period = 1.0 / c.pose_hz
+        t_prev = time.monotonic()
+        last = None
         while not self._stop.is_set():
-            now = time.monotonic()
+            t_loop = time.monotonic()
             for m in self._reader.take(N=256):
                 if not isinstance(m, msgs.Float64MultiArray):  # e.g. a writer went away (InvalidSample)
                     continue
@@ -103,33 +104,22 @@ class Emulator:
                 if not np.any(p > 0) and not self.vented:
                     self.event("vent_command")
                     self.vented = True
-                self.p_cmd, self._last_cmd = p, now
-            if self._last_cmd is not None and now - self._last_cmd > c.watchdog_s and np.any(self.p_cmd > 0):
+                self.p_cmd, self._last_cmd = p, t_loop
+            if self._last_cmd is not None and t_loop - self._last_cmd > c.watchdog_s and np.any(self.p_cmd > 0):
                 self.p_cmd = np.zeros(40)
                 self.vented = True
-                self.event("watchdog_vent", silent_s=round(now - self._last_cmd, 3))
-            with self._lock:
-                self.p_act = self.p_act + a * (self.p_cmd - self.p_act)
-                tip = self._tip.copy()
-            pos = c.to_mocap(tip) + self._rng.normal(0.0, c.noise_m, 3)
+                self.event("watchdog_vent", silent_s=round(t_loop - self._last_cmd, 3))
+            a = 1.0 - np.exp(-(t_loop - t_prev) / c.pressure_tau_s)
+            t_prev = t_loop
+            self.p_act = self.p_act + a * (self.p_cmd - self.p_act)
+            if last is None or np.max(np.abs(self.p_act - last)) >= 1e-5:
+                eq, q = self.settler.settle(self.p_act[None], clip=True, qpos0=self._q, return_qpos=True)
+                if eq.converged[0]:
+                    self._tip, self._q = np.asarray(eq.tip[0]), q[0]
+                last = self.p_act.copy()
+            pos = c.to_mocap(self._tip) + self._rng.normal(0.0, c.noise_m, 3)
             self._writer.write(msgs.pose_stamped(pos, frame_id="mocap"))
-            nxt += dt
-            self._stop.wait(max(0.0, nxt - time.monotonic()))
-
-    def _physics_loop(self):
-        last = None
-        while not self._stop.is_set():
-            with self._lock:
-                p = self.p_act.copy()
-            if last is not None and np.max(np.abs(p - last)) < 1e-5:
-                time.sleep(0.002)
-                continue
-            eq, q = self.settler.settle(p[None], clip=True, qpos0=self._q, return_qpos=True)
-            if eq.converged[0]:
-                with self._lock:
-                    self._tip = np.asarray(eq.tip[0])
-                self._q = q[0]
-            last = p
+            self._stop.wait(max(0.0, t_loop + period - time.monotonic()))
 
     def run_forever(self):
         """Serve until SIGINT / SIGTERM."""
