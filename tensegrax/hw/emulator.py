@@ -114,8 +114,12 @@ class Emulator:
             self.p_act = self.p_act + a * (self.p_cmd - self.p_act)
             if last is None or np.max(np.abs(self.p_act - last)) >= 1e-5:
                 eq, q = self.settler.settle(self.p_act[None], clip=True, qpos0=self._q, return_qpos=True)
+                if not eq.converged[0] and self._q is not None:  # warm start failed: from the reference pose
+                    eq, q = self.settler.settle(self.p_act[None], clip=True, return_qpos=True)
                 if eq.converged[0]:
                     self._tip, self._q = np.asarray(eq.tip[0]), q[0]
+                else:
+                    self.event("physics_not_converged", residual=float(eq.residual[0]))
                 last = self.p_act.copy()
             pos = c.to_mocap(self._tip) + self._rng.normal(0.0, c.noise_m, 3)
             self._writer.write(msgs.pose_stamped(pos, frame_id="mocap"))
