@@ -104,16 +104,6 @@ def reference_set(settler, bounds, az, rng, n_random: int = 2000, n_azimuth: int
     return ReferenceSet(y=np.asarray(eq.tip)[ok], u=u[ok], kind=kind[ok])
 
 
-def max_tilt_by_azimuth(y, bins: int = 16) -> np.ndarray:
-    """Largest radial distance [bins] m of tips y [N, 3] in each azimuth sector (0 where empty)."""
-    y = np.asarray(y, float)
-    y = y[np.all(np.isfinite(y), axis=1)]
-    sec = np.clip(np.floor((np.arctan2(y[:, 1], y[:, 0]) + np.pi) / (2 * np.pi) * bins).astype(int), 0, bins - 1)
-    out = np.zeros(bins)
-    np.maximum.at(out, sec, radial(y))
-    return out
-
-
 # ------------------------------------------------------------------------------ feedforward IK (Fig. 5)
 def ik_targets(ref: ReferenceSet, n_centre: int = 8, n_periphery: int = 8, centre_frac: float = 0.3,
                periphery_frac: float = 0.85):
