@@ -130,6 +130,9 @@ def _add_experiment_args(p, out: str):
     p.add_argument("--rounds", type=int, default=None, help="override the preset's round limit")
     p.add_argument("--n-initial", type=int, default=None, help="override the preset's |D0|")
     p.add_argument("--new-per-round", type=int, default=None, help="override the preset's S")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-clock budget of the active-learning rounds (no round starts that would end "
+                        "after it; a rerun resumes)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=out)
     p.add_argument("--quiet", action="store_true")
@@ -145,6 +148,14 @@ def _preset(a):
     if a.new_per_round is not None:
         preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
     return preset
+
+
+def _budget(a) -> float | None:
+    if a.max_minutes is None:
+        return None
+    if not a.max_minutes >= 0:
+        raise SystemExit(f"--max-minutes must be >= 0, got {a.max_minutes}")
+    return 60.0 * a.max_minutes
 
 
 def _emulate(a) -> int:
@@ -165,7 +176,8 @@ def _active_learn(a) -> int:
     rob, name = _robot(a)
     try:
         summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
-                                               traced=None if a.traced else False, progress=not a.quiet)
+                                               traced=None if a.traced else False, progress=not a.quiet,
+                                               time_budget_s=_budget(a))
     finally:
         if hasattr(rob, "close"):
             rob.close()
@@ -178,7 +190,8 @@ def _reproduce(a) -> int:
 
     preset = _preset(a)
     rob, name = _robot(a)
-    res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet)
+    res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
+                             time_budget_s=_budget(a))
     print((pathlib.Path(a.out) / "report.md").read_text())
     print(json.dumps({"out": a.out, "seconds": res["seconds"]}))
     return 0

@@ -145,8 +145,13 @@ def round_log(state: active.ALState, metrics: dict, timing: dict, y0: np.ndarray
 
 # ------------------------------------------------------------------------------ the driver
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
-                        traced: bool | None = None, progress: bool = True) -> dict:
+                        traced: bool | None = None, progress: bool = True,
+                        time_budget_s: float | None = None) -> dict:
     """Run (or resume) active learning into ``out``; returns a summary dict.
+
+    time_budget_s: wall-clock budget of this call's rounds [s]; no round is started that would end
+    after it (predicted from the slowest round so far). The summary's ``stopped`` says which limit
+    ended the rounds: "rounds", "adopted" or "time". A later call resumes where this one stopped.
 
     robot: a :class:`~tensegrax.robot.Robot` (``bounds``, ``measure``); if it offers ``traceable``
     (the MJX simulator) and ``traced`` is not False, rounds run as one compiled ``al_step`` with
@@ -222,13 +227,25 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         host = active.HostRound(cfg, tc, ac, al)
         run_round = lambda s: host(s, robot)
 
-    def more(s):
-        return int(s.t) < P.max_rounds and int(s.adopted) < P.adopt_total
+    if time_budget_s is not None and not time_budget_s >= 0:
+        raise ValueError(f"time_budget_s must be >= 0 seconds, got {time_budget_s}")
+    t_rounds, slowest = time.perf_counter(), 0.0
+
+    def stop_reason(s):
+        if int(s.t) >= P.max_rounds:
+            return "rounds"
+        if int(s.adopted) >= P.adopt_total:
+            return "adopted"
+        if time_budget_s is not None and time.perf_counter() - t_rounds + slowest > time_budget_s:
+            return "time"
+        return None
 
     with tqdm(total=P.max_rounds, initial=int(state.t), unit="round", desc="active learning",
               disable=not progress) as bar, log_path.open("a") as lf:
-        while more(state):
+        while (stopped := stop_reason(state)) is None:
+            t_r = time.perf_counter()
             state, m, timing = run_round(state)
+            slowest = max(slowest, time.perf_counter() - t_r)
             row = round_log(state, m, timing, y0)
             lf.write(json.dumps(row) + "\n")  # log first: a kill before the save redoes this round
             lf.flush()
@@ -239,7 +256,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     save_npz_atomic(out / "final.npz", u=u[mask], y=y[mask])
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),
             "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum()),
-            "mode": "traced" if fn is not None else "host", **{k: round(v, 2) for k, v in phases.items()}}
+            "mode": "traced" if fn is not None else "host", "stopped": stopped,
+            **{k: round(v, 2) for k, v in phases.items()}}
 
 
 # ------------------------------------------------------------------------------ reproduce (section V)
@@ -250,7 +268,8 @@ def _fmt(v, nd=1):
     return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
 
-def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True) -> dict:
+def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
+              time_budget_s: float | None = None) -> dict:
     """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
     trained from scratch alike, both evaluated (coverage, feedforward IK, null space); figures,
     ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``)."""
@@ -267,7 +286,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         if progress:
             print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
 
-    al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress)
+    al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
+                                 time_budget_s=time_budget_s)
     d0 = dict(np.load(out / "active" / "initial.npz"))
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     dT = dict(np.load(out / "active" / "final.npz"))
@@ -348,6 +368,10 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     return res
 
 
+_STOPPED = {"rounds": "the preset's round limit", "adopted": "the preset's adoption target reached",
+            "time": "stopped by the --max-minutes budget"}
+
+
 def _report(r: dict) -> str:
     a, b = r["models"]["random"], r["models"]["active"]
     rows = [
@@ -367,7 +391,8 @@ def _report(r: dict) -> str:
     lines = [f"# tensegrax reproduce: preset `{r['preset']}`", "",
              f"{m.get('date', '')}, {m.get('device', '')}, jax {m.get('jax', '')}, commit {m.get('commit', '')}; "
              f"seed {r['seed']}, robot {r['robot']}; {r['seconds']} s in all.", "",
-             f"Active learning: {s['rounds']} rounds, {s['adopted']} points adopted; reference reachable set "
+             f"Active learning: {s['rounds']} rounds, {s['adopted']} points adopted "
+             f"({_STOPPED.get(s.get('stopped'), 'stopped')}); reference reachable set "
              f"{r['reference']['n']} tips ({r['reference']['shell']} in the outer shell), voxels "
              f"{r['reference']['voxel_m'] * 100:.0f} cm. Both models trained from scratch with the same seed and epochs; "
              f"IK: {len(r['targets'])} targets (1-8 centre, 9-16 periphery), z* from the encoder-mean normal.", "",

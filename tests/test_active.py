@@ -221,3 +221,20 @@ def test_al_step_with_the_mjx_settle_traced_in(settler):
         np.testing.assert_allclose(np.asarray(s2.data.y)[new], ref.tip, atol=1e-3)  # traced MJX == C MuJoCo
         s = s2
     assert step._cache_size() == 1
+
+
+def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
+    from tensegrax import pipeline
+
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=4, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    with pytest.raises(ValueError, match="time_budget_s"):
+        pipeline.run_active_learning(tmp_path / "bad", p, ToyRobot(), progress=False, time_budget_s=-1.0)
+    s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False, time_budget_s=0.0)
+    assert s["stopped"] == "time" and s["rounds"] == 0
+    # the first round starts (nothing predicts it); it compiles, so it alone outlasts 0.5 s
+    s = pipeline.run_active_learning(tmp_path, p, ToyRobot(delay=0.01), progress=False, time_budget_s=0.5)
+    assert s["stopped"] == "time" and s["rounds"] == 1
+    s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)
+    assert s["stopped"] == "rounds" and s["rounds"] == 4
+    assert len((tmp_path / "rounds.jsonl").read_text().splitlines()) == 4
