@@ -29,6 +29,8 @@ def main():
     ap.add_argument("--agree", type=int, default=64)
     ap.add_argument("--mode", default="chord", choices=("chord", "newton"))
     ap.add_argument("--jac-chunk", type=int, default=1024)
+    ap.add_argument("--relin-frac", default="1.0",
+                    help="comma list: Jacobian slots per iteration as a fraction of the batch (MjxSettler.relin_frac)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -36,7 +38,8 @@ def main():
     meta = {**run_meta(), "mode": a.mode}
     print(meta, flush=True)
     t0 = time.perf_counter()
-    mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk)
+    fracs = [float(f) for f in a.relin_frac.split(",")]
+    mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=fracs[0])
     meta["mjx_init_s"] = time.perf_counter() - t0
     c = MujocoSettler()  # all cores
 
@@ -71,7 +74,9 @@ def main():
     print("agreement", agree, flush=True)
     dump()
 
-    for B in [int(b) for b in a.batches.split(",")]:
+    for frac, B in [(f, int(b)) for f in fracs for b in a.batches.split(",")]:
+        if frac != mj.relin_frac:
+            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac)
         try:
             t = time.perf_counter()
             jax.block_until_ready(mj.settle(robot.sample_uniform(rng, B)).tip)
@@ -81,11 +86,11 @@ def main():
             eq = mj.settle(u)
             dt = time.perf_counter() - t
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
-            rows.append({"backend": "mjx", "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+            rows.append({"backend": f"mjx relin {frac:g}", "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"backend": f"mjx ({a.mode})", "batch": B, "seconds": dt, "first_call_s": compile_s,
+        rows.append({"backend": f"mjx ({a.mode}, relin {frac:g})", "batch": B, "relin_frac": frac, "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
                      "relinearisations": mj.last_jacobians.tolist(),

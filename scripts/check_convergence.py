@@ -26,11 +26,12 @@ def main():
     ap.add_argument("--n", type=int, default=4096)
     ap.add_argument("--seed", type=int, default=4096)
     ap.add_argument("--jac-chunk", type=int, default=1024)
+    ap.add_argument("--relin-frac", type=float, default=1.0)
     ap.add_argument("--out", default="runs/convergence.json")
     a = ap.parse_args()
-    meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk}
+    meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk, "relin_frac": a.relin_frac}
     print(meta, flush=True)
-    s = MjxSettler(jac_chunk=a.jac_chunk)
+    s = MjxSettler(jac_chunk=a.jac_chunk, relin_frac=a.relin_frac)
     u = robot.sample_uniform(np.random.default_rng(a.seed), a.n)
     t = time.perf_counter()
     eq = s.settle(u)

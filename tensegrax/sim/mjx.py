@@ -191,6 +191,10 @@ class MjxSettler:
       jac_chunk: samples per Jacobian evaluation (sequential chunks above it). The coloured forward-mode
         Jacobian needs ~13.4 MB of working memory per sample (measured: 4,096 samples at once asked XLA
         for 55 GB on CPU), so 1,024 (~14 GB) bounds it on an 80 GB GPU.
+      relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
+        that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
+        iterations). Below 1: only the ceil(relin_frac * B) neediest samples (largest residual) are
+        re-linearised; the others take chord steps with their old stiffness and wait their turn.
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
@@ -200,7 +204,7 @@ class MjxSettler:
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
-                 devices=None, linalg: str = "auto"):
+                 relin_frac: float = 1.0, devices=None, linalg: str = "auto"):
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
@@ -208,6 +212,9 @@ class MjxSettler:
         self.jacobian_mode = jacobian_mode
         self.refresh_ratio, self.check_stability = float(refresh_ratio), bool(check_stability)
         self.colored, self.jac_chunk = bool(colored), int(jac_chunk)
+        if not 0.0 < relin_frac <= 1.0:
+            raise ValueError(f"relin_frac must be in (0, 1]; got {relin_frac}")
+        self.relin_frac = float(relin_frac)
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         m = self.model
@@ -347,8 +354,17 @@ class MjxSettler:
                      stale=jnp.full(B, newton), scale=jnp.ones(B),
                      it=jnp.zeros(B, jnp.int32), nj=jnp.int32(0), k=jnp.int32(0))
 
+        n_slots = B if self.relin_frac >= 1.0 else max(1, int(np.ceil(self.relin_frac * B)))
+
         def relinearise(s, need):
-            return jnp.where(need[:, None, None], self._inv(jac_b(s["q"], u)), s["Kinv"])
+            if n_slots >= B:
+                return jnp.where(need[:, None, None], self._inv(jac_b(s["q"], u)), s["Kinv"]), need
+            # the n_slots neediest samples (largest residual first); slots beyond the needy are not written
+            _, idx = jax.lax.top_k(jnp.where(need, s["rmax"], -1.0), n_slots)
+            fresh = self._inv(jac_b(s["q"][idx], u[idx]))
+            take = need[idx]
+            Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], fresh, s["Kinv"][idx]))
+            return Kinv, jnp.zeros_like(need).at[idx].set(take)
 
         def cond(s):
             return (s["k"] < self.max_iter) & jnp.any(s["rmax"] >= self.tol)
@@ -356,7 +372,8 @@ class MjxSettler:
         def body(s):
             active = s["rmax"] >= self.tol
             need = s["stale"] & active
-            Kinv = jax.lax.cond(jnp.any(need), lambda: relinearise(s, need), lambda: s["Kinv"])
+            Kinv, served = jax.lax.cond(jnp.any(need), lambda: relinearise(s, need),
+                                        lambda: (s["Kinv"], jnp.zeros_like(need)))
             dx = -jnp.einsum("bij,bj->bi", Kinv, s["r"])
             smax = jnp.max(jnp.abs(dx), axis=-1)
             cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
@@ -369,8 +386,10 @@ class MjxSettler:
             sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
             q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
             # Re-linearise after a failed step or a contraction slower than refresh_ratio.
-            stale = active & (newton | ~ok | (n_new > self.refresh_ratio * n_old))
-            scale = jnp.where(active & ~ok, 0.5 * s["scale"], 1.0)
+            waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
+            stale = active & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
+            # one does not halve its step: that waits for the fresh stiffness
+            scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]), 1.0)
             return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale,
                         scale=scale, it=s["it"] + active.astype(jnp.int32),
                         nj=s["nj"] + jnp.any(need).astype(jnp.int32), k=s["k"] + 1)
