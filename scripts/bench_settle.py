@@ -29,7 +29,7 @@ def main():
     ap.add_argument("--agree", type=int, default=64)
     ap.add_argument("--mode", default="chord", choices=("chord", "newton"))
     ap.add_argument("--jac-chunk", type=int, default=1024)
-    ap.add_argument("--relin-frac", default="1.0",
+    ap.add_argument("--relin-frac", default="0.375,1.0",
                     help="comma list: Jacobian slots per iteration as a fraction of the batch (MjxSettler.relin_frac)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")

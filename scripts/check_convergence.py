@@ -26,7 +26,7 @@ def main():
     ap.add_argument("--n", type=int, default=4096)
     ap.add_argument("--seed", type=int, default=4096)
     ap.add_argument("--jac-chunk", type=int, default=1024)
-    ap.add_argument("--relin-frac", type=float, default=1.0)
+    ap.add_argument("--relin-frac", type=float, default=0.375)
     ap.add_argument("--out", default="runs/convergence.json")
     a = ap.parse_args()
     meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk, "relin_frac": a.relin_frac}

@@ -131,6 +131,12 @@ def test_bad_inputs_raise_before_compiling(mjx_settler):
     assert mjx_settler._solve._cache_size() == n
 
 
+@pytest.mark.parametrize("frac", [0.0, -0.5, 1.5, float("nan")])
+def test_bad_relin_frac_raises_at_construction(frac):
+    with pytest.raises(ValueError, match="relin_frac"):
+        MjxSettler(relin_frac=frac)
+
+
 def test_backend_choice():
     assert resolve_backend("auto") == ("mujoco" if jax.default_backend() == "cpu" else "mjx")
     with pytest.raises(ValueError, match="unknown backend"):

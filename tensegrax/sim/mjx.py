@@ -16,7 +16,9 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
   Jacobian of every sample is affine in the pressures at the reference pose, ``K0 + sum_c u_c K_c``,
   precomputed once; afterwards a chord scheme re-linearises only when a step fails or converges slowly.
   The re-linearisation decision is made for the whole local batch (``lax.cond`` on a scalar), so its
-  cost is paid only on iterations that need it.
+  cost is paid only on iterations that need it; in a large batch some sample needs one on nearly
+  every iteration, so a fixed number of Jacobian slots (``relin_frac`` of the batch) serves the
+  neediest samples and the rest keep stepping with their old stiffness until a slot is free.
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
   iteration budget is spent; converged samples are frozen (masks, fixed shapes).
 * Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
@@ -195,6 +197,8 @@ class MjxSettler:
         that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
         iterations). Below 1: only the ceil(relin_frac * B) neediest samples (largest residual) are
         re-linearised; the others take chord steps with their old stiffness and wait their turn.
+        Default 0.375, measured on CPU: 4,096 random inputs in 598 s vs 1,539 s at 1.0, 99.93 % vs
+        99.98 % converged (BENCHMARKS.md).
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
@@ -204,7 +208,7 @@ class MjxSettler:
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
-                 relin_frac: float = 1.0, devices=None, linalg: str = "auto"):
+                 relin_frac: float = 0.375, devices=None, linalg: str = "auto"):
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
