@@ -196,8 +196,9 @@ class MjxSettler:
       relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
         that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
         iterations). Below 1: only the ceil(relin_frac * B) neediest samples (largest residual) are
-        re-linearised; the others take chord steps with their old stiffness and wait their turn.
-        Default 0.375, measured on CPU: 4,096 random inputs in 598 s vs 1,539 s at 1.0, 99.93 % vs
+        re-linearised (longest wait first, then largest residual); the others take chord steps with
+        their old stiffness and wait their turn.
+        Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
         99.98 % converged (BENCHMARKS.md).
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
@@ -356,15 +357,18 @@ class MjxSettler:
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
         state = dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
                      stale=jnp.full(B, newton), scale=jnp.ones(B),
-                     it=jnp.zeros(B, jnp.int32), nj=jnp.int32(0), k=jnp.int32(0))
+                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32), nj=jnp.int32(0),
+                     k=jnp.int32(0))
 
         n_slots = B if self.relin_frac >= 1.0 else max(1, int(np.ceil(self.relin_frac * B)))
 
         def relinearise(s, need):
             if n_slots >= B:
                 return jnp.where(need[:, None, None], self._inv(jac_b(s["q"], u)), s["Kinv"]), need
-            # the n_slots neediest samples (largest residual first); slots beyond the needy are not written
-            _, idx = jax.lax.top_k(jnp.where(need, s["rmax"], -1.0), n_slots)
+            # first come, first served (longest wait first, then largest residual), so none starves;
+            # slots beyond the needy are not written
+            prio = s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"])
+            _, idx = jax.lax.top_k(jnp.where(need, prio, -1.0), n_slots)
             fresh = self._inv(jac_b(s["q"][idx], u[idx]))
             take = need[idx]
             Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], fresh, s["Kinv"][idx]))
@@ -396,6 +400,7 @@ class MjxSettler:
             scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]), 1.0)
             return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale,
                         scale=scale, it=s["it"] + active.astype(jnp.int32),
+                        wait=jnp.where(waiting, s["wait"] + 1, 0),
                         nj=s["nj"] + jnp.any(need).astype(jnp.int32), k=s["k"] + 1)
 
         s = jax.lax.while_loop(cond, body, state)
