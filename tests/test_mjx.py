@@ -166,26 +166,39 @@ import json, sys, numpy as np, jax
 from tensegrax import robot
 from tensegrax.sim.mjx import MjxSettler
 assert len(jax.devices()) == 4, jax.devices()
-s = MjxSettler()
-eq = s.settle(np.load(sys.argv[1]))
-np.savez(sys.argv[2], tip=eq.tip, nodes=eq.nodes, converged=eq.converged, linalg=s.linalg)
+u = np.load(sys.argv[1])
+s1, s = MjxSettler(relin_frac=1.0), MjxSettler()
+e1, eq = s1.settle(u), s.settle(u)
+np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip=eq.tip, nodes=eq.nodes,
+         converged=eq.converged, linalg=s.linalg)
 """
 
 
-def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, tmp_path):
+def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, settler, tmp_path):
     eq, _ = mjx_batch
+    e1 = MjxSettler(relin_frac=1.0).settle(agree_inputs)
     np.save(tmp_path / "u.npy", agree_inputs)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     subprocess.run([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz")],
-                   env=env, check=True, timeout=900)
+                   env=env, check=True, timeout=1200)
     o = np.load(tmp_path / "o.npz")
     assert str(o["linalg"]) == "jax"  # LAPACK hangs inside shard_map on forced host devices
+    # The same per-sample algorithm (every sample re-linearised when it asks): equal up to float32
+    # vectorisation. Not bit-equal: per-device batches of 16 vectorise differently and use the
+    # plain-JAX inverse, so the iterates stop at different points inside |r| < 1e-2 N; over the
+    # ~100 N/m sway stiffness that is ~0.1 mm (measured 0.09 mm on 16 inputs).
+    np.testing.assert_array_equal(o["converged1"], e1.converged)
+    np.testing.assert_allclose(o["tip1"], e1.tip, atol=5e-4)
+    np.testing.assert_allclose(o["nodes1"], e1.nodes, atol=5e-4)
+    # With Jacobian slots (the default) a sample's iterates depend on its batch-mates (the queue),
+    # so 4 x 16 and 1 x 64 take different paths to the same equilibria: same flags, and the
+    # agreement bound with C MuJoCo (tips 1 mm, nodes 2 mm) holds for the sharded result too.
     np.testing.assert_array_equal(o["converged"], eq.converged)
-    # Not bit-equal: per-device batches of 16 vectorise differently and use the plain-JAX inverse,
-    # so the float32 iterates differ and stop at different points inside the tolerance |r| < 1e-2 N;
-    # over the ~100 N/m sway stiffness that is ~0.1 mm (measured 0.09 mm on 16 inputs).
-    np.testing.assert_allclose(o["tip"], eq.tip, atol=5e-4)
-    np.testing.assert_allclose(o["nodes"], eq.nodes, atol=5e-4)
+    ec = settler.settle(agree_inputs)
+    both = o["converged"] & ec.converged
+    assert both.all()
+    assert np.linalg.norm(o["tip"] - ec.tip, axis=-1)[both].max() < 1e-3
+    assert np.linalg.norm(o["nodes"] - ec.nodes, axis=-1)[both].max() < 2e-3
 
 
 @pytest.mark.gpu
