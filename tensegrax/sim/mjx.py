@@ -197,7 +197,8 @@ class MjxSettler:
         that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
         iterations). Below 1: only the ceil(relin_frac * B) neediest samples (largest residual) are
         re-linearised (longest wait first, then largest residual); the others take chord steps with
-        their old stiffness and wait their turn.
+        their old stiffness and wait their turn. A sample's iterates then depend on its batch-mates
+        (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
         Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
         99.98 % converged (BENCHMARKS.md).
       devices: devices to shard the batch over (default: all local devices of the default backend).
