@@ -18,7 +18,7 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
   The re-linearisation decision is made for the whole local batch (``lax.cond`` on a scalar), so its
   cost is paid only on iterations that need it; in a large batch some sample needs one on nearly
   every iteration, so a fixed number of Jacobian slots (``relin_frac`` of the batch) serves the
-  neediest samples and the rest keep stepping with their old stiffness until a slot is free.
+  longest-waiting samples and the rest keep stepping with their old stiffness until a slot is free.
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
   iteration budget is spent; converged samples are frozen (masks, fixed shapes).
 * Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
@@ -195,8 +195,8 @@ class MjxSettler:
         for 55 GB on CPU), so 1,024 (~14 GB) bounds it on an 80 GB GPU.
       relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
         that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
-        iterations). Below 1: only the ceil(relin_frac * B) neediest samples (largest residual) are
-        re-linearised (longest wait first, then largest residual); the others take chord steps with
+        iterations). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
+        per iteration (longest wait first, then largest residual); the others take chord steps with
         their old stiffness and wait their turn. A sample's iterates then depend on its batch-mates
         (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
         Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
@@ -361,7 +361,7 @@ class MjxSettler:
                      it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32), nj=jnp.int32(0),
                      k=jnp.int32(0))
 
-        n_slots = B if self.relin_frac >= 1.0 else max(1, int(np.ceil(self.relin_frac * B)))
+        n_slots = min(B, max(1, int(np.ceil(self.relin_frac * B))))
 
         def relinearise(s, need):
             if n_slots >= B:
