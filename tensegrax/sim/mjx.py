@@ -346,79 +346,86 @@ class MjxSettler:
             return jnp.all(jnp.isfinite(jnp.linalg.cholesky(A)), axis=(-2, -1))
         return jax.vmap(_is_pd_elimination)(A)
 
-    def _solve_batch(self, const: _Const, u: jax.Array):
+    def _n_slots(self, B: int) -> int:
+        return min(B, max(1, int(np.ceil(self.relin_frac * B))))
+
+    def _start(self, const: _Const, u: jax.Array, r: jax.Array):
+        """Solver state of a batch at the reference pose; r [B, nk]: its residual there."""
         B = u.shape[0]
-        res_b = jax.vmap(self.residual)
-        int_b = jax.vmap(self.integrate)
-        jac_b = self._jac_batched
-        newton = self.jacobian_mode == "newton"
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
-        r = res_b(q, u)
         # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
-        state = dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
-                     stale=jnp.full(B, newton), scale=jnp.ones(B),
-                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32), nj=jnp.int32(0),
-                     k=jnp.int32(0))
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
+                    stale=jnp.full(B, self.jacobian_mode == "newton"), scale=jnp.ones(B),
+                    it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32))
 
-        n_slots = min(B, max(1, int(np.ceil(self.relin_frac * B))))
+    def _iterate(self, s, u, active, n_slots):
+        """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
 
-        def relinearise(s, need):
+        Returns (new state, whether any sample asked for a re-linearisation)."""
+        B = u.shape[0]
+        newton = self.jacobian_mode == "newton"
+        need = s["stale"] & active
+
+        def relinearise():
             if n_slots >= B:
-                return jnp.where(need[:, None, None], self._inv(jac_b(s["q"], u)), s["Kinv"]), need
+                return jnp.where(need[:, None, None], self._inv(self._jac_batched(s["q"], u)), s["Kinv"]), need
             # first come, first served (longest wait first, then largest residual), so none starves;
             # slots beyond the needy are not written
             prio = s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"])
             _, idx = jax.lax.top_k(jnp.where(need, prio, -1.0), n_slots)
-            fresh = self._inv(jac_b(s["q"][idx], u[idx]))
+            fresh = self._inv(self._jac_batched(s["q"][idx], u[idx]))
             take = need[idx]
             Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], fresh, s["Kinv"][idx]))
             return Kinv, jnp.zeros_like(need).at[idx].set(take)
+
+        Kinv, served = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], jnp.zeros_like(need)))
+        dx = -jnp.einsum("bij,bj->bi", Kinv, s["r"])
+        smax = jnp.max(jnp.abs(dx), axis=-1)
+        cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
+        dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
+        q_new = jax.vmap(self.integrate)(s["q"], dx)
+        r_new = jax.vmap(self.residual)(q_new, u)
+        n_old = jnp.linalg.norm(s["r"], axis=-1)
+        n_new = jnp.linalg.norm(r_new, axis=-1)
+        ok = active & (n_new < n_old) & jnp.all(jnp.isfinite(r_new), axis=-1)
+        sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
+        # Re-linearise after a failed step or a contraction slower than refresh_ratio.
+        waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
+        stale = active & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
+        # one does not halve its step: that waits for the fresh stiffness
+        scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]), 1.0)
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, scale=scale,
+                    it=s["it"] + active.astype(jnp.int32),
+                    wait=jnp.where(waiting, s["wait"] + 1, 0)), jnp.any(need)
+
+    def _result(self, q, rmax, it, u):
+        """Equilibrium of final states q [B, nq] (stability check and nodes, chunked like the Jacobian)."""
+        if self.check_stability:  # a fresh tangent stiffness at the returned state must be PD
+            stable = self._is_pd(self._jac_batched(q, u))
+        else:
+            stable = jnp.ones(q.shape[0], bool)
+        nodes, cyl = jax.vmap(self.nodes)(q)
+        return Equilibrium(tip=tip_of(nodes), nodes=nodes, cylinder_length=cyl,
+                           converged=(rmax < self.tol) & stable, residual=rmax, iterations=it)
+
+    def _solve_batch(self, const: _Const, u: jax.Array):
+        B = u.shape[0]
+        q0 = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
+        state = dict(self._start(const, u, jax.vmap(self.residual)(q0, u)), nj=jnp.int32(0), k=jnp.int32(0))
+        n_slots = self._n_slots(B)
 
         def cond(s):
             return (s["k"] < self.max_iter) & jnp.any(s["rmax"] >= self.tol)
 
         def body(s):
-            active = s["rmax"] >= self.tol
-            need = s["stale"] & active
-            Kinv, served = jax.lax.cond(jnp.any(need), lambda: relinearise(s, need),
-                                        lambda: (s["Kinv"], jnp.zeros_like(need)))
-            dx = -jnp.einsum("bij,bj->bi", Kinv, s["r"])
-            smax = jnp.max(jnp.abs(dx), axis=-1)
-            cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
-            dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
-            q_new = int_b(s["q"], dx)
-            r_new = res_b(q_new, u)
-            n_old = jnp.linalg.norm(s["r"], axis=-1)
-            n_new = jnp.linalg.norm(r_new, axis=-1)
-            ok = active & (n_new < n_old) & jnp.all(jnp.isfinite(r_new), axis=-1)
-            sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-            q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
-            # Re-linearise after a failed step or a contraction slower than refresh_ratio.
-            waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
-            stale = active & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
-            # one does not halve its step: that waits for the fresh stiffness
-            scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]), 1.0)
-            return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale,
-                        scale=scale, it=s["it"] + active.astype(jnp.int32),
-                        wait=jnp.where(waiting, s["wait"] + 1, 0),
-                        nj=s["nj"] + jnp.any(need).astype(jnp.int32), k=s["k"] + 1)
+            core = {k: v for k, v in s.items() if k not in ("nj", "k")}
+            new, asked = self._iterate(core, u, s["rmax"] >= self.tol, n_slots)
+            return dict(new, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
         s = jax.lax.while_loop(cond, body, state)
-        if self.check_stability:  # a fresh tangent stiffness at the returned state must be PD
-            stable = self._is_pd(jac_b(s["q"], u))
-        else:
-            stable = jnp.ones(B, bool)
-        nodes, cyl = jax.vmap(self.nodes)(s["q"])
-        eq = Equilibrium(
-            tip=tip_of(nodes),
-            nodes=nodes,
-            cylinder_length=cyl,
-            converged=(s["rmax"] < self.tol) & stable,
-            residual=s["rmax"],
-            iterations=s["it"],
-        )
-        return eq, s["q"], s["nj"][None]
+        return self._result(s["q"], s["rmax"], s["it"], u), s["q"], s["nj"][None]
 
     def replicate(self, tree):
         """Place a pytree replicated on the settler's mesh, as a compiled round that traces
