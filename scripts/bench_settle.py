@@ -31,6 +31,9 @@ def main():
     ap.add_argument("--jac-chunk", type=int, default=1024)
     ap.add_argument("--relin-frac", default="0.375,1.0",
                     help="comma list: Jacobian slots per iteration as a fraction of the batch (MjxSettler.relin_frac)")
+    ap.add_argument("--pools", default="0",
+                    help="comma list: 0 = settle each batch in one loop; P = stream it through P slots per device "
+                         "(MjxSettler.pool; rows with P >= batch are skipped)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -74,9 +77,13 @@ def main():
     print("agreement", agree, flush=True)
     dump()
 
-    for frac, B in [(f, int(b)) for f in fracs for b in a.batches.split(",")]:
-        if frac != mj.relin_frac:
-            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac)
+    pools = [int(p) for p in a.pools.split(",")]
+    for frac, pool, B in [(f, p, int(b)) for f in fracs for p in pools for b in a.batches.split(",")]:
+        if pool and pool * len(mj.devices) >= B:
+            continue
+        if frac != mj.relin_frac or (pool or None) != mj.pool:
+            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac, pool=pool or None)
+        name = f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool})" if pool else ")")
         try:
             t = time.perf_counter()
             jax.block_until_ready(mj.settle(robot.sample_uniform(rng, B)).tip)
@@ -86,11 +93,11 @@ def main():
             eq = mj.settle(u)
             dt = time.perf_counter() - t
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
-            rows.append({"backend": f"mjx relin {frac:g}", "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+            rows.append({"backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"backend": f"mjx ({a.mode}, relin {frac:g})", "batch": B, "relin_frac": frac, "seconds": dt, "first_call_s": compile_s,
+        rows.append({"backend": name, "batch": B, "relin_frac": frac, "pool": pool, "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
                      "relinearisations": mj.last_jacobians.tolist(),
@@ -98,13 +105,13 @@ def main():
         print(rows[-1], flush=True)
         dump()
 
-    hdr = f"{'backend':<26} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
+    hdr = f"{'backend':<34} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
     print(hdr)
     for r in rows:
         if "error" in r:
-            print(f"{r['backend']:<26} {r['batch']:>7} {r['error']}")
+            print(f"{r['backend']:<34} {r['batch']:>7} {r['error']}")
             continue
-        print(f"{r['backend']:<26} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
+        print(f"{r['backend']:<34} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
               f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
     dump()
 

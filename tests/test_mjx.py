@@ -131,6 +131,33 @@ def test_bad_inputs_raise_before_compiling(mjx_settler):
     assert mjx_settler._solve._cache_size() == n
 
 
+def test_streamed_settle_keeps_input_order_agrees_with_c_and_compiles_once(agree_inputs, settler):
+    """A work queue of 16 slots over 64 inputs: each result belongs to its own input (checked against
+    C MuJoCo per input), within the agreement bounds; batches above the pool stream, smaller ones do not."""
+    s = MjxSettler(pool=16)
+    eq = s.settle(agree_inputs)
+    ec = settler.settle(agree_inputs)
+    both = eq.converged & ec.converged
+    assert both.mean() >= 62 / 64
+    assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
+    assert np.linalg.norm(eq.nodes - ec.nodes, axis=-1)[both].max() < 2e-3
+    assert np.all(eq.residual[eq.converged] < 1e-2) and eq.iterations.max() <= s.max_iter
+    assert np.all(eq.iterations[~eq.converged] == s.max_iter)  # flagged only after the whole budget
+    n = s._stream._cache_size()
+    eq2 = s.settle(agree_inputs[::-1])  # same shape, inputs permuted: no compile, results follow the inputs
+    assert s._stream._cache_size() == n
+    ok = eq.converged & eq2.converged[::-1]
+    assert np.abs(eq2.tip[::-1] - eq.tip)[ok].max() < 1e-3
+    s.settle(agree_inputs[:16])  # fits the pool: the batch path
+    assert s._stream._cache_size() == n and s._solve._cache_size() == 1
+
+
+@pytest.mark.parametrize("pool", [0, -3, 2.5, "8"])
+def test_bad_pool_raises_at_construction(pool):
+    with pytest.raises((ValueError, TypeError), match="pool"):
+        MjxSettler(pool=pool)
+
+
 @pytest.mark.parametrize("frac", [0.0, -0.5, 1.5, float("nan")])
 def test_bad_relin_frac_raises_at_construction(frac):
     with pytest.raises(ValueError, match="relin_frac"):

@@ -201,6 +201,9 @@ class MjxSettler:
         (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
         Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
         99.98 % converged (BENCHMARKS.md).
+      pool: None (default): a call settles its whole (padded) batch in one loop, which runs until its
+        slowest sample is done. An int: calls whose batch exceeds ``pool`` per device stream through
+        ``pool`` slots per device instead (:meth:`solve_stream`).
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
@@ -210,7 +213,7 @@ class MjxSettler:
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
-                 relin_frac: float = 0.375, devices=None, linalg: str = "auto"):
+                 relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto"):
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
@@ -221,6 +224,9 @@ class MjxSettler:
         if not 0.0 < relin_frac <= 1.0:
             raise ValueError(f"relin_frac must be in (0, 1]; got {relin_frac}")
         self.relin_frac = float(relin_frac)
+        if pool is not None and (int(pool) != pool or pool < 1):
+            raise ValueError(f"pool must be a positive integer or None; got {pool!r}")
+        self.pool = None if pool is None else int(pool)
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         m = self.model
@@ -255,6 +261,10 @@ class MjxSettler:
         self._solve_sharded = solve
         self._solve = jax.jit(solve)
         self._in_sharding = NamedSharding(self.mesh, spec)
+        if self.pool is not None:
+            stream = _shard_map(lambda u: self.solve_stream(self.const, u, self.pool), mesh=self.mesh,
+                                in_specs=spec, out_specs=spec, check_vma=False)
+            self._stream = jax.jit(stream)
 
     # ----------------------------------------------------------------------------- physics (pure)
     def integrate(self, qpos: jax.Array, dx: jax.Array) -> jax.Array:
@@ -427,6 +437,72 @@ class MjxSettler:
         s = jax.lax.while_loop(cond, body, state)
         return self._result(s["q"], s["rmax"], s["it"], u), s["q"], s["nj"][None]
 
+    def solve_stream(self, const: _Const, U: jax.Array, pool: int):
+        """Pure streamed settle of U [N, 40] MPa through ``pool`` slots (N >= pool); traceable.
+
+        A work queue: the slots iterate together; a sample leaves its slot when it has converged or
+        spent ``max_iter`` iterations, and up to ceil(pool / 8) empty slots per iteration take the
+        next inputs (inverse stiffness K0 + u.Kc as in the batch path). So a batch no longer runs
+        as long as its slowest sample: each iteration's residuals and Jacobians go to samples that
+        still need them. Per sample the iteration is the batch path's (same budget, tolerance,
+        stability check); which samples share an iteration differs, so with ``relin_frac < 1`` the
+        Jacobian queue differs too. Returns (Equilibrium [N], qpos [N, nq], iterations with a
+        re-linearisation [1]).
+        """
+        with jax.default_matmul_precision("highest"):
+            return self._solve_stream(const, U, pool)
+
+    def _solve_stream(self, const: _Const, U: jax.Array, pool: int):
+        N, B = U.shape[0], int(pool)
+        if N < B:
+            raise ValueError(f"stream of {N} inputs is shorter than its pool of {B}")
+        n_slots, n_fill = self._n_slots(B), max(1, -(-B // 8))
+        q_ref = const.qpos_ref
+        r0 = jax.lax.map(lambda u: self.residual(q_ref, u), U, batch_size=B)  # [N, nk] at the start pose
+        out = dict(q=jnp.broadcast_to(q_ref, (N,) + q_ref.shape), rmax=jnp.full(N, jnp.inf, jnp.float32),
+                   it=jnp.zeros(N, jnp.int32))
+        state = dict(c=self._start(const, U[:B], r0[:B]), idx=jnp.arange(B, dtype=jnp.int32),
+                     nxt=jnp.int32(B), out=out, nj=jnp.int32(0), k=jnp.int32(0))
+        # a guard only: every input needs <= max_iter iterations plus <= ceil(B / n_fill) waiting for a slot
+        k_max = (self.max_iter + -(-B // n_fill) + 1) * -(-N // B)
+
+        def write(out, c, mask, idx):
+            w = jnp.where(mask, idx, N)  # out-of-range rows are dropped
+            return {k: out[k].at[w].set(c[k], mode="drop") for k in out}
+
+        def cond(s):
+            return (s["k"] < k_max) & (jnp.any(s["idx"] < N) | (s["nxt"] < N))
+
+        def body(s):
+            c, idx = s["c"], s["idx"]
+            live = idx < N
+            u = U[jnp.minimum(idx, N - 1)]
+            active = live & (c["rmax"] >= self.tol) & (c["it"] < self.max_iter)
+            c, asked = self._iterate(c, u, active, n_slots)
+            done = live & ((c["rmax"] < self.tol) | (c["it"] >= self.max_iter))
+            out = write(s["out"], c, done, idx)
+            idx = jnp.where(done, N, idx)
+            # refill: the first n_fill empty slots (top_k keeps index order among ties) take the next inputs
+            empty = idx >= N
+            _, p = jax.lax.top_k(empty.astype(jnp.float32), n_fill)
+            new = s["nxt"] + jnp.arange(n_fill, dtype=jnp.int32)
+            take = empty[p] & (new < N)
+            newc = jnp.minimum(new, N - 1)
+
+            def fill():
+                fresh = self._start(const, U[newc], r0[newc])
+                put = lambda a, b: a.at[p].set(jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a[p]))
+                return {k: put(c[k], fresh[k]) for k in c}
+
+            c = jax.lax.cond(jnp.any(take), fill, lambda: c)
+            idx = idx.at[p].set(jnp.where(take, new, idx[p]))
+            return dict(c=c, idx=idx, nxt=s["nxt"] + jnp.sum(take, dtype=jnp.int32), out=out,
+                        nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
+
+        s = jax.lax.while_loop(cond, body, state)
+        out = write(s["out"], s["c"], s["idx"] < N, s["idx"])  # only if the guard stopped the loop
+        return self._result(out["q"], out["rmax"], out["it"], U), out["q"], s["nj"][None]
+
     def replicate(self, tree):
         """Place a pytree replicated on the settler's mesh, as a compiled round that traces
         :meth:`measure_fn` returns it (so the round's next call sees the same input shardings and
@@ -466,7 +542,8 @@ class MjxSettler:
         if pad:
             u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
         uj = jax.device_put(jnp.asarray(u, jnp.float32), self._in_sharding)
-        eq, q, nj = self._solve(uj)
+        stream = self.pool is not None and u.shape[0] // n > self.pool
+        eq, q, nj = (self._stream if stream else self._solve)(uj)
         self.last_jacobians = np.asarray(nj)  # re-linearisations per device in the last call
         eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
         eq = eq.replace(tip=eq.tip.astype(float), nodes=eq.nodes.astype(float),
