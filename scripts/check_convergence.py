@@ -3,7 +3,7 @@
     python scripts/check_convergence.py --n 4096 --jac-chunk 256 --out runs/convergence.json
 
 One call of ``MjxSettler.settle`` on the whole batch (one while loop, the batch stops when every
-sample has converged or the iteration budget is spent). Prints and writes: converged fraction,
+sample has converged or the iteration budget is spent; with ``--pool P`` a work queue of P slots). Prints and writes: converged fraction,
 residual quantiles, iteration histogram, and the non-converged samples (flagged, with why:
 residual above tolerance or an indefinite tangent stiffness).
 """
@@ -27,11 +27,12 @@ def main():
     ap.add_argument("--seed", type=int, default=4096)
     ap.add_argument("--jac-chunk", type=int, default=1024)
     ap.add_argument("--relin-frac", type=float, default=0.375)
+    ap.add_argument("--pool", type=int, default=0, help="0: one batch loop; P: stream through P slots per device")
     ap.add_argument("--out", default="runs/convergence.json")
     a = ap.parse_args()
-    meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk, "relin_frac": a.relin_frac}
+    meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk, "relin_frac": a.relin_frac, "pool": a.pool}
     print(meta, flush=True)
-    s = MjxSettler(jac_chunk=a.jac_chunk, relin_frac=a.relin_frac)
+    s = MjxSettler(jac_chunk=a.jac_chunk, relin_frac=a.relin_frac, pool=a.pool or None)
     u = robot.sample_uniform(np.random.default_rng(a.seed), a.n)
     t = time.perf_counter()
     eq = s.settle(u)

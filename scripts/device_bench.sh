@@ -16,7 +16,7 @@ for job in ${JOBS:-train settle}; do
     train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
               --c-samples "${C_SAMPLES:-2000}" --agree 64 --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
-    conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" \
+    conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" \
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx \
               --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
