@@ -159,6 +159,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     """
     from tqdm import tqdm
 
+    if time_budget_s is not None and not time_budget_s >= 0:  # before any measurement or training
+        raise ValueError(f"time_budget_s must be >= 0 seconds, got {time_budget_s}")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     P = preset
@@ -227,8 +229,6 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         host = active.HostRound(cfg, tc, ac, al)
         run_round = lambda s: host(s, robot)
 
-    if time_budget_s is not None and not time_budget_s >= 0:
-        raise ValueError(f"time_budget_s must be >= 0 seconds, got {time_budget_s}")
     t_rounds, slowest = time.perf_counter(), 0.0
 
     def stop_reason(s):

@@ -230,6 +230,7 @@ def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
                         vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
     with pytest.raises(ValueError, match="time_budget_s"):
         pipeline.run_active_learning(tmp_path / "bad", p, ToyRobot(), progress=False, time_budget_s=-1.0)
+    assert not (tmp_path / "bad").exists()  # refused before anything was measured or written
     s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False, time_budget_s=0.0)
     assert s["stopped"] == "time" and s["rounds"] == 0
     # the first round starts (nothing predicts it); it compiles, so it alone outlasts 0.5 s
