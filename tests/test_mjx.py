@@ -148,8 +148,8 @@ def test_streamed_settle_keeps_input_order_agrees_with_c_and_compiles_once(agree
     assert s._stream._cache_size() == n
     ok = eq.converged & eq2.converged[::-1]
     assert np.abs(eq2.tip[::-1] - eq.tip)[ok].max() < 1e-3
-    s.settle(agree_inputs[:16])  # fits the pool: the batch path
-    assert s._stream._cache_size() == n and s._solve._cache_size() == 1
+    assert s.streams(64) and s.streams(32) and not s.streams(16)  # batches that fit the pool: one loop
+    assert s._solve._cache_size() == 0
 
 
 @pytest.mark.parametrize("pool", [0, -3, 2.5, "8"])

@@ -527,6 +527,10 @@ class MjxSettler:
         return f
 
     # ----------------------------------------------------------------------------- public API
+    def streams(self, padded_batch: int) -> bool:
+        """Whether a call with this padded batch goes through the work queue (more than ``pool`` per device)."""
+        return self.pool is not None and padded_batch // len(self.devices) > self.pool
+
     def settle(self, u, clip: bool = False, return_qpos: bool = False):
         """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium` (numpy).
 
@@ -542,8 +546,7 @@ class MjxSettler:
         if pad:
             u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
         uj = jax.device_put(jnp.asarray(u, jnp.float32), self._in_sharding)
-        stream = self.pool is not None and u.shape[0] // n > self.pool
-        eq, q, nj = (self._stream if stream else self._solve)(uj)
+        eq, q, nj = (self._stream if self.streams(u.shape[0]) else self._solve)(uj)
         self.last_jacobians = np.asarray(nj)  # re-linearisations per device in the last call
         eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
         eq = eq.replace(tip=eq.tip.astype(float), nodes=eq.nodes.astype(float),
