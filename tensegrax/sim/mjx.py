@@ -20,7 +20,9 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
   every iteration, so a fixed number of Jacobian slots (``relin_frac`` of the batch) serves the
   longest-waiting samples and the rest keep stepping with their old stiffness until a slot is free.
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
-  iteration budget is spent; converged samples are frozen (masks, fixed shapes).
+  iteration budget is spent; converged samples are frozen (masks, fixed shapes). Opt-in
+  (``pool=P``): a work queue of P slots per device that take the next inputs as samples finish, so
+  a large batch does not run as long as its slowest member (:meth:`MjxSettler.solve_stream`).
 * Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
 * Convergence: max |r| < ``tol`` (float32 floor measured at ~5e-3 N at a float64 solution, hence the
   default 1e-2 N) AND a positive-definite tangent stiffness at the returned state (Cholesky of a
