@@ -79,10 +79,10 @@ def main():
 
     pools = [int(p) for p in a.pools.split(",")]
     for frac, pool, B in [(f, p, int(b)) for f in fracs for p in pools for b in a.batches.split(",")]:
-        if pool and pool * len(mj.devices) >= B:
-            continue
         if frac != mj.relin_frac or (pool or None) != mj.pool:
             mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac, pool=pool or None)
+        if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
+            continue
         name = f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool})" if pool else ")")
         try:
             t = time.perf_counter()

@@ -3,9 +3,9 @@
     python scripts/check_convergence.py --n 4096 --jac-chunk 256 --out runs/convergence.json
 
 One call of ``MjxSettler.settle`` on the whole batch (one while loop, the batch stops when every
-sample has converged or the iteration budget is spent; with ``--pool P`` a work queue of P slots). Prints and writes: converged fraction,
-residual quantiles, iteration histogram, and the non-converged samples (flagged, with why:
-residual above tolerance or an indefinite tangent stiffness).
+sample has converged or the iteration budget is spent; with ``--pool P`` a work queue of P slots).
+Prints and writes: converged fraction, residual quantiles, iteration histogram, and the
+non-converged samples (flagged, with why: residual above tolerance or an indefinite tangent stiffness).
 """
 from __future__ import annotations
 

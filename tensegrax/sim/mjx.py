@@ -258,15 +258,12 @@ class MjxSettler:
         self.const = _Const(qpos_ref=qref, K0=jnp.asarray(ref._K0, jnp.float32),
                             Kc=jnp.asarray(ref._Kc, jnp.float32))
         spec = P("batch")
-        solve = _shard_map(lambda u: self.solve_batch(self.const, u), mesh=self.mesh, in_specs=spec,
-                           out_specs=spec, check_vma=False)
-        self._solve_sharded = solve
-        self._solve = jax.jit(solve)
+        per_device = lambda f: _shard_map(f, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
+        self._solve_sharded = per_device(lambda u: self.solve_batch(self.const, u))
+        self._solve = jax.jit(self._solve_sharded)
         self._in_sharding = NamedSharding(self.mesh, spec)
         if self.pool is not None:
-            stream = _shard_map(lambda u: self.solve_stream(self.const, u, self.pool), mesh=self.mesh,
-                                in_specs=spec, out_specs=spec, check_vma=False)
-            self._stream = jax.jit(stream)
+            self._stream = jax.jit(per_device(lambda u: self.solve_stream(self.const, u, self.pool)))
 
     # ----------------------------------------------------------------------------- physics (pure)
     def integrate(self, qpos: jax.Array, dx: jax.Array) -> jax.Array:
@@ -361,10 +358,11 @@ class MjxSettler:
     def _n_slots(self, B: int) -> int:
         return min(B, max(1, int(np.ceil(self.relin_frac * B))))
 
-    def _start(self, const: _Const, u: jax.Array, r: jax.Array):
-        """Solver state of a batch at the reference pose; r [B, nk]: its residual there."""
+    def _start(self, const: _Const, u: jax.Array, r: jax.Array | None = None):
+        """Solver state of a batch at the reference pose; r [B, nk]: its residual there (computed if None)."""
         B = u.shape[0]
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
+        r = jax.vmap(self.residual)(q, u) if r is None else r
         # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
@@ -423,21 +421,18 @@ class MjxSettler:
                            converged=(rmax < self.tol) & stable, residual=rmax, iterations=it)
 
     def _solve_batch(self, const: _Const, u: jax.Array):
-        B = u.shape[0]
-        q0 = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
-        state = dict(self._start(const, u, jax.vmap(self.residual)(q0, u)), nj=jnp.int32(0), k=jnp.int32(0))
-        n_slots = self._n_slots(B)
+        n_slots = self._n_slots(u.shape[0])
 
         def cond(s):
-            return (s["k"] < self.max_iter) & jnp.any(s["rmax"] >= self.tol)
+            return (s["k"] < self.max_iter) & jnp.any(s["c"]["rmax"] >= self.tol)
 
         def body(s):
-            core = {k: v for k, v in s.items() if k not in ("nj", "k")}
-            new, asked = self._iterate(core, u, s["rmax"] >= self.tol, n_slots)
-            return dict(new, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
+            c, asked = self._iterate(s["c"], u, s["c"]["rmax"] >= self.tol, n_slots)
+            return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
-        s = jax.lax.while_loop(cond, body, state)
-        return self._result(s["q"], s["rmax"], s["it"], u), s["q"], s["nj"][None]
+        s = jax.lax.while_loop(cond, body, dict(c=self._start(const, u), nj=jnp.int32(0), k=jnp.int32(0)))
+        c = s["c"]
+        return self._result(c["q"], c["rmax"], c["it"], u), c["q"], s["nj"][None]
 
     def solve_stream(self, const: _Const, U: jax.Array, pool: int):
         """Pure streamed settle of U [N, 40] MPa through ``pool`` slots (N >= pool); traceable.
@@ -479,7 +474,7 @@ class MjxSettler:
             c, idx = s["c"], s["idx"]
             live = idx < N
             u = U[jnp.minimum(idx, N - 1)]
-            active = live & (c["rmax"] >= self.tol) & (c["it"] < self.max_iter)
+            active = live & (c["rmax"] >= self.tol)  # a slot that spent max_iter was emptied last iteration
             c, asked = self._iterate(c, u, active, n_slots)
             done = live & ((c["rmax"] < self.tol) | (c["it"] >= self.max_iter))
             out = write(s["out"], c, done, idx)
