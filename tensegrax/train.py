@@ -24,15 +24,22 @@ from . import vae
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7)."""
+    """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7).
+
+    unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
+    A speed knob only: fewer loop iterations (on a GPU each one costs a device-to-host check of the
+    loop condition) for a larger program; results agree up to float32 reassociation.
+    """
 
     epochs: int = 500
     batch_size: int = 100
     learning_rate: float = 1e-3
     gamma: float = 1.0
+    unroll: int = 1
 
     def __post_init__(self):
-        if self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0:
+        if (self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0
+                or int(self.unroll) != self.unroll or self.unroll < 1):
             raise ValueError(f"invalid training config {self}")
 
 
@@ -129,7 +136,8 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
         order = jnp.argsort(jnp.where(data.mask, jax.random.uniform(kp, (N,)), jnp.inf))  # valid first
         idx = jnp.concatenate([order, jnp.zeros(nb * bs - N, order.dtype)]).reshape(nb, bs)
         valid = (data.mask[idx] & (jnp.arange(nb * bs) < N).reshape(nb, bs))
-        (net, opt_state, _, _, _), (terms, wsum) = jax.lax.scan(step, (net, opt_state, ks, data, norm), (idx, valid))
+        (net, opt_state, _, _, _), (terms, wsum) = jax.lax.scan(step, (net, opt_state, ks, data, norm), (idx, valid),
+                                                                 unroll=tc.unroll)
         W = jnp.maximum(wsum.sum(), 1e-12)
         metrics = jax.tree_util.tree_map(lambda t: t.sum(0) / W, terms)
         return (net, opt_state, data, norm), metrics

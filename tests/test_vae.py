@@ -68,6 +68,22 @@ def test_masking_and_compile_once(small_train):
     assert fn._cache_size() == 1
 
 
+
+def test_unrolled_minibatch_loop_trains_the_same(small_train):
+    """TrainConfig.unroll changes the loop's shape, not the training: same steps, same masking."""
+    tc, fn = small_train
+    p, u, y = _params(n=50)
+    d = train.make_dataset(u, y, capacity=80)  # 5 minibatches of 16 an epoch, the last padding only
+    tc3 = train.TrainConfig(epochs=tc.epochs, batch_size=tc.batch_size, unroll=3)  # 3 does not divide 5
+    o, k = train.init_opt_state(tc, p), jax.random.PRNGKey(3)
+    p1, o1, m1 = fn(p, o, d, k)
+    p3, o3, m3 = jax.jit(train.make_train_fn(CFG, tc3))(p, o, d, k)
+    for a, b in zip(jax.tree_util.tree_leaves((p1, o1)), jax.tree_util.tree_leaves((p3, o3))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m1["loss"]), np.asarray(m3["loss"]), rtol=1e-5)
+    with pytest.raises(ValueError):
+        train.TrainConfig(unroll=0)
+
 def test_bad_data_is_refused_before_compiling():
     u, y = toy.sample(np.random.default_rng(0), 10)
     y[3, 1] = np.nan
