@@ -27,6 +27,9 @@ def main():
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--n-initial", type=int, default=None)
     ap.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    ap.add_argument("--rounds-mode", default="auto", choices=["auto", "traced", "host"],
+                    help="traced: the settle inside the compiled al_step (MJX only); host: compiled propose / "
+                         "host measure / compiled update; auto: traced where the robot allows it")
     ap.add_argument("--full-rounds", type=int, default=176, help="rounds of the full run to project to")
     ap.add_argument("--out", default="runs/bench_al.json")
     a = ap.parse_args()
@@ -35,7 +38,8 @@ def main():
     scratch = pathlib.Path(tempfile.mkdtemp(prefix="bench_al_"))
     try:
         rob = robot.SimRobot(backend=a.backend)
-        s = pipeline.run_active_learning(scratch / "run", preset, rob, robot_name=f"sim:{a.backend}", progress=True)
+        s = pipeline.run_active_learning(scratch / "run", preset, rob, robot_name=f"sim:{a.backend}", progress=True,
+                                     traced={"auto": None, "traced": True, "host": False}[a.rounds_mode])
         rows = [json.loads(x) for x in (scratch / "run" / "rounds.jsonl").read_text().splitlines()]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
