@@ -34,6 +34,8 @@ def main():
     ap.add_argument("--pools", default="0",
                     help="comma list: 0 = settle each batch in one loop; P = stream it through P slots per device "
                          "(MjxSettler.pool; rows with P >= batch are skipped)")
+    ap.add_argument("--broyden", default="0", help="comma list of 0/1: without / with Broyden updates "
+                    "of the stored inverses between Jacobians (MjxSettler.broyden)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -78,12 +80,15 @@ def main():
     dump()
 
     pools = [int(p) for p in a.pools.split(",")]
-    for frac, pool, B in [(f, p, int(b)) for f in fracs for p in pools for b in a.batches.split(",")]:
-        if frac != mj.relin_frac or (pool or None) != mj.pool:
-            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac, pool=pool or None)
+    broydens = [bool(int(x)) for x in a.broyden.split(",")]
+    grid = [(f, p, br, int(b)) for f in fracs for p in pools for br in broydens for b in a.batches.split(",")]
+    for frac, pool, br, B in grid:
+        if frac != mj.relin_frac or (pool or None) != mj.pool or br != mj.broyden:
+            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac, pool=pool or None,
+                            broyden=br)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
-        name = f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool})" if pool else ")")
+        name = f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden)" if br else ")")
         try:
             t = time.perf_counter()
             jax.block_until_ready(mj.settle(robot.sample_uniform(rng, B)).tip)
@@ -97,7 +102,7 @@ def main():
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"backend": name, "batch": B, "relin_frac": frac, "pool": pool, "seconds": dt, "first_call_s": compile_s,
+        rows.append({"backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
                      "relinearisations": mj.last_jacobians.tolist(),
@@ -105,13 +110,13 @@ def main():
         print(rows[-1], flush=True)
         dump()
 
-    hdr = f"{'backend':<34} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
+    hdr = f"{'backend':<44} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
     print(hdr)
     for r in rows:
         if "error" in r:
-            print(f"{r['backend']:<34} {r['batch']:>7} {r['error']}")
+            print(f"{r['backend']:<44} {r['batch']:>7} {r['error']}")
             continue
-        print(f"{r['backend']:<34} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
+        print(f"{r['backend']:<44} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
               f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
     dump()
 

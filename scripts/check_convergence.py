@@ -28,11 +28,13 @@ def main():
     ap.add_argument("--jac-chunk", type=int, default=1024)
     ap.add_argument("--relin-frac", type=float, default=0.375)
     ap.add_argument("--pool", type=int, default=0, help="0: one batch loop; P: stream through P slots per device")
+    ap.add_argument("--broyden", action="store_true", help="rank-1 Broyden updates of the stored inverses")
     ap.add_argument("--out", default="runs/convergence.json")
     a = ap.parse_args()
-    meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk, "relin_frac": a.relin_frac, "pool": a.pool}
+    meta = {**run_meta(), "n": a.n, "seed": a.seed, "jac_chunk": a.jac_chunk, "relin_frac": a.relin_frac, "pool": a.pool,
+            "broyden": a.broyden}
     print(meta, flush=True)
-    s = MjxSettler(jac_chunk=a.jac_chunk, relin_frac=a.relin_frac, pool=a.pool or None)
+    s = MjxSettler(jac_chunk=a.jac_chunk, relin_frac=a.relin_frac, pool=a.pool or None, broyden=a.broyden)
     u = robot.sample_uniform(np.random.default_rng(a.seed), a.n)
     t = time.perf_counter()
     eq = s.settle(u)

@@ -20,8 +20,8 @@ for job in ${JOBS:-train settle}; do
   case $job in
     train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
-              --c-samples "${C_SAMPLES:-2000}" --agree 64 --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
-    conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" \
+              --c-samples "${C_SAMPLES:-2000}" --agree 64 --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
+    conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx --rounds-mode "${AL_MODE:-auto}" \
               --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;

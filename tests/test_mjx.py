@@ -152,6 +152,39 @@ def test_streamed_settle_keeps_input_order_agrees_with_c_and_compiles_once(agree
     assert s._solve._cache_size() == 0
 
 
+def test_broyden_update_meets_the_secant_condition():
+    from tensegrax.sim.mjx import broyden_inverse_update
+
+    rng = np.random.default_rng(5)
+    B, n = 6, 92
+    A = np.eye(n) * 50 + rng.normal(size=(B, n, n))  # true Jacobians
+    H = np.linalg.inv(A + 3 * rng.normal(size=(B, n, n)))  # stale inverses
+    dx = rng.normal(size=(B, n)) * 1e-3
+    dr = np.einsum("bij,bj->bi", A, dx)
+    mask = np.array([True] * 5 + [False])
+    H2 = np.asarray(broyden_inverse_update(*(jnp.asarray(a, jnp.float32) for a in (H, dx, dr)), jnp.asarray(mask)))
+    np.testing.assert_allclose(np.einsum("bij,bj->bi", H2, dr)[:5], dx[:5], rtol=2e-3, atol=1e-7)  # H2 dr = dx
+    np.testing.assert_array_equal(H2[5], H[5].astype(np.float32))  # masked row untouched
+    # rank one: the change of H is an outer product
+    assert np.linalg.svd(H2[0] - H[0], compute_uv=False)[1] < 1e-4 * np.abs(H2[0] - H[0]).max() * n
+    # a zero step changes nothing (vanishing denominator)
+    H3 = np.asarray(broyden_inverse_update(jnp.asarray(H, jnp.float32), jnp.zeros((B, n)), jnp.zeros((B, n)),
+                                           jnp.ones(B, bool)))
+    assert np.all(np.isfinite(H3)) and np.array_equal(H3, H.astype(np.float32))
+
+
+def test_broyden_settle_agrees_with_c(agree_inputs, settler):
+    """Broyden updates between Jacobians (a quarter of the batch re-linearised per iteration): the
+    same equilibria as C MuJoCo within the agreement bounds."""
+    u = agree_inputs[:16]
+    eb = MjxSettler(broyden=True, relin_frac=0.25).settle(u)
+    ec = settler.settle(u)
+    assert eb.converged.all() and ec.converged.all()
+    assert np.linalg.norm(eb.tip - ec.tip, axis=-1).max() < 1e-3
+    assert np.linalg.norm(eb.nodes - ec.nodes, axis=-1).max() < 2e-3
+    assert np.all(eb.residual < 1e-2)
+
+
 @pytest.mark.parametrize("pool", [0, -3, 2.5, "8"])
 def test_bad_pool_raises_at_construction(pool):
     with pytest.raises((ValueError, TypeError), match="pool"):

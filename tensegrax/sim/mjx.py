@@ -184,6 +184,17 @@ def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
     ], axis=-1)
 
 
+def broyden_inverse_update(H: jax.Array, dx: jax.Array, dr: jax.Array, mask: jax.Array) -> jax.Array:
+    """"Good" Broyden update of inverse Jacobians H [B, n, n] from steps dx [B, n] and residual changes
+    dr [B, n]: H + (dx - H dr)(dx^T H) / (dx^T H dr), so that the new H maps dr to dx (the secant
+    condition). Rows with ``mask`` [B] False, or a vanishing denominator, keep their H."""
+    Hdr = jnp.einsum("bij,bj->bi", H, dr)
+    den = jnp.einsum("bi,bi->b", dx, Hdr)
+    good = mask & (jnp.abs(den) > 1e-6 * jnp.linalg.norm(dx, axis=-1) * jnp.linalg.norm(Hdr, axis=-1))
+    upd = (dx - Hdr)[:, :, None] * jnp.einsum("bi,bij->bj", dx, H)[:, None, :]
+    return jnp.where(good[:, None, None], H + upd / jnp.where(good, den, 1.0)[:, None, None], H)
+
+
 class MjxSettler:
     """Batched static equilibria with MJX (JAX backend), jit-compiled and sharded over local devices.
 
@@ -203,6 +214,11 @@ class MjxSettler:
         (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
         Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
         99.98 % converged (BENCHMARKS.md).
+      broyden: False (default): a sample's stiffness inverse is kept until its next Jacobian slot
+        (chord steps). True: every step also applies the "good" Broyden rank-1 update to it,
+        H += (dx - H dr) (dx^T H) / (dx^T H dr) with the step dx and residual change dr, O(nk^2) per
+        sample instead of a Jacobian's 40 JVPs and O(nk^3) inverse, so chord steps contract faster
+        and fewer samples queue for Jacobians (the GPU run spent ~90 % of its time in them).
       pool: None (default): a call settles its whole (padded) batch in one loop, which runs until its
         slowest sample is done. An int: calls whose batch exceeds ``pool`` per device stream through
         ``pool`` slots per device instead (:meth:`solve_stream`).
@@ -215,7 +231,8 @@ class MjxSettler:
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
-                 relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto"):
+                 relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto",
+                 broyden: bool = False):
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
@@ -226,6 +243,7 @@ class MjxSettler:
         if not 0.0 < relin_frac <= 1.0:
             raise ValueError(f"relin_frac must be in (0, 1]; got {relin_frac}")
         self.relin_frac = float(relin_frac)
+        self.broyden = bool(broyden)
         if pool is not None and (int(pool) != pool or pool < 1):
             raise ValueError(f"pool must be a positive integer or None; got {pool!r}")
         self.pool = None if pool is None else int(pool)
@@ -400,6 +418,8 @@ class MjxSettler:
         n_new = jnp.linalg.norm(r_new, axis=-1)
         ok = active & (n_new < n_old) & jnp.all(jnp.isfinite(r_new), axis=-1)
         sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        if self.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
+            Kinv = broyden_inverse_update(Kinv, dx, r_new - s["r"], active & jnp.all(jnp.isfinite(r_new), axis=-1))
         q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
         # Re-linearise after a failed step or a contraction slower than refresh_ratio.
         waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
