@@ -58,5 +58,6 @@ def main():
               f"{r['us_per_step']:>8.1f}", flush=True)
         out.write_text(json.dumps(rows, indent=2))  # after every row: a run cut short keeps what it measured
 
+
 if __name__ == "__main__":
     main()

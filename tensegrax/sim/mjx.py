@@ -416,10 +416,11 @@ class MjxSettler:
         r_new = jax.vmap(self.residual)(q_new, u)
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)
-        ok = active & (n_new < n_old) & jnp.all(jnp.isfinite(r_new), axis=-1)
+        finite = jnp.all(jnp.isfinite(r_new), axis=-1)
+        ok = active & (n_new < n_old) & finite
         sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
         if self.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
-            Kinv = broyden_inverse_update(Kinv, dx, r_new - s["r"], active & jnp.all(jnp.isfinite(r_new), axis=-1))
+            Kinv = broyden_inverse_update(Kinv, dx, r_new - s["r"], active & finite)
         q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
         # Re-linearise after a failed step or a contraction slower than refresh_ratio.
         waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
