@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a lent device machine (see BENCHMARKS.md). The device image has jax+CUDA, flax and optax;
 # mujoco / mujoco-mjx come as cp312 wheels carried in .whl/. Results land in $OUT.
-#   JOBS="train settle conv al scale reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
+#   JOBS="train settle conv al scale alrun reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
+# alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
+# reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
 # Measured on one H100 (2026-12-15): train ~35 s; settle BATCHES=8192,32768 RELIN=0.5,0.375 POOLS=0,8192
 # made 4 MJX rows (~45-70 s compile each) before its 420 s limit;
 # conv ~40 s; al (paper preset) spends ~100 s on D0 + model 0, and its traced round's first compile
@@ -16,6 +18,10 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/nvidia_smi.txt"
 python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"
 quiet() { grep -v "^W0000\|^I0000\|warp"; }
+# The paper reproduction lives in an ignored folder, so a later call on the still-warm machine resumes
+# it; each call packs what it has (no checkpoints, no datasets) into $OUT (at most 8 files come back).
+REPRO=runs/reproduce_paper
+pack() { [ -d $REPRO ] && tar czf "$OUT/reproduce_paper.tgz" --exclude=ckpt --exclude='*.npz' -C runs reproduce_paper; }
 for job in ${JOBS:-train settle}; do
   case $job in
     train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
@@ -27,7 +33,11 @@ for job in ${JOBS:-train settle}; do
               --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
     scale) timeout ${SCALE_TIMEOUT:-500} python3 scripts/bench_scale.py --per-device "${PER_DEVICE:-32768}" \
               --out "$OUT/bench_scale_gpu.json" 2>&1 | quiet ;;
-    reproduce) timeout ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx --quiet ${REPRO_ARGS:-} \
-              --out "$OUT/reproduce_paper" 2>&1 | quiet | tail -n 40 ;;
+    alrun) timeout ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx --quiet \
+              --rounds-mode "${AL_MODE:-host}" --max-minutes "${AL_MINUTES:-6}" --out $REPRO/active 2>&1 | quiet | tail -n 20
+           pack ;;
+    reproduce) timeout ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx --quiet \
+              --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 | quiet | tail -n 40
+           pack ;;
   esac
 done

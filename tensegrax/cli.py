@@ -133,6 +133,9 @@ def _add_experiment_args(p, out: str):
     p.add_argument("--max-minutes", type=float, default=None,
                    help="wall-clock budget of the active-learning rounds (no round starts that would end "
                         "after it; a rerun resumes)")
+    p.add_argument("--rounds-mode", default="auto", choices=["auto", "traced", "host"],
+                   help="traced: the MJX settle inside the compiled round; host: compiled propose / host "
+                        "measure / compiled update (any robot); auto: traced where the robot allows it")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=out)
     p.add_argument("--quiet", action="store_true")
@@ -148,6 +151,13 @@ def _preset(a):
     if a.new_per_round is not None:
         preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
     return preset
+
+
+def _traced(a) -> bool | None:
+    """run_active_learning's ``traced`` from --rounds-mode (and active-learn's older --no-traced)."""
+    if not getattr(a, "traced", True):
+        return False
+    return {"auto": None, "traced": True, "host": False}[a.rounds_mode]
 
 
 def _budget(a) -> float | None:
@@ -176,7 +186,7 @@ def _active_learn(a) -> int:
     rob, name = _robot(a)
     try:
         summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
-                                               traced=None if a.traced else False, progress=not a.quiet,
+                                               traced=_traced(a), progress=not a.quiet,
                                                time_budget_s=_budget(a))
     finally:
         if hasattr(rob, "close"):
@@ -191,7 +201,7 @@ def _reproduce(a) -> int:
     preset = _preset(a)
     rob, name = _robot(a)
     res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
-                             time_budget_s=_budget(a))
+                             time_budget_s=_budget(a), traced=_traced(a))
     print((pathlib.Path(a.out) / "report.md").read_text())
     print(json.dumps({"out": a.out, "seconds": res["seconds"]}))
     return 0
@@ -228,7 +238,7 @@ def main(argv=None) -> int:
     _add_experiment_args(al, "runs/active")
     _add_robot_args(al)
     al.add_argument("--no-traced", dest="traced", action="store_false",
-                    help="with --backend mjx: measure on the host instead of inside the compiled round")
+                    help="the same as --rounds-mode host")
     al.set_defaults(func=_active_learn)
     r = sub.add_parser("reproduce", help="section V: active learning, random vs active model, evaluation, "
                        "figures and report.md")

@@ -150,7 +150,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     """Run (or resume) active learning into ``out``; returns a summary dict.
 
     time_budget_s: wall-clock budget of this call's rounds [s]; no round is started that would end
-    after it (predicted from the slowest round so far). The summary's ``stopped`` says which limit
+    after it (predicted from the slowest round so far, leaving out this call's first round, which
+    compiles, once there are others). The summary's ``stopped`` says which limit
     ended the rounds: "rounds", "adopted" or "time". A later call resumes where this one stopped.
 
     robot: a :class:`~tensegrax.robot.Robot` (``bounds``, ``measure``); if it offers ``traceable``
@@ -229,13 +230,14 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         host = active.HostRound(cfg, tc, ac, al)
         run_round = lambda s: host(s, robot)
 
-    t_rounds, slowest = time.perf_counter(), 0.0
+    t_rounds, took = time.perf_counter(), []  # this call's round times [s]
 
     def stop_reason(s):
         if int(s.t) >= P.max_rounds:
             return "rounds"
         if int(s.adopted) >= P.adopt_total:
             return "adopted"
+        slowest = max(took[1:] or took or [0.0])
         if time_budget_s is not None and time.perf_counter() - t_rounds + slowest > time_budget_s:
             return "time"
         return None
@@ -245,7 +247,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         while (stopped := stop_reason(state)) is None:
             t_r = time.perf_counter()
             state, m, timing = run_round(state)
-            slowest = max(slowest, time.perf_counter() - t_r)
+            took.append(time.perf_counter() - t_r)
             row = round_log(state, m, timing, y0)
             lf.write(json.dumps(row) + "\n")  # log first: a kill before the save redoes this round
             lf.flush()
@@ -269,10 +271,11 @@ def _fmt(v, nd=1):
 
 
 def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
-              time_budget_s: float | None = None) -> dict:
+              time_budget_s: float | None = None, traced: bool | None = None) -> dict:
     """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
     trained from scratch alike, both evaluated (coverage, feedforward IK, null space); figures,
-    ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``)."""
+    ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``);
+    ``traced`` and ``time_budget_s`` go to :func:`run_active_learning`."""
     from . import assets, plots
     from . import geometry as geo
 
@@ -287,7 +290,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
 
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
-                                 time_budget_s=time_budget_s)
+                                 time_budget_s=time_budget_s, traced=traced)
     d0 = dict(np.load(out / "active" / "initial.npz"))
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     dT = dict(np.load(out / "active" / "final.npz"))

@@ -185,6 +185,32 @@ def test_broyden_settle_agrees_with_c(agree_inputs, settler):
     assert np.all(eb.residual < 1e-2)
 
 
+def test_split_and_padded_batches_compile_one_shape(agree_inputs, mjx_batch):
+    """batch_sizes (16,) over 40 inputs: three calls of the one padded shape (a single compile), the
+    results in input order and equal to the one-call settle within the tolerance's reach."""
+    s = MjxSettler(batch_sizes=(16,))
+    assert [s.padded_size(b) for b in (1, 5, 16)] == [16, 16, 16]
+    eq, q = s.settle(agree_inputs[:40], return_qpos=True)
+    assert s._solve._cache_size() == 1
+    assert eq.tip.shape == (40, 3) and q.shape == (40, s.model.nq) and s.last_jacobians.shape == (1,)
+    ref = mjx_batch[0]
+    both = eq.converged & ref.converged[:40]
+    assert both.mean() >= 38 / 40
+    assert np.linalg.norm(eq.tip - ref.tip[:40], axis=-1)[both].max() < 5e-4
+    s.settle(agree_inputs[:3])  # a small call pads up to the one size: no new shape
+    assert s._solve._cache_size() == 1
+    menu = MjxSettler(batch_sizes=(256, 8, 256))
+    assert menu.batch_sizes == (8, 256)
+    assert [menu.padded_size(b) for b in (1, 8, 9, 256)] == [8, 8, 256, 256]
+    assert [MjxSettler().padded_size(b) for b in (1, 5, 33)] == [1, 8, 64]
+
+
+@pytest.mark.parametrize("sizes", [(), (0,), (16, 2.5), ("8",), (-8,), (True,)])
+def test_bad_batch_sizes_raise_at_construction(sizes):
+    with pytest.raises(ValueError, match="batch_sizes"):
+        MjxSettler(batch_sizes=sizes)
+
+
 @pytest.mark.parametrize("pool", [0, -3, 2.5, "8"])
 def test_bad_pool_raises_at_construction(pool):
     with pytest.raises((ValueError, TypeError), match="pool"):

@@ -17,12 +17,22 @@ def resolve_backend(backend: str = "auto") -> str:
     return backend
 
 
+# MJX on an accelerator: calls padded to 256 or 8,192 and split above, so a run compiles two shapes
+# (each costs 45-70 s on the H100); the GPU is latency-bound below a few thousand samples.
+ACCELERATOR_BATCHES = {"batch_sizes": (256, 8192)}
+
+
 def make_settler(backend: str = "auto", nthread: int | None = None, **kw):
-    """Return a settler for ``backend``. ``nthread`` applies to C MuJoCo only; other keywords go to the backend."""
+    """Return a settler for ``backend``. ``nthread`` applies to C MuJoCo only; other keywords go to the
+    backend (MJX on an accelerator defaults to :data:`ACCELERATOR_BATCHES`)."""
     backend = resolve_backend(backend)
     if backend == "mjx":
+        import jax
+
         from .mjx import MjxSettler
 
+        if jax.default_backend() != "cpu":
+            kw = {**ACCELERATOR_BATCHES, **kw}
         return MjxSettler(**kw)
     from .mujoco_c import MujocoSettler
 

@@ -222,6 +222,12 @@ class MjxSettler:
       pool: None (default): a call settles its whole (padded) batch in one loop, which runs until its
         slowest sample is done. An int: calls whose batch exceeds ``pool`` per device stream through
         ``pool`` slots per device instead (:meth:`solve_stream`).
+      batch_sizes: the padded shapes a call compiles for. None (default): a call's batch is padded
+        with mid-range pressures to the next power of two. A tuple of sizes (multiples of the device
+        count): padded to the smallest size that holds it; a batch above the largest is settled in
+        consecutive calls of the largest. Each new shape costs a compile (45-70 s on the H100 for this
+        model) while the GPU is latency-bound below a few thousand samples, so on an accelerator
+        :func:`~tensegrax.sim.make_settler` uses (256, 8192): a reproduction compiles two shapes, not seven.
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
@@ -232,7 +238,7 @@ class MjxSettler:
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
                  relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto",
-                 broyden: bool = False):
+                 broyden: bool = False, batch_sizes: tuple[int, ...] | None = None):
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
@@ -261,6 +267,14 @@ class MjxSettler:
         d = mujoco.MjData(m)
         mujoco.mj_resetDataKeyframe(m, d, 0)
         self.devices = list(devices) if devices is not None else jax.local_devices()
+        n_dev = len(self.devices)
+        if batch_sizes is not None:
+            sizes = tuple(batch_sizes)
+            if not sizes or any(isinstance(b, bool) or int(b) != b or b < 1 or b % n_dev for b in sizes):
+                raise ValueError(f"batch_sizes must be None or positive integers that are multiples of the "
+                                 f"{n_dev} devices; got {batch_sizes!r}")
+            batch_sizes = tuple(sorted({int(b) for b in sizes}))
+        self.batch_sizes = batch_sizes
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         if linalg == "auto":
             multi_cpu = len(self.devices) > 1 and self.devices[0].platform == "cpu"
@@ -549,26 +563,39 @@ class MjxSettler:
         """Whether a call with this padded batch goes through the work queue (more than ``pool`` per device)."""
         return self.pool is not None and padded_batch // len(self.devices) > self.pool
 
+    def padded_size(self, B: int) -> int:
+        """The batch a call of B inputs is padded to (B at most the largest of ``batch_sizes``)."""
+        if self.batch_sizes is not None:
+            return next(b for b in self.batch_sizes if b >= B)
+        n = len(self.devices)
+        return -(-max(int(2 ** np.ceil(np.log2(max(B, 1)))), n) // n) * n
+
     def settle(self, u, clip: bool = False, return_qpos: bool = False):
-        """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium` (numpy).
+        """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium` (numpy);
+        with ``return_qpos`` also the equilibrium qpos [B, nq].
 
         Validates u (shape, NaN, range; see :func:`validate_pressures`) before anything is compiled.
+        Batches above the largest of ``batch_sizes`` are settled that many at a time.
         """
         u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
+        cap = self.batch_sizes[-1] if self.batch_sizes is not None else u.shape[0]
+        parts = [self._settle_part(u[i:i + cap]) for i in range(0, u.shape[0], cap)]
+        self.last_jacobians = sum(p[2] for p in parts)  # re-linearisations per device in the last call
+        eq = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *(p[0] for p in parts))
+        eq = eq.replace(tip=eq.tip.astype(float), nodes=eq.nodes.astype(float),
+                        cylinder_length=eq.cylinder_length.astype(float), residual=eq.residual.astype(float))
+        if return_qpos:
+            return eq, np.concatenate([p[1] for p in parts]).astype(float)
+        return eq
+
+    def _settle_part(self, u: np.ndarray):
+        """One compiled call on validated u [B, 40]: (Equilibrium, qpos [B, nq], Jacobians per device)."""
         B = u.shape[0]
-        n = len(self.devices)
-        # Pad to a power of two (and a multiple of the device count) so a stream of odd batch sizes
-        # compiles a handful of shapes, not one per size; padding rows are mid-range pressures.
-        pad = max(int(2 ** np.ceil(np.log2(B))), n)
-        pad = -(-pad // n) * n - B
+        # Padding rows are mid-range pressures; a stream of odd batch sizes compiles a few shapes.
+        pad = self.padded_size(B) - B
         if pad:
             u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
         uj = jax.device_put(jnp.asarray(u, jnp.float32), self._in_sharding)
         eq, q, nj = (self._stream if self.streams(u.shape[0]) else self._solve)(uj)
-        self.last_jacobians = np.asarray(nj)  # re-linearisations per device in the last call
         eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
-        eq = eq.replace(tip=eq.tip.astype(float), nodes=eq.nodes.astype(float),
-                        cylinder_length=eq.cylinder_length.astype(float), residual=eq.residual.astype(float))
-        if return_qpos:
-            return eq, np.asarray(q)[:B].astype(float)
-        return eq
+        return eq, np.asarray(q)[:B], np.asarray(nj)
