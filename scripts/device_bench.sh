@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a lent device machine (see BENCHMARKS.md). The device image has jax+CUDA, flax and optax;
 # mujoco / mujoco-mjx come as cp312 wheels carried in .whl/. Results land in $OUT.
-#   JOBS="train settle conv al scale alrun reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
+#   JOBS="train train_flags settle conv al scale alrun reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
+# train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
 # reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
 # Measured on one H100 (2026-12-15): train ~35 s; settle BATCHES=8192,32768 RELIN=0.5,0.375 POOLS=0,8192
@@ -25,6 +26,8 @@ pack() { [ -d $REPRO ] && tar czf "$OUT/reproduce_paper.tgz" --exclude=ckpt --ex
 for job in ${JOBS:-train settle}; do
   case $job in
     train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
+    train_flags) XLA_FLAGS="${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
+              timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
               --c-samples "${C_SAMPLES:-2000}" --agree 64 --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
     conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \

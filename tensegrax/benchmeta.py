@@ -25,4 +25,4 @@ def run_meta() -> dict:
     dev = jax.devices()
     return {"date": datetime.date.today().isoformat(), "machine": platform.node(), "commit": commit,
             "jax": jax.__version__, "device": f"{len(dev)} x {dev[0].device_kind}", "cpu_cores": os.cpu_count(),
-            "cpu": platform.processor() or platform.machine()}
+            "cpu": platform.processor() or platform.machine(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
