@@ -3,7 +3,8 @@
     python scripts/bench_settle.py --batches 1024,8192,32768,131072 --c-samples 4000
 
 Prints a table and writes JSON (default runs/bench_settle.json). Every MJX row is timed on a second
-call with fresh random inputs (the first call compiles; compile time is reported separately).
+call with fresh random inputs; the first call, which compiles, settles the same shape of mid-range
+pressures (a few iterations), so ``first_call_s`` is ~ the compile time and a 128k row runs once.
 Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm).
 """
 from __future__ import annotations
@@ -91,7 +92,7 @@ def main():
         name = f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden)" if br else ")")
         try:
             t = time.perf_counter()
-            jax.block_until_ready(mj.settle(robot.sample_uniform(rng, B)).tip)
+            jax.block_until_ready(mj.settle(np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))).tip)
             compile_s = time.perf_counter() - t
             u = robot.sample_uniform(rng, B)
             t = time.perf_counter()
