@@ -29,6 +29,10 @@ class TrainConfig:
     unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
     A speed knob only: fewer loop iterations (on a GPU each one costs a device-to-host check of the
     loop condition) for a larger program; results agree up to float32 reassociation.
+    flat_optimizer: Adam on all parameters as one flat vector (``optax.flatten``): one fused moment
+    and parameter update a step instead of one per layer array (the step's XLA program on CPU: 216 ->
+    171 fusions); the same arithmetic, the same result (checked bit for bit on CPU). A speed knob
+    for the latency-bound minibatch step.
     """
 
     epochs: int = 500
@@ -36,6 +40,7 @@ class TrainConfig:
     learning_rate: float = 1e-3
     gamma: float = 1.0
     unroll: int = 1
+    flat_optimizer: bool = True
 
     def __post_init__(self):
         if (self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0
@@ -90,7 +95,8 @@ def make_dataset(u, y, mask=None, capacity: int | None = None, n_u: int | None =
 
 
 def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
-    return optax.adam(tc.learning_rate)
+    adam = optax.adam(tc.learning_rate)
+    return optax.flatten(adam) if tc.flat_optimizer else adam
 
 
 def init_opt_state(tc: TrainConfig, params):
