@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import pathlib
+import shlex
 import sys
 import time
 
@@ -201,7 +202,7 @@ def _reproduce(a) -> int:
     preset = _preset(a)
     rob, name = _robot(a)
     res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
-                             time_budget_s=_budget(a), traced=_traced(a))
+                             time_budget_s=_budget(a), traced=_traced(a), command=a.command)
     print((pathlib.Path(a.out) / "report.md").read_text())
     print(json.dumps({"out": a.out, "seconds": res["seconds"]}))
     return 0
@@ -253,6 +254,7 @@ def main(argv=None) -> int:
     em.add_argument("--seed", type=int, default=0)
     em.set_defaults(func=_emulate)
     a = ap.parse_args(argv)
+    a.command = "tensegrax " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
     return a.func(a)
 
 

@@ -271,11 +271,12 @@ def _fmt(v, nd=1):
 
 
 def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
-              time_budget_s: float | None = None, traced: bool | None = None) -> dict:
+              time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None) -> dict:
     """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
     trained from scratch alike, both evaluated (coverage, feedforward IK, null space); figures,
     ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``);
-    ``traced`` and ``time_budget_s`` go to :func:`run_active_learning`."""
+    ``traced`` and ``time_budget_s`` go to :func:`run_active_learning`; ``command`` (the command line
+    that ran it) goes into the report."""
     from . import assets, plots
     from . import geometry as geo
 
@@ -315,7 +316,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     targets, _, periph = evaluate.ik_targets(ref)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
-    res = {"preset": preset.name, "seed": seed, "robot": robot_name, "active_learning": al_sum,
+    res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}}
     sweeps = {}
@@ -394,6 +395,8 @@ def _report(r: dict) -> str:
     lines = [f"# tensegrax reproduce: preset `{r['preset']}`", "",
              f"{m.get('date', '')}, {m.get('device', '')}, jax {m.get('jax', '')}, commit {m.get('commit', '')}; "
              f"seed {r['seed']}, robot {r['robot']}; {r['seconds']} s in all.", "",
+             *([f"Command: `{r['command']}` (a rerun into the same folder resumes an interrupted run).", ""]
+               if r.get("command") else []),
              f"Active learning: {s['rounds']} rounds, {s['adopted']} points adopted "
              f"({_STOPPED.get(s.get('stopped'), 'stopped')}); reference reachable set "
              f"{r['reference']['n']} tips ({r['reference']['shell']} in the outer shell), voxels "

@@ -96,5 +96,6 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
     report = (out / "report.md").read_text()
     assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
+    assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
     for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png"):
         assert (out / f).stat().st_size > 10_000
