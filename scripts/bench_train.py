@@ -25,7 +25,7 @@ def main():
     ap.add_argument("--epochs", type=int, default=500)
     ap.add_argument("--batch-size", type=int, default=100)
     ap.add_argument("--unroll", default="1", help="comma list of minibatch-loop unroll factors")
-    ap.add_argument("--flat", default="1", help="comma list of 0/1: Adam per parameter array / on one flat "
+    ap.add_argument("--flat", default="0", help="comma list of 0/1: Adam per parameter array / on one flat "
                     "vector (TrainConfig.flat_optimizer)")
     ap.add_argument("--out", default="runs/bench_train.json")
     a = ap.parse_args()

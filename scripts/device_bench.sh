@@ -25,9 +25,9 @@ REPRO=runs/reproduce_paper
 pack() { [ -d $REPRO ] && tar czf "$OUT/reproduce_paper.tgz" --exclude=ckpt --exclude='*.npz' -C runs reproduce_paper; }
 for job in ${JOBS:-train settle}; do
   case $job in
-    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
+    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
     train_flags) XLA_FLAGS="${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
-              timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-1}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
+              timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
               --c-samples "${C_SAMPLES:-2000}" --agree 64 --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
     conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \

@@ -31,8 +31,9 @@ class TrainConfig:
     loop condition) for a larger program; results agree up to float32 reassociation.
     flat_optimizer: Adam on all parameters as one flat vector (``optax.flatten``): one fused moment
     and parameter update a step instead of one per layer array (the step's XLA program on CPU: 216 ->
-    171 fusions); the same arithmetic, the same result (checked bit for bit on CPU). A speed knob
-    for the latency-bound minibatch step.
+    171 fusions), for the launch-bound GPU step; the same arithmetic and result. Off by default: on
+    the 2-core CPU the step is ~20 % slower with it (5.0 -> 6.1 ms, the gradient concatenation and
+    the unflattening copy every step) and it is not yet measured on a GPU.
     """
 
     epochs: int = 500
@@ -40,7 +41,7 @@ class TrainConfig:
     learning_rate: float = 1e-3
     gamma: float = 1.0
     unroll: int = 1
-    flat_optimizer: bool = True
+    flat_optimizer: bool = False
 
     def __post_init__(self):
         if (self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0

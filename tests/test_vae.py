@@ -85,21 +85,21 @@ def test_unrolled_minibatch_loop_trains_the_same(small_train):
         train.TrainConfig(unroll=0)
 
 def test_flat_optimizer_trains_the_same(small_train):
-    """Adam on one flat vector (the default) and per parameter array: the same parameters and losses."""
+    """Adam on one flat vector and per parameter array (the default): the same parameters and losses."""
     tc, fn = small_train
-    assert tc.flat_optimizer
+    assert not tc.flat_optimizer
     p, u, y = _params(n=50)
     d = train.make_dataset(u, y, capacity=80)
-    tree = train.TrainConfig(epochs=tc.epochs, batch_size=tc.batch_size, flat_optimizer=False)
+    flat = train.TrainConfig(epochs=tc.epochs, batch_size=tc.batch_size, flat_optimizer=True)
     k = jax.random.PRNGKey(3)
     p1, _, m1 = fn(p, train.init_opt_state(tc, p), d, k)
-    p2, o2, m2 = jax.jit(train.make_train_fn(CFG, tree))(p, train.init_opt_state(tree, p), d, k)
+    p2, _, m2 = jax.jit(train.make_train_fn(CFG, flat))(p, train.init_opt_state(flat, p), d, k)
     for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(m1["loss"]), np.asarray(m2["loss"]), rtol=1e-5)
     # the flat state holds one moment vector of all parameters
     n_params = sum(x.size for x in jax.tree_util.tree_leaves(p["net"]))
-    assert {x.size for x in jax.tree_util.tree_leaves(train.init_opt_state(tc, p)) if x.ndim} == {n_params}
+    assert {x.size for x in jax.tree_util.tree_leaves(train.init_opt_state(flat, p)) if x.ndim} == {n_params}
 
 
 def test_bad_data_is_refused_before_compiling():
