@@ -6,7 +6,7 @@
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
 # reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
 # Measured on one H100 (2026-12-15): train ~35 s; settle BATCHES=8192,32768 RELIN=0.5,0.375 POOLS=0,8192
-# made 4 MJX rows (~45-70 s compile each) before its 420 s limit;
+# made 4 MJX rows (first calls 41-70 s, ~35 s of it compile) before its 420 s limit;
 # conv ~40 s; al (paper preset) spends ~100 s on D0 + model 0, and its traced round's first compile
 # did not finish in the ~190 s left of a 300 s limit: give al a call of its own (AL_MODE=host times
 # the host round, whose settle is the already-compiled collect function).

@@ -18,7 +18,7 @@ def resolve_backend(backend: str = "auto") -> str:
 
 
 # MJX on an accelerator: calls padded to 256 or 8,192 and split above, so a run compiles two shapes
-# (each costs 45-70 s on the H100); the GPU is latency-bound below a few thousand samples.
+# (each compiles in ~35 s on the H100); the GPU is latency-bound below a few thousand samples.
 ACCELERATOR_BATCHES = {"batch_sizes": (256, 8192)}
 
 

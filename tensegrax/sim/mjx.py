@@ -225,7 +225,7 @@ class MjxSettler:
       batch_sizes: the padded shapes a call compiles for. None (default): a call's batch is padded
         with mid-range pressures to the next power of two. A tuple of sizes (multiples of the device
         count): padded to the smallest size that holds it; a batch above the largest is settled in
-        consecutive calls of the largest. Each new shape costs a compile (45-70 s on the H100 for this
+        consecutive calls of the largest. Each new shape costs a compile (~35 s on the H100 for this
         model) while the GPU is latency-bound below a few thousand samples, so on an accelerator
         :func:`~tensegrax.sim.make_settler` uses (256, 8192): a reproduction compiles two shapes, not seven.
       devices: devices to shard the batch over (default: all local devices of the default backend).
