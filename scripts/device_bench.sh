@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a lent device machine (see BENCHMARKS.md). The device image has jax+CUDA, flax and optax;
 # mujoco / mujoco-mjx come as cp312 wheels carried in .whl/. Results land in $OUT.
-#   JOBS="train train_flags settle conv al scale alrun reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
+#   JOBS="train train_flags settle conv al compile scale alrun reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
+# compile: the traced round's compile time vs its parts' (scripts/bench_compile.py).
 # train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
 # reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
@@ -34,6 +35,7 @@ for job in ${JOBS:-train settle}; do
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx --rounds-mode "${AL_MODE:-auto}" \
               --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
+    compile) timeout ${COMPILE_TIMEOUT:-400} python3 scripts/bench_compile.py --out "$OUT/bench_compile_gpu.json" 2>&1 | quiet ;;
     scale) timeout ${SCALE_TIMEOUT:-500} python3 scripts/bench_scale.py --per-device "${PER_DEVICE:-32768}" \
               --out "$OUT/bench_scale_gpu.json" 2>&1 | quiet ;;
     alrun) timeout ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx --quiet \
