@@ -97,12 +97,17 @@ def test_c_reference_jacobian_is_affine_in_pressure(settler):
     assert np.abs(0.5 * (A + A.T) - Ka).max() < 1e-3 * np.abs(Ka).max()
 
 
+def assert_agrees_with_c(eq, ec, rows=slice(None)):
+    """The issue's agreement bounds on ``rows``: tips within 1 mm, nodes within 2 mm of C MuJoCo."""
+    assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[rows].max() < 1e-3
+    assert np.linalg.norm(eq.nodes - ec.nodes, axis=-1)[rows].max() < 2e-3
+
+
 def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, settler, agree_inputs):
     eq, _ = mjx_batch
     ec = settler.settle(agree_inputs)
     assert eq.converged.all() and ec.converged.all()
-    assert np.linalg.norm(eq.tip - ec.tip, axis=-1).max() < 1e-3
-    assert np.linalg.norm(eq.nodes - ec.nodes, axis=-1).max() < 2e-3
+    assert_agrees_with_c(eq, ec)
     assert np.all(eq.residual < 1e-2)
 
 
@@ -139,8 +144,7 @@ def test_streamed_settle_keeps_input_order_agrees_with_c_and_compiles_once(agree
     ec = settler.settle(agree_inputs)
     both = eq.converged & ec.converged
     assert both.mean() >= 62 / 64
-    assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
-    assert np.linalg.norm(eq.nodes - ec.nodes, axis=-1)[both].max() < 2e-3
+    assert_agrees_with_c(eq, ec, both)
     assert np.all(eq.residual[eq.converged] < 1e-2) and eq.iterations.max() <= s.max_iter
     assert np.all(eq.iterations[~eq.converged] == s.max_iter)  # flagged only after the whole budget
     n = s._stream._cache_size()
@@ -180,8 +184,7 @@ def test_broyden_settle_agrees_with_c(agree_inputs, settler):
     eb = MjxSettler(broyden=True, relin_frac=0.25).settle(u)
     ec = settler.settle(u)
     assert eb.converged.all() and ec.converged.all()
-    assert np.linalg.norm(eb.tip - ec.tip, axis=-1).max() < 1e-3
-    assert np.linalg.norm(eb.nodes - ec.nodes, axis=-1).max() < 2e-3
+    assert_agrees_with_c(eb, ec)
     assert np.all(eb.residual < 1e-2)
 
 
