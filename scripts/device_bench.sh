@@ -17,6 +17,17 @@ export PYTHONUNBUFFERED=1 OUT=${OUT:-runs}
 # XLA's persistent cache in an ignored folder: a later call on the still-warm machine skips the compiles
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
 mkdir -p "$OUT"
+# Posture renders (Fig. 6) need EGL: the image has none, so the GL loaders may travel as .debs in .gl/
+# (see .library/device/README). MUJOCO_GL=egl is exported only if a test render works with it; with
+# it set and no libEGL, `import mujoco` itself raises.
+if ls .gl/*.deb >/dev/null 2>&1; then
+  for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+  v=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+  [ -f $v ] && export __EGL_VENDOR_LIBRARY_FILENAMES=${__EGL_VENDOR_LIBRARY_FILENAMES:-$v}
+  if MUJOCO_GL=egl python3 -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>'); mujoco.Renderer(m, 8, 8).render()" 2>"$OUT/egl_check.txt"; then
+    export MUJOCO_GL=egl; echo "MUJOCO_GL=egl (test render ok)"
+  else echo "EGL test render failed (see egl_check.txt): posture figures fall back to wireframes"; fi
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/nvidia_smi.txt"
 python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"
 quiet() { grep -v "^W0000\|^I0000\|warp"; }
