@@ -1,8 +1,8 @@
 """Figures of the paper's experiments (matplotlib, Agg; PNG) and posture renders (MuJoCo offscreen).
 
-Posture renders use ``mujoco.Renderer`` (set ``MUJOCO_GL=egl`` or ``osmesa`` on a headless machine);
-where no OpenGL context can be made they fall back to a matplotlib wireframe of the same equilibria,
-and say so in the figure title.
+Posture renders use ``mujoco.Renderer``: with ``MUJOCO_GL`` set, in this process; otherwise EGL, then
+OSMesa, are tried in a subprocess (mujoco fixes its GL backend at import). Where no OpenGL context can
+be made they fall back to a matplotlib wireframe of the same equilibria, and say so in the figure title.
 """
 from __future__ import annotations
 
@@ -92,37 +92,81 @@ def _wireframe(nodes_list, titles, path, note):
     plt.close(fig)
 
 
+def render_images(xml: str, qpos, size=(480, 360)) -> np.ndarray:
+    """MuJoCo offscreen renders of the model at each qpos [V, nq]; [V, H, W, 3] uint8.
+
+    Uses whatever OpenGL backend ``MUJOCO_GL`` named when mujoco was first imported in this process.
+    """
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    cam = mujoco.MjvCamera()
+    cam.lookat[:] = (0.0, 0.0, 0.7)
+    cam.distance, cam.elevation, cam.azimuth = 1.9, -5.0, 120.0
+    imgs = []
+    with mujoco.Renderer(m, size[1], size[0]) as r:
+        for q in np.asarray(qpos):
+            d.qpos[:] = q
+            mujoco.mj_forward(m, d)
+            r.update_scene(d, camera=cam)
+            imgs.append(r.render().copy())
+    return np.stack(imgs)
+
+
+def _render_in_subprocess(xml: str, qpos, size, backend: str, timeout_s: float = 120.0):
+    """render_images in a fresh Python with MUJOCO_GL=backend (the backend is fixed at mujoco's import,
+    so trying another one needs another process). Returns the images or None if that backend fails."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = pathlib.Path(tmp, "in.npz"), pathlib.Path(tmp, "out.npy")
+        np.savez(src, xml=np.array(xml), qpos=np.asarray(qpos), size=np.asarray(size))
+        code = ("import sys, numpy as np; from tensegrax.plots import render_images; a = np.load(sys.argv[1]); "
+                "np.save(sys.argv[2], render_images(str(a['xml']), a['qpos'], tuple(int(v) for v in a['size'])))")
+        env = {**os.environ, "MUJOCO_GL": backend}
+        try:
+            r = subprocess.run([sys.executable, "-c", code, str(src), str(dst)], env=env, capture_output=True,
+                               timeout=timeout_s)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return np.load(dst) if r.returncode == 0 and dst.exists() else None
+
+
 def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
     """Render equilibria (qpos [V, nq], nodes [V, 40, 3] for the fallback) side by side into one PNG.
 
-    Returns "mujoco" or "wireframe" (which renderer made the picture).
+    With ``MUJOCO_GL`` set, renders in this process with that backend; otherwise tries EGL, then
+    OSMesa, each in a subprocess, and falls back to a matplotlib wireframe of the same equilibria.
+    Returns which renderer made the picture: "mujoco (<backend>)" or "wireframe".
     """
-    path = pathlib.Path(path)
-    try:
-        import mujoco
+    import os
 
-        m = mujoco.MjModel.from_xml_string(xml)
-        d = mujoco.MjData(m)
-        cam = mujoco.MjvCamera()
-        cam.lookat[:] = (0.0, 0.0, 0.7)
-        cam.distance, cam.elevation, cam.azimuth = 1.9, -5.0, 120.0
-        imgs = []
-        with mujoco.Renderer(m, size[1], size[0]) as r:
-            for q in qpos:
-                d.qpos[:] = q
-                mujoco.mj_forward(m, d)
-                r.update_scene(d, camera=cam)
-                imgs.append(r.render().copy())
-        plt = _plt()
-        fig, ax = plt.subplots(1, len(imgs), figsize=(2.6 * len(imgs), 3.2))
-        for a, im, t in zip(np.atleast_1d(ax), imgs, titles):
-            a.imshow(im)
-            a.set_title(t, fontsize=9)
-            a.axis("off")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        return "mujoco"
-    except Exception as e:  # noqa: BLE001 - no OpenGL context here: draw the same equilibria as lines
-        _wireframe(nodes, titles, path, f"matplotlib wireframe (MuJoCo renderer unavailable: {type(e).__name__})")
+    path = pathlib.Path(path)
+    imgs, why = None, "no OpenGL backend worked"
+    chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if chosen:
+        try:
+            imgs = render_images(xml, qpos, size)
+        except Exception as e:  # noqa: BLE001 - no OpenGL context with this backend: draw lines instead
+            why = f"MUJOCO_GL={chosen}: {type(e).__name__}"
+    else:
+        for chosen in ("egl", "osmesa"):
+            if (imgs := _render_in_subprocess(xml, qpos, size, chosen)) is not None:
+                break
+    if imgs is None:
+        _wireframe(nodes, titles, path, f"matplotlib wireframe (MuJoCo renderer unavailable: {why})")
         return "wireframe"
+    plt = _plt()
+    fig, ax = plt.subplots(1, len(imgs), figsize=(2.6 * len(imgs), 3.2))
+    for a, im, t in zip(np.atleast_1d(ax), imgs, titles):
+        a.imshow(im)
+        a.set_title(t, fontsize=9)
+        a.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return f"mujoco ({chosen})"

@@ -99,3 +99,27 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
     for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png"):
         assert (out / f).stat().st_size > 10_000
+
+
+def test_posture_figure_renders_with_mujoco_or_says_wireframe(tmp_path, monkeypatch):
+    """Fig. 6: without MUJOCO_GL the renderer tries EGL then OSMesa in a subprocess; a backend that
+    works gives real (non-blank) images, and with none the figure is a wireframe and says so."""
+    import mujoco
+
+    from tensegrax import assets, plots
+
+    xml = assets.model_xml()
+    m = mujoco.MjModel.from_xml_string(xml)
+    qpos = np.stack([m.qpos0, m.qpos0])
+    nodes = np.zeros((2, 40, 3))
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    imgs = plots._render_in_subprocess(xml, qpos, (64, 48), "egl")
+    if imgs is not None:
+        assert imgs.shape == (2, 48, 64, 3) and imgs.dtype == np.uint8 and imgs.std() > 1.0
+    how = plots.postures(xml, qpos, nodes, ["a", "b"], tmp_path / "p.png", size=(64, 48))
+    assert how in ("mujoco (egl)", "mujoco (osmesa)", "wireframe") and (tmp_path / "p.png").stat().st_size > 0
+    assert (how == "mujoco (egl)") == (imgs is not None)
+
+    monkeypatch.setattr(plots, "_render_in_subprocess", lambda *a, **k: None)
+    assert plots.postures(xml, qpos, nodes, ["a", "b"], tmp_path / "w.png") == "wireframe"
+    assert (tmp_path / "w.png").stat().st_size > 0
