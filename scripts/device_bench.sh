@@ -34,7 +34,11 @@ quiet() { grep -v "^W0000\|^I0000\|warp"; }
 # The paper reproduction lives in an ignored folder, so a later call on the still-warm machine resumes
 # it; each call packs what it has (no checkpoints, no datasets) into $OUT (at most 8 files come back).
 REPRO=runs/reproduce_paper
-pack() { [ -d $REPRO ] && tar czf "$OUT/reproduce_paper.tgz" --exclude=ckpt --exclude='*.npz' -C runs reproduce_paper; }
+pack() { [ -d $REPRO ] && tar czf /tmp/pack.tgz --exclude=ckpt --exclude='*.npz' -C runs reproduce_paper \
+           && mv -f /tmp/pack.tgz "$OUT/reproduce_paper.tgz"; }
+# Also every 60 s while the call runs: a command killed at the device's limit still returns what it had.
+(while sleep 60; do pack; done) & PACKER=$!
+trap 'kill $PACKER 2>/dev/null' EXIT
 for job in ${JOBS:-train settle}; do
   case $job in
     train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
