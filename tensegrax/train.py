@@ -26,14 +26,17 @@ from . import vae
 class TrainConfig:
     """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7).
 
-    unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
-    A speed knob only: fewer loop iterations (on a GPU each one costs a device-to-host check of the
-    loop condition) for a larger program; results agree up to float32 reassociation.
-    flat_optimizer: Adam on all parameters as one flat vector (``optax.flatten``): one fused moment
-    and parameter update a step instead of one per layer array (the step's XLA program on CPU: 216 ->
-    171 fusions), for the launch-bound GPU step; the same arithmetic and result. Off by default: on
-    the 2-core CPU the step is ~20 % slower with it (5.0 -> 6.1 ms, the gradient concatenation and
-    the unflattening copy every step) and it is not yet measured on a GPU.
+    clip_norm: each minibatch's gradient is clipped to this global norm before Adam (None: no clip).
+    Active learning needs it. The acquisition seeks points where the model is unsure, and on the
+    paper preset those lie far outside the data (tip z down to 0.77 m against 0.98-1.23 m in D_0, 16
+    standard deviations of the normalised z); a minibatch holding one has a gradient ~10^3-10^4 x a
+    typical one, so unclipped these minibatches set Adam's moments and the fine-tune chases them:
+    the CPU run of the paper preset diverged from round 3 on (KL of z 0.004 -> 767, loss 25 ->
+    1.7e4, then the acquisition proposing points of a broken model). Typical gradient norms there are
+    200-1,600 (growing as the sigmas shrink), so 1.0 normalises every minibatch and each one counts
+    alike: the same fine-tune on the round-21 dataset stays at loss 24.4-24.8 (unclipped: 609 after
+    5 epochs); model 0 after 60 epochs is unchanged (loss 25.2 vs 25.1). On the toy arm (150 epochs)
+    the clip costs a little: forward error 0.023 vs 0.019 m.
     """
 
     epochs: int = 500
@@ -42,10 +45,12 @@ class TrainConfig:
     gamma: float = 1.0
     unroll: int = 1
     flat_optimizer: bool = False
+    clip_norm: float | None = 1.0
 
     def __post_init__(self):
         if (self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0
-                or int(self.unroll) != self.unroll or self.unroll < 1):
+                or int(self.unroll) != self.unroll or self.unroll < 1
+                or (self.clip_norm is not None and not self.clip_norm > 0)):
             raise ValueError(f"invalid training config {self}")
 
 
@@ -97,6 +102,8 @@ def make_dataset(u, y, mask=None, capacity: int | None = None, n_u: int | None =
 
 def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
     adam = optax.adam(tc.learning_rate)
+    if tc.clip_norm is not None:
+        adam = optax.chain(optax.clip_by_global_norm(tc.clip_norm), adam)
     return optax.flatten(adam) if tc.flat_optimizer else adam
 
 

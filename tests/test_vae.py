@@ -102,6 +102,33 @@ def test_flat_optimizer_trains_the_same(small_train):
     assert {x.size for x in jax.tree_util.tree_leaves(train.init_opt_state(flat, p)) if x.ndim} == {n_params}
 
 
+def test_gradient_clipping_keeps_outlier_batches_from_taking_over():
+    """Fine-tuning after convergence (200 typical steps), then every third minibatch holds a point far
+    outside the data (gradient 10^3 x larger, another direction). Unclipped, Adam's moments follow the
+    outlier batches and the clean direction nearly stops; with the default global-norm clip each
+    minibatch counts alike."""
+    rng = np.random.default_rng(0)
+    g = jnp.asarray(rng.normal(size=1000) * 10.0, jnp.float32)  # norm ~300, as measured on the paper preset
+    d = jnp.asarray(rng.normal(size=1000) * 1e4, jnp.float32)
+    moved = {}
+    for clip in (1.0, None):
+        opt = train.make_optimizer(train.TrainConfig(clip_norm=clip))
+        p = {"w": jnp.zeros(1000)}
+        s = opt.init(p)
+        for _ in range(200):
+            _, s = opt.update({"w": g}, s, p)
+        total = jnp.zeros(1000)
+        for i in range(300):
+            up, s = opt.update({"w": d if i % 3 == 0 else g}, s, p)
+            total = total - up["w"]
+        moved[clip] = (float(total @ g / jnp.linalg.norm(g)), float(total @ d / jnp.linalg.norm(d)))
+    assert train.TrainConfig().clip_norm == 1.0
+    (clean_c, out_c), (clean_n, out_n) = moved[1.0], moved[None]
+    assert out_n > 5 * clean_n and clean_c > 5 * clean_n and clean_c > out_c, moved  # measured: 0.61/7.2 vs 5.2/4.2
+    with pytest.raises(ValueError):
+        train.TrainConfig(clip_norm=0.0)
+
+
 def test_bad_data_is_refused_before_compiling():
     u, y = toy.sample(np.random.default_rng(0), 10)
     y[3, 1] = np.nan
@@ -144,7 +171,8 @@ def test_toy_arm_forward_inverse_and_null_space(toy_model):
         vae.inverse(CFG, p, jnp.asarray(yt, jnp.float32), z)[0], float), *toy.BOUNDS)) - yt, axis=1).mean()
     blind = np.linalg.norm(toy.fk(toy.sample(np.random.default_rng(5), 500)[0]) - yt, axis=1).mean()
     _, _, mz, _ = vae.encode(CFG, p, jnp.asarray(ut, jnp.float32))
-    # measured (seed 0): forward 0.019 m, inverse with the encoder's z 0.14 m, with sampled z* 0.20 m,
+    # measured (seed 0, clip_norm 1.0): forward 0.023 m, inverse with the encoder's z 0.15 m (unclipped:
+    # 0.019 / 0.14 m; sampled z*: 0.20 m unclipped),
     # y-blind baseline (random joints) ~1.3 m. z* ignores which null coordinates a given y allows,
     # hence the gap to the encoder's z.
     assert resim(mz) < 0.2 and resim(mz) < 0.2 * blind
