@@ -8,6 +8,17 @@ sigma_u from decoding (mu_y, mu_z) deterministically, as the paper does. Per-dim
 reduced to a scalar by the mean over dimensions in normalised units (u scaled to [-1, 1] by the
 control bounds, y by the dataset std, z is already unit-scaled), so no dimension dominates by its
 physical unit.
+
+The three terms still differ in size and spread by orders of magnitude, and in which points they
+favour. Paper preset, model 0 on 8,000 points of D_0 (CPU run): mean sigma_y 0.0115 (std 0.0053,
+correlation with the tip's distance from the axis +0.85: the forward model is unsure at the
+periphery), sigma_z 0.993 (std 0.0026: collapsed units sit at 1), sigma_u 0.561 (std 0.0079,
+correlation -0.77: the inverse is least determined at the centre, where many pressure sets reach one
+tip). With K = 1 each, F's variation is sigma_u's, F correlates -0.31 with the radius, and the rounds
+replaced peripheral points by central ones (tip radius p90 0.345 -> 0.315 m over 45 rounds). The paper
+gives no K values; ``relative=True`` (default) makes the K's weights of *relative* uncertainty:
+each term is divided by its mean over D_0 under model 0 (:func:`calibrate`, once per run), so a term
+counts by its relative spread (sigma_y's 46 % against 1.4 % and 0.3 %).
 """
 from __future__ import annotations
 
@@ -34,14 +45,43 @@ class AcqConfig:
     init_std: float = 0.5  # normalised units
     min_std: float = 0.02
     a: float = 0.3  # acceptance distance, normalised control space (Euclidean)
+    relative: bool = True  # divide each term by its mean over D_0 under model 0 (see calibrate)
+    scale_y: float = 1.0  # the divisors, set by calibrate
+    scale_z: float = 1.0
+    scale_u: float = 1.0
 
 
-def acquisition(cfg: vae.VAEConfig, params, u, ac: AcqConfig):
-    """F(u) [B] for u [B, n] MPa (eq. 9), sigmas averaged over dimensions in normalised units."""
+def sigma_terms(cfg: vae.VAEConfig, params, u):
+    """(sigma_y, sigma_z, sigma_u), each [B], for u [B, n] MPa: per-dimension sigmas averaged in
+    normalised units; sigma_u from decoding (mu_y, mu_z)."""
     un = vae.norm_u(params, u)
     my, sy, mz, sz = vae.encode_n(cfg, params, un)
     _, su = vae.decode_n(cfg, params, my, mz)
-    return ac.Ky * sy.mean(-1) + ac.Kz * sz.mean(-1) + ac.Ku * su.mean(-1)
+    return sy.mean(-1), sz.mean(-1), su.mean(-1)
+
+
+def acquisition(cfg: vae.VAEConfig, params, u, ac: AcqConfig):
+    """F(u) [B] for u [B, n] MPa (eq. 9): sum of K * sigma / scale over the three terms."""
+    sy, sz, su = sigma_terms(cfg, params, u)
+    return ac.Ky * sy / ac.scale_y + ac.Kz * sz / ac.scale_z + ac.Ku * su / ac.scale_u
+
+
+def calibrate(cfg: vae.VAEConfig, params, u, mask, ac: AcqConfig, chunk: int = 8192) -> AcqConfig:
+    """``ac`` with scale_y/z/u = the mean of each sigma term over the valid rows of u [N, n] MPa
+    (mask [N]) under ``params``; unchanged if ``ac.relative`` is False. Host-side, once per run."""
+    if not ac.relative:
+        return ac
+    import numpy as np
+
+    f = jax.jit(lambda x: sigma_terms(cfg, params, x))
+    u, mask = np.asarray(u), np.asarray(mask, bool)
+    if not mask.any():
+        raise ValueError("calibrate needs at least one valid row")
+    parts = [np.stack([np.asarray(t) for t in f(jnp.asarray(u[i:i + chunk]))], 1) for i in range(0, len(u), chunk)]
+    means = np.concatenate(parts)[mask].mean(0)
+    if not np.all(np.isfinite(means) & (means > 0)):
+        raise ValueError(f"sigma means are not finite and positive: {means}")
+    return dataclasses.replace(ac, scale_y=float(means[0]), scale_z=float(means[1]), scale_u=float(means[2]))
 
 
 def cem(key, f, lo, hi, ac: AcqConfig, L: int, per_population: bool = False):

@@ -214,6 +214,15 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         if progress:
             print(f"resuming {out} after round {step}")
 
+    # eq. 9's weights relative to model 0's mean sigmas on D_0 (acq.calibrate), fixed for the run:
+    # computed once at round 0 and read back on resume
+    scales_path = out / "acq_scales.json"
+    if scales_path.exists():
+        ac = dataclasses.replace(ac, **json.loads(scales_path.read_text()))
+    else:  # round 0 (or an interrupted round 0): state holds model 0 and D_0
+        ac = acq.calibrate(cfg, state.params, state.data.u, state.data.mask, ac)
+        scales_path.write_text(json.dumps({k: getattr(ac, k) for k in ("scale_y", "scale_z", "scale_u")}))
+
     fn = getattr(robot, "traceable", None) if traced is not False else None
     if fn is not None:
         step_fn = jax.jit(active.make_al_step(cfg, tc, ac, al, fn))
@@ -259,6 +268,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),
             "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum()),
             "mode": "traced" if fn is not None else "host", "stopped": stopped,
+            "acq_scales": [ac.scale_y, ac.scale_z, ac.scale_u],
             **{k: round(v, 2) for k, v in phases.items()}}
 
 

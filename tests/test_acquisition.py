@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from tensegrax import acquisition as acq
 from tensegrax import toy, vae
@@ -61,3 +62,23 @@ def test_acquisition_shape_and_weights():
     _, sy, _, sz = vae.encode_n(cfg, p, vae.norm_u(p, uj))
     np.testing.assert_allclose(np.asarray(Fy), np.asarray(sy.mean(-1)), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(Fz), np.asarray(sz.mean(-1)), rtol=1e-5)
+
+
+def test_calibrate_divides_each_term_by_its_mean_over_the_valid_rows():
+    cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
+    u, y = toy.sample(np.random.default_rng(0), 40)
+    p = vae.init(cfg, jax.random.PRNGKey(0), toy.BOUNDS, y)
+    uj = jnp.asarray(u, jnp.float32)
+    mask = np.arange(40) < 30
+    u_pad = np.asarray(u).copy()
+    u_pad[30:] = 0.0  # padding rows must not enter the means
+    ac = acq.calibrate(cfg, p, u_pad, mask, acq.AcqConfig(), chunk=16)  # three chunks, the last partial
+    sy, sz, su = (np.asarray(t) for t in acq.sigma_terms(cfg, p, uj))
+    np.testing.assert_allclose([ac.scale_y, ac.scale_z, ac.scale_u],
+                               [sy[:30].mean(), sz[:30].mean(), su[:30].mean()], rtol=1e-5)
+    F = np.asarray(acq.acquisition(cfg, p, uj, ac))
+    np.testing.assert_allclose(F, sy / ac.scale_y + sz / ac.scale_z + su / ac.scale_u, rtol=1e-5)
+    np.testing.assert_allclose(F[:30].mean(), 3.0, rtol=1e-5)  # each relative term averages 1 on D_0
+    assert acq.calibrate(cfg, p, u, mask, acq.AcqConfig(relative=False)) == acq.AcqConfig(relative=False)
+    with pytest.raises(ValueError, match="valid row"):
+        acq.calibrate(cfg, p, u, np.zeros(40, bool), acq.AcqConfig())
