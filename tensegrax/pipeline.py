@@ -221,7 +221,9 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         ac = dataclasses.replace(ac, **json.loads(scales_path.read_text()))
     else:  # round 0 (or an interrupted round 0): state holds model 0 and D_0
         ac = acq.calibrate(cfg, state.params, state.data.u, state.data.mask, ac)
-        scales_path.write_text(json.dumps({k: getattr(ac, k) for k in ("scale_y", "scale_z", "scale_u")}))
+        tmp = scales_path.with_suffix(".json.tmp")  # atomic: a kill here leaves no half-written file
+        tmp.write_text(json.dumps({k: getattr(ac, k) for k in ("scale_y", "scale_z", "scale_u")}))
+        tmp.replace(scales_path)
 
     fn = getattr(robot, "traceable", None) if traced is not False else None
     if fn is not None:

@@ -26,6 +26,14 @@ from . import vae
 class TrainConfig:
     """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7).
 
+    unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
+    A speed knob only: fewer loop iterations (on a GPU each one costs a device-to-host check of the
+    loop condition) for a larger program; results agree up to float32 reassociation.
+    flat_optimizer: Adam on all parameters as one flat vector (``optax.flatten``): one fused moment
+    and parameter update a step instead of one per layer array (the step's XLA program on CPU: 216 ->
+    171 fusions), for the launch-bound GPU step; the same arithmetic and result. Off by default: on
+    the 2-core CPU the step is ~20 % slower with it (5.0 -> 6.1 ms, the gradient concatenation and
+    the unflattening copy every step) and it is not yet measured on a GPU.
     clip_norm: each minibatch's gradient is clipped to this global norm before Adam (None: no clip).
     Active learning needs it. The acquisition seeks points where the model is unsure, and on the
     paper preset those lie far outside the data (tip z down to 0.77 m against 0.98-1.23 m in D_0, 16
