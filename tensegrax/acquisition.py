@@ -10,7 +10,8 @@ control bounds, y by the dataset std, z is already unit-scaled), so no dimension
 physical unit.
 
 The three terms still differ in size and spread by orders of magnitude, and in which points they
-favour. Paper preset, model 0 on 8,000 points of D_0 (CPU run): mean sigma_y 0.0115 (std 0.0053,
+favour. Paper preset, 8,000 points of D_0 under the model of round 45 of a CPU run with K = 1
+(model 0's means, from a later run's calibration: 0.0107, 0.999, 0.557): mean sigma_y 0.0115 (std 0.0053,
 correlation with the tip's distance from the axis +0.85: the forward model is unsure at the
 periphery), sigma_z 0.993 (std 0.0026: collapsed units sit at 1), sigma_u 0.561 (std 0.0079,
 correlation -0.77: the inverse is least determined at the centre, where many pressure sets reach one
