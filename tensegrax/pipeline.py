@@ -59,7 +59,10 @@ PRESETS = {
         name="small", n_initial=600, initial_epochs=100, max_rounds=6, adopt_total=10 ** 9,
         vae=vae.VAEConfig(hidden=(256, 128, 64)),
         train=train.TrainConfig(epochs=100, batch_size=100),
-        acq=acq.AcqConfig(populations=16, samples=64, elites=8, iterations=6, a=0.5),
+        # Raw sigmas (relative=False) here: at this size they reach the outer shell and relative
+        # weights do not (300 points, 3 rounds, CPU, seed 0: active shell coverage 0.014 raw vs 0.0
+        # relative; random D0 0.0); at the paper's size it is the other way round (acquisition.py).
+        acq=acq.AcqConfig(populations=16, samples=64, elites=8, iterations=6, a=0.5, relative=False),
         al=active.ALConfig(new_per_round=48, cem_budget=3, candidates=64, epochs_per_round=10),
         ref_random=400, ref_azimuths=16, ref_amplitudes=4, ik_samples=16),
     # The paper (section IV): 40,000 initial points, 500 epochs at batch 100, ~170 new points a round
