@@ -62,6 +62,7 @@ def main():
         out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))  # a run cut short keeps its rows
     total = sum(r["compile_s"] for r in rows[:-1])
     print(f"{'sum of the parts':<40} {total:>9.1f}")
+    out.write_text(json.dumps({"meta": meta, "rows": rows, "sum_of_parts_s": total}, indent=2))
 
 
 if __name__ == "__main__":

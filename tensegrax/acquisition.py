@@ -27,6 +27,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import vae
 
@@ -72,8 +73,6 @@ def calibrate(cfg: vae.VAEConfig, params, u, mask, ac: AcqConfig, chunk: int = 8
     (mask [N]) under ``params``; unchanged if ``ac.relative`` is False. Host-side, once per run."""
     if not ac.relative:
         return ac
-    import numpy as np
-
     f = jax.jit(lambda x: sigma_terms(cfg, params, x))
     u, mask = np.asarray(u), np.asarray(mask, bool)
     if not mask.any():

@@ -116,7 +116,7 @@ def render_images(xml: str, qpos, size=(480, 360)) -> np.ndarray:
 
 def _render_in_subprocess(xml: str, qpos, size, backend: str, timeout_s: float = 120.0):
     """render_images in a fresh Python with MUJOCO_GL=backend (the backend is fixed at mujoco's import,
-    so trying another one needs another process). Returns the images or None if that backend fails."""
+    so trying another one needs another process). Returns (images, None) or (None, why it failed)."""
     import os
     import subprocess
     import sys
@@ -131,9 +131,12 @@ def _render_in_subprocess(xml: str, qpos, size, backend: str, timeout_s: float =
         try:
             r = subprocess.run([sys.executable, "-c", code, str(src), str(dst)], env=env, capture_output=True,
                                timeout=timeout_s)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return np.load(dst) if r.returncode == 0 and dst.exists() else None
+        except (OSError, subprocess.TimeoutExpired) as e:
+            return None, f"{backend}: {type(e).__name__}"
+        if r.returncode == 0 and dst.exists():
+            return np.load(dst), None
+        last = (r.stderr.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
+        return None, f"{backend}: {last[:120]}"
 
 
 def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
@@ -146,7 +149,7 @@ def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
     import os
 
     path = pathlib.Path(path)
-    imgs, why = None, "no OpenGL backend worked"
+    imgs, why = None, ""
     chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
     if chosen:
         try:
@@ -154,9 +157,13 @@ def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
         except Exception as e:  # noqa: BLE001 - no OpenGL context with this backend: draw lines instead
             why = f"MUJOCO_GL={chosen}: {type(e).__name__}"
     else:
+        whys = []
         for chosen in ("egl", "osmesa"):
-            if (imgs := _render_in_subprocess(xml, qpos, size, chosen)) is not None:
+            imgs, w = _render_in_subprocess(xml, qpos, size, chosen)
+            if imgs is not None:
                 break
+            whys.append(w)
+        why = "; ".join(whys)
     if imgs is None:
         _wireframe(nodes, titles, path, f"matplotlib wireframe (MuJoCo renderer unavailable: {why})")
         return "wireframe"

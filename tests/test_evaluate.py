@@ -113,13 +113,14 @@ def test_posture_figure_renders_with_mujoco_or_says_wireframe(tmp_path, monkeypa
     qpos = np.stack([m.qpos0, m.qpos0])
     nodes = np.zeros((2, 40, 3))
     monkeypatch.delenv("MUJOCO_GL", raising=False)
-    imgs = plots._render_in_subprocess(xml, qpos, (64, 48), "egl")
+    imgs, why = plots._render_in_subprocess(xml, qpos, (64, 48), "egl")
+    assert (imgs is None) != (why is None)
     if imgs is not None:
         assert imgs.shape == (2, 48, 64, 3) and imgs.dtype == np.uint8 and imgs.std() > 1.0
     how = plots.postures(xml, qpos, nodes, ["a", "b"], tmp_path / "p.png", size=(64, 48))
     assert how in ("mujoco (egl)", "mujoco (osmesa)", "wireframe") and (tmp_path / "p.png").stat().st_size > 0
     assert (how == "mujoco (egl)") == (imgs is not None)
 
-    monkeypatch.setattr(plots, "_render_in_subprocess", lambda *a, **k: None)
+    monkeypatch.setattr(plots, "_render_in_subprocess", lambda *a, **k: (None, "test: no backend"))
     assert plots.postures(xml, qpos, nodes, ["a", "b"], tmp_path / "w.png") == "wireframe"
     assert (tmp_path / "w.png").stat().st_size > 0
