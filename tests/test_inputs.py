@@ -40,6 +40,17 @@ def test_out_of_range_names_row_and_channel_or_clips(settler):
     np.testing.assert_array_equal(validate_pressures(u, LO, HI, clip=True)[1, 5], 0.6)
 
 
+def test_float32_bounds_are_the_bounds(settler):
+    """Pressures from float32 arrays (the learner's dtype) sit up to 2.4e-8 MPa past 0.6: still in range."""
+    u = np.where(np.arange(40) % 2 == 0, HI, LO)[None].astype(np.float32)
+    assert (u.astype(float) > HI).any()
+    out = validate_pressures(u, LO, HI)
+    assert np.all(out >= LO) and np.all(out <= HI) and np.abs(out - u).max() < 1e-7
+    assert settler.settle(u).converged.shape == (1,)
+    with pytest.raises(ValueError, match="actuator range"):
+        validate_pressures(HI[None] + 2e-6, LO, HI)  # beyond the 1 Pa tolerance it is out of range
+
+
 def test_sample_uniform_rejects_nonpositive():
     with pytest.raises(ValueError):
         robot.sample_uniform(np.random.default_rng(0), 0)

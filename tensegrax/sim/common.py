@@ -42,11 +42,17 @@ def actuator_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.nd
     return np.full(geo.N_CYL, lo, float), np.full(geo.N_CYL, hi, float)
 
 
+#: How far outside [lo, hi] a pressure may lie and still count as the bound [MPa] (1 Pa; float32 rounding).
+RANGE_TOL = 1e-6
+
+
 def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) -> np.ndarray:
     """Check a pressure batch; returns float64 [B, 40] (a single [40] vector becomes [1, 40]).
 
     Raises ValueError naming the offending rows/channels for a wrong shape, NaN/inf, or values outside
-    [lo, hi]; with ``clip=True`` out-of-range values are clipped instead (NaN/inf still raise).
+    [lo, hi]; with ``clip=True`` out-of-range values are clipped instead (NaN/inf still raise). Values
+    within ``RANGE_TOL`` (1 Pa) outside a bound count as on it and are clipped onto it: a float32 bound
+    (0.6 as float32 is 0.6 + 2.4e-8) is the bound, not an error.
     """
     u = np.asarray(u, dtype=float)
     if u.ndim == 1:
@@ -59,7 +65,7 @@ def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) ->
     if bad.any():
         rows, cols = np.nonzero(bad)
         raise ValueError(f"non-finite pressures at (row, channel) {_pairs(rows, cols)}")
-    out = (u < lo - 1e-12) | (u > hi + 1e-12)
+    out = (u < lo - RANGE_TOL) | (u > hi + RANGE_TOL)
     if out.any():
         if clip:
             return np.clip(u, lo, hi)
@@ -68,7 +74,7 @@ def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) ->
             f"pressures outside the actuator range at (row, channel) {_pairs(rows, cols)}; "
             f"range per channel is [{lo.min():g}, {hi.max():g}] MPa (pass clip=True to clip)"
         )
-    return u
+    return np.clip(u, lo, hi)
 
 
 def _pairs(rows, cols, n: int = 8) -> str:
