@@ -151,7 +151,8 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
     """Decode, settle, compare (section V-B). inverse_fn(targets [T, 3], key) -> u [T, S, 40] MPa.
 
     Decoded pressures are clipped to the control box (the valves' range). Per target: the mean reached
-    tip over the S settled samples, its error per axis and as a norm [mm], the mean per-sample error [mm].
+    tip over the S settled samples, its error per axis and as a norm [mm], the mean per-sample error [mm],
+    and the fraction of settled samples whose struts interpenetrate (``Equilibrium.clearance`` < 0).
     """
     targets = np.asarray(targets, float)
     u = np.asarray(inverse_fn(targets, key), float)
@@ -165,9 +166,27 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
         mean_tip = np.nanmean(np.where(ok[..., None], tip, np.nan), axis=1)
     err = 1e3 * (mean_tip - targets)
     per_sample = 1e3 * np.linalg.norm(tip - targets[:, None], axis=-1)
-    return {"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
+    touch = (np.asarray(eq.clearance) < 0).reshape(T, S) & ok
+    return {"interference_fraction": touch.sum(1) / np.maximum(ok.sum(1), 1),"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
             "sample_error_mm": np.nanmean(np.where(ok, per_sample, np.nan), axis=1),
             "settled_fraction": ok.mean(axis=1), "u": u}
+
+
+def strut_interference(settler, u, rng, n: int = 512) -> dict:
+    """Re-settle a sample of n rows of u [N, 40] MPa and report how often two struts interpenetrate.
+
+    The model has no strut contact (``Equilibrium.clearance``): the fraction of equilibria with a negative
+    clearance says how much of a dataset lies where the real tower's struts would press on each other.
+    Returns n, fraction (of the settled sample) and the clearance's 1st / 50th percentiles [mm].
+    """
+    u = np.asarray(u, float)
+    idx = rng.choice(len(u), size=min(n, len(u)), replace=False)
+    eq = settler.settle(u[idx])
+    c = np.asarray(eq.clearance)[np.asarray(eq.converged)]
+    if c.size == 0:
+        return {"n": 0, "fraction": float("nan"), "clearance_p1_mm": float("nan"), "clearance_p50_mm": float("nan")}
+    return {"n": int(c.size), "fraction": float(np.mean(c < 0)),
+            "clearance_p1_mm": float(1e3 * np.percentile(c, 1)), "clearance_p50_mm": float(1e3 * np.median(c))}
 
 
 # ------------------------------------------------------------------------------ null space (Figs. 6, 7)

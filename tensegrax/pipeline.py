@@ -355,6 +355,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             "centre_z_error_mm": float(np.nanmean(np.abs(e[~periph, 2]))),
             "sample_error_mm": float(np.nanmean(ik["sample_error_mm"])),
             "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
+            "ik_interference_fraction": float(np.mean(ik["interference_fraction"])),
+            "data_interference": evaluate.strut_interference(settler, u, np.random.default_rng(seed + 13)),
             "error_xyz_mm": e.tolist(), "error_mm": ik["error_mm"].tolist(),
             "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
             "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]),
@@ -403,6 +405,9 @@ def _report(r: dict) -> str:
         ("coverage of reference voxels", None, None, a["coverage"], b["coverage"]),
         ("coverage of outer-shell voxels", None, None, a["coverage_shell"], b["coverage_shell"]),
         ("tip radius, 90th percentile [m]", None, None, a["radius_p90_m"], b["radius_p90_m"]),
+        ("training tips with struts interpenetrating (of 512 re-settled)", None, None,
+         a["data_interference"]["fraction"], b["data_interference"]["fraction"]),
+        ("IK postures with struts interpenetrating", None, None, a["ik_interference_fraction"], b["ik_interference_fraction"]),
         ("null-space sweep: tip drift [mm]", None, None, a["sweep"]["tip_drift_mm"], b["sweep"]["tip_drift_mm"]),
         ("null-space sweep: mid-body motion [mm]", None, None, a["sweep"]["posture_change_mm"], b["sweep"]["posture_change_mm"]),
     ]
@@ -424,5 +429,8 @@ def _report(r: dict) -> str:
         lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | {_fmt(oa, nd)} | {_fmt(ob, nd)} |")
     lines += ["", "Figures: [tip clouds](fig4_tip_clouds.png), [IK errors](fig5_ik_errors.png), "
               f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png). "
-              "All numbers: `results.json`.", ""]
+              "All numbers: `results.json`.", "",
+              "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
+              "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
+              "other (README, \"Strut clearance\").", ""]
     return "\n".join(lines)

@@ -109,6 +109,7 @@ def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, settler, agree_inpu
     assert eq.converged.all() and ec.converged.all()
     assert_agrees_with_c(eq, ec)
     assert np.all(eq.residual < 1e-2)
+    assert np.abs(eq.clearance - ec.clearance).max() < 2e-3  # a function of the nodes, computed by each backend
 
 
 def test_compiles_once_per_batch_shape(mjx_settler, mjx_batch):

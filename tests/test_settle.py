@@ -1,7 +1,9 @@
 import mujoco
 import numpy as np
 
+from tensegrax import geometry as geo
 from tensegrax import robot
+from tensegrax.sim.common import STRUT_PAIRS, segment_distance
 
 
 def _tilt_deg(tip):
@@ -28,6 +30,35 @@ def test_stands_at_mid_pressure(settler):
     assert np.all(d.ten_length[40:] > m.tendon_lengthspring[40:, 1])  # all cables taut
     L = eq.cylinder_length[0]
     assert np.all(L > m.tendon_range[:40, 0] + 1e-3) and np.all(L < m.tendon_range[:40, 1] - 1e-3)
+
+
+def test_segment_distance_is_exact():
+    """Closed-form segment distance: known cases, and never above a dense sampling of the two segments."""
+    e = np.eye(3)
+    # crossing perpendicular segments 0.1 apart; parallel overlapping; end point to interior
+    assert np.isclose(segment_distance(-e[0], e[0], -e[1] + 0.1 * e[2], e[1] + 0.1 * e[2]), 0.1)
+    assert np.isclose(segment_distance(0 * e[0], e[0], 0.2 * e[1], e[0] + 0.2 * e[1]), 0.2)
+    assert np.isclose(segment_distance(0 * e[0], e[0], 2 * e[0] + e[1], 3 * e[0] + e[1]), np.sqrt(2))
+    P = np.random.default_rng(1).normal(size=(4, 500, 3))
+    t = np.linspace(0, 1, 301)[:, None]
+    a, b = P[0][:, None] + t * (P[1] - P[0])[:, None], P[2][:, None] + t * (P[3] - P[2])[:, None]
+    sampled = np.linalg.norm(a[:, :, None] - b[:, None], axis=-1).min(axis=(1, 2))
+    d = segment_distance(*P)
+    assert np.all(d <= sampled + 1e-12) and np.all(sampled - d < 5e-3)
+
+
+def test_struts_clear_each_other_at_mid_pressure(settler, random_batch):
+    """The design pose keeps every non-adjacent strut pair apart; random inputs mostly do (the model has no
+    strut contact, so the clearance is reported, not enforced: README, "Strut clearance")."""
+    lo, hi = robot.paper_bounds()
+    eq = settler.settle((lo + hi) / 2)
+    nd = eq.nodes[0]
+    S = geo.build_topology().struts[STRUT_PAIRS]
+    gaps = [segment_distance(nd[a0], nd[a1], nd[b0], nd[b1]) for (a0, a1), (b0, b1) in S]
+    assert np.isclose(eq.clearance[0], min(gaps) - 2 * settler.strut_radius)
+    assert eq.clearance[0] > 0.003
+    _, eqr = random_batch
+    assert np.median(eqr.clearance) > 0
 
 
 def test_random_inputs_converge_within_stroke(settler, random_batch):
@@ -85,3 +116,17 @@ def test_dynamics_hold_a_newton_equilibrium(settler):
     for _ in range(400):
         mujoco.mj_step(m, d)
     assert np.abs(d.site_xpos[settler.site_ids] - eq.nodes[0]).max() < 1e-5
+
+
+def test_strut_interference_counts_interpenetrating_equilibria(settler, formfound, topo):
+    """The coordinated bends of the periphery press struts into each other (the model has no strut
+    contact); the mid pose does not: a 6 + 2 mix reports 2/8 interpenetrating."""
+    from tensegrax import evaluate
+
+    lo, hi = robot.paper_bounds()
+    u = np.concatenate([np.repeat(((lo + hi) / 2)[None], 6, 0), _coordinated(formfound, topo)[:2]])
+    eq = settler.settle(u)
+    assert np.all(eq.clearance[:6] > 0) and np.all(eq.clearance[6:] < 0)
+    r = evaluate.strut_interference(settler, u, np.random.default_rng(0), n=64)
+    assert r["n"] == 8 and r["fraction"] == 2 / 8
+    assert np.isclose(r["clearance_p50_mm"], 1e3 * eq.clearance[0])

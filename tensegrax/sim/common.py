@@ -10,6 +10,53 @@ from .. import geometry as geo
 TOP_NODES = tuple(range(36, 40))
 
 
+def _strut_pairs() -> np.ndarray:
+    s = geo.build_topology().struts
+    return np.array([(a, b) for a in range(len(s)) for b in range(a + 1, len(s)) if not set(s[a]) & set(s[b])])
+
+
+#: Strut pairs [P, 2] that share no node: the pairs whose bodies could touch (the model has no contact).
+STRUT_PAIRS = _strut_pairs()
+
+
+def segment_distance(p1, q1, p2, q2, xp=np):
+    """Exact distance [...] between segments p1-q1 and p2-q2 (points [..., 3]; numpy or jax.numpy as xp).
+
+    Clamped closest points of the two lines (Ericson, Real-Time Collision Detection, 5.1.9); segments of
+    nonzero length.
+    """
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e = (d1 * d1).sum(-1), (d2 * d2).sum(-1)
+    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
+    den = a * e - b * b
+    par = den <= 1e-12 * a * e  # parallel: any s; take s = 0
+    s = xp.where(par, 0.0, xp.clip((b * f - c * e) / xp.where(par, 1.0, den), 0.0, 1.0))
+    t_raw = (b * s + f) / e
+    s = xp.where(t_raw < 0, xp.clip(-c / a, 0.0, 1.0), xp.where(t_raw > 1, xp.clip((b - c) / a, 0.0, 1.0), s))
+    t = xp.clip(t_raw, 0.0, 1.0)
+    gap = p1 + s[..., None] * d1 - p2 - t[..., None] * d2
+    return xp.sqrt((gap * gap).sum(-1))
+
+
+def strut_radius_of(model) -> float:
+    """Strut capsule radius [m] of a compiled MjModel (its geom "g00")."""
+    import mujoco
+
+    return float(model.geom_size[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "g00"), 0])
+
+
+def strut_clearance(nodes, strut_radius: float, xp=np):
+    """Surface gap [...] m between the two closest struts of nodes [..., 40, 3] (capsules of strut_radius).
+
+    Negative: two struts interpenetrate. Neither backend models strut contact, so an equilibrium with a
+    negative clearance is one the real tower would reach only with its struts pressing on each other.
+    """
+    s = geo.build_topology().struts[STRUT_PAIRS]  # [P, 2 struts, 2 ends] node indices
+    end = lambda k, j: nodes[..., s[:, k, j], :]  # noqa: E731  [..., P, 3]
+    d = segment_distance(end(0, 0), end(0, 1), end(1, 0), end(1, 1), xp=xp)
+    return d.min(-1) - 2.0 * strut_radius
+
+
 def tip_of(nodes):
     """Task-space point y [..., 3] m: centroid of the top-ring nodes of nodes [..., 40, 3] (numpy or jax)."""
     return nodes[..., list(TOP_NODES), :].mean(axis=-2)
@@ -25,6 +72,8 @@ class Equilibrium:
     converged: [B] bool; the residual is below tolerance and the equilibrium is stable.
     residual: [B] max |generalised force| at the returned state, N or N m.
     iterations: [B] solver iterations (Newton steps or integration steps, by backend).
+    clearance: [B] m, surface gap between the two closest struts (:func:`strut_clearance`; negative:
+      they interpenetrate, which the model, having no strut contact, does not resist).
     """
 
     tip: np.ndarray
@@ -33,6 +82,7 @@ class Equilibrium:
     converged: np.ndarray
     residual: np.ndarray
     iterations: np.ndarray
+    clearance: np.ndarray
 
 
 def actuator_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -43,7 +43,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from .. import assets
 from .. import geometry as geo
-from .common import Equilibrium, tip_of, validate_pressures
+from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -256,6 +256,7 @@ class MjxSettler:
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         m = self.model
+        self.strut_radius = strut_radius_of(m)
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
         self.layout = _Layout(m)
         self.mx = mjx.put_model(m)
@@ -453,7 +454,8 @@ class MjxSettler:
             stable = jnp.ones(q.shape[0], bool)
         nodes, cyl = jax.vmap(self.nodes)(q)
         return Equilibrium(tip=tip_of(nodes), nodes=nodes, cylinder_length=cyl,
-                           converged=(rmax < self.tol) & stable, residual=rmax, iterations=it)
+                           converged=(rmax < self.tol) & stable, residual=rmax, iterations=it,
+                           clearance=strut_clearance(nodes, self.strut_radius, xp=jnp))
 
     def _solve_batch(self, const: _Const, u: jax.Array):
         n_slots = self._n_slots(u.shape[0])

@@ -22,7 +22,7 @@ import scipy.linalg
 
 from .. import assets
 from .. import geometry as geo
-from .common import Equilibrium, tip_of, validate_pressures
+from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures
 
 
 class MujocoSettler:
@@ -42,6 +42,7 @@ class MujocoSettler:
         self.nthread = nthread or os.cpu_count() or 1
         self.tol, self.max_iter, self.max_step = tol, max_iter, max_step
         m = self.model
+        self.strut_radius = strut_radius_of(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         d = mujoco.MjData(m)
@@ -184,6 +185,7 @@ class MujocoSettler:
             converged=np.array([o[2] for o in outs]),
             residual=np.array([o[3] for o in outs]),
             iterations=np.array([o[4] for o in outs]),
+            clearance=strut_clearance(nodes, self.strut_radius),
         )
         if return_qpos:
             return eq, np.stack([o[5] for o in outs])
