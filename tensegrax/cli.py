@@ -21,10 +21,17 @@ def _collect(a) -> int:
     if a.n <= 0:
         raise SystemExit(f"--n must be positive, got {a.n}")
     xml = assets.model_xml()
-    settler = make_settler(a.backend, nthread=a.threads)
+    if a.strut_contact:
+        xml = assets.with_strut_contact(xml)
+    try:
+        settler = make_settler(a.backend, nthread=a.threads, xml=xml)
+    except ValueError as e:
+        if a.strut_contact:
+            raise SystemExit(f"--strut-contact: {e}")
+        raise
     rng = np.random.default_rng(a.seed)
     u = robot.sample_uniform(rng, a.n)
-    config = {"command": "collect", "n": a.n, "seed": a.seed, "backend": a.backend,
+    config = {"command": "collect", "n": a.n, "seed": a.seed, "backend": a.backend, "strut_contact": a.strut_contact,
               "sampling": "uniform, paper layer ranges", "chunk": a.chunk}
     mh = assets.model_hash(xml)
     partial = a.out + ".partial.npz"
@@ -105,7 +112,15 @@ def _robot(a):
     from . import robot
 
     if a.robot == "sim":
-        return robot.SimRobot(backend=a.backend), f"sim:{a.backend}"
+        if not a.strut_contact:
+            return robot.SimRobot(backend=a.backend), f"sim:{a.backend}"
+        from . import assets
+
+        xml = assets.with_strut_contact(assets.model_xml())
+        try:
+            return robot.SimRobot(backend=a.backend, xml=xml), f"sim:{a.backend}+strut-contact"
+        except ValueError as e:
+            raise SystemExit(f"--strut-contact: {e}")
     if a.robot == "hardware":
         try:
             from .hw import config as hwc
@@ -120,6 +135,8 @@ def _robot(a):
 def _add_robot_args(p):
     p.add_argument("--robot", default="sim", choices=["sim", "hardware"])
     p.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"], help="simulator backend")
+    p.add_argument("--strut-contact", action="store_true",
+                   help="sim: struts collide with each other (C MuJoCo only; README, 'Strut clearance')")
     p.add_argument("--hw-config", default=None, help="hardware TOML (default: the packaged default.toml)")
     p.add_argument("--arm", action="store_true", help="hardware: allow sending commands (nothing is sent without it)")
     p.add_argument("--domain", type=int, default=None, help="DDS domain (default: config, then ROS_DOMAIN_ID)")
@@ -218,6 +235,7 @@ def main(argv=None) -> int:
     c.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"],
                    help="auto: MJX on an accelerator, C MuJoCo on CPU")
     c.add_argument("--threads", type=int, default=None)
+    c.add_argument("--strut-contact", action="store_true", help="struts collide with each other (C MuJoCo only)")
     c.add_argument("--chunk", type=int, default=64)
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_collect)

@@ -45,6 +45,14 @@ def test_collect_resumes_from_partial(tmp_path, monkeypatch):
         np.testing.assert_array_equal(a[k], b[k])
 
 
+def test_collect_with_strut_contact(tmp_path):
+    out = tmp_path / "c.npz"
+    assert cli.main(["collect", "--n", "2", "--out", str(out), "--backend", "mujoco", "--strut-contact", "--quiet"]) == 0
+    assert data.load_dataset(out)["config"]["strut_contact"] is True
+    with pytest.raises(SystemExit, match="strut-contact.*C MuJoCo only"):
+        cli.main(["collect", "--n", "2", "--out", str(tmp_path / "m.npz"), "--backend", "mjx", "--strut-contact"])
+
+
 def test_load_rejects_foreign_files(tmp_path):
     p = tmp_path / "x.npz"
     np.savez(p, a=np.zeros(3))

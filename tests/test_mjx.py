@@ -227,6 +227,13 @@ def test_bad_relin_frac_raises_at_construction(frac):
         MjxSettler(relin_frac=frac)
 
 
+def test_contact_model_is_refused_at_construction():
+    from tensegrax import assets
+
+    with pytest.raises(ValueError, match="no contact term"):
+        MjxSettler(xml=assets.with_strut_contact(assets.model_xml()))
+
+
 def test_backend_choice():
     assert resolve_backend("auto") == ("mujoco" if jax.default_backend() == "cpu" else "mjx")
     with pytest.raises(ValueError, match="unknown backend"):

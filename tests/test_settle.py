@@ -1,5 +1,6 @@
 import mujoco
 import numpy as np
+import pytest
 
 from tensegrax import geometry as geo
 from tensegrax import robot
@@ -130,3 +131,27 @@ def test_strut_interference_counts_interpenetrating_equilibria(settler, formfoun
     r = evaluate.strut_interference(settler, u, np.random.default_rng(0), n=64)
     assert r["n"] == 8 and r["fraction"] == 2 / 8
     assert np.isclose(r["clearance_p50_mm"], 1e3 * eq.clearance[0])
+
+
+def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, formfound, topo):
+    """With the contact variant of the asset the coordinated bends converge with the struts touching,
+    not passing through each other; the mid pose (clear by 5 mm) does not change."""
+    from tensegrax import assets
+    from tensegrax.sim.mujoco_c import MujocoSettler
+
+    sc = MujocoSettler(xml=assets.with_strut_contact(assets.model_xml()), nthread=2)
+    lo, hi = robot.paper_bounds()
+    u = np.concatenate([((lo + hi) / 2)[None], _coordinated(formfound, topo)[:3]])
+    free, touch = settler.settle(u), sc.settle(u)
+    assert touch.converged.all()
+    assert np.all(free.clearance[1:] < -0.003) and np.all(touch.clearance > -0.001)
+    assert np.linalg.norm(touch.tip[0] - free.tip[0]) < 1e-5
+    shift = np.linalg.norm(touch.tip[1:] - free.tip[1:], axis=1)
+    assert np.all(shift > 1e-3)  # contact forces move the bent tip
+
+
+def test_strut_contact_rejects_other_models():
+    from tensegrax import assets
+
+    with pytest.raises(ValueError, match="not the tensegrity asset"):
+        assets.with_strut_contact("<mujoco/>")
