@@ -257,8 +257,6 @@ class MjxSettler:
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         m = self.model
         self.strut_radius = strut_radius_of(m)
-        from .. import assets
-
         if assets.has_contact(m):
             raise ValueError("the MJX settle has no contact term; strut contact (assets.with_strut_contact) "
                              "is C MuJoCo only (backend='mujoco')")
