@@ -1,6 +1,7 @@
 """CPU cost of the C-MuJoCo Newton settle per converged random equilibrium (one core).
 
-Prints a table and writes JSON (default runs/bench_settle_cpu.json).
+Prints a table and writes JSON (default runs/bench_settle_cpu.json). ``--strut-contact`` also times the
+contact variant of the model (``assets.with_strut_contact``) on the same inputs in the same run.
 """
 import os
 
@@ -14,7 +15,7 @@ import time
 
 import numpy as np
 
-from tensegrax import robot
+from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
 from tensegrax.sim.mujoco_c import MujocoSettler
 
@@ -24,25 +25,33 @@ def main():
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle_cpu.json")
+    ap.add_argument("--strut-contact", action="store_true", help="also time the strut-contact model")
     a = ap.parse_args()
-    s = MujocoSettler(nthread=1)
     u = robot.sample_uniform(np.random.default_rng(a.seed), a.n)
-    s.settle(u[:2])  # warm-up
-    c0, w0 = time.process_time(), time.perf_counter()
-    eq = s.settle(u)
-    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
-    nconv = int(eq.converged.sum())
-    row = {
-        **run_meta(), "n": a.n, "converged": nconv,
-        "cpu_ms_per_converged_eq": 1e3 * cpu / max(nconv, 1), "wall_ms_per_eq": 1e3 * wall / a.n,
-        "newton_iterations_mean": float(eq.iterations.mean()), "newton_iterations_max": int(eq.iterations.max()),
-    }
-    print(f"{'n':>6} {'converged':>9} {'cpu ms/eq':>10} {'wall ms/eq':>10} {'iters mean':>10} {'iters max':>9}")
-    print(f"{a.n:>6} {nconv:>9} {row['cpu_ms_per_converged_eq']:>10.1f} {row['wall_ms_per_eq']:>10.1f} "
-          f"{row['newton_iterations_mean']:>10.1f} {row['newton_iterations_max']:>9}")
+    xml = assets.model_xml()
+    models = [("contact-free", xml)] + ([("strut contact", assets.with_strut_contact(xml))] if a.strut_contact else [])
+    rows = []
+    print(f"{'model':>14} {'n':>6} {'converged':>9} {'cpu ms/eq':>10} {'wall ms/eq':>10} {'iters mean':>10} {'iters max':>9}")
+    for name, x in models:
+        s = MujocoSettler(xml=x, nthread=1)
+        s.settle(u[:2])  # warm-up
+        c0, w0 = time.process_time(), time.perf_counter()
+        eq = s.settle(u)
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        nconv = int(eq.converged.sum())
+        row = {
+            "model": name, "n": a.n, "converged": nconv,
+            "cpu_ms_per_converged_eq": 1e3 * cpu / max(nconv, 1), "wall_ms_per_eq": 1e3 * wall / a.n,
+            "newton_iterations_mean": float(eq.iterations.mean()), "newton_iterations_max": int(eq.iterations.max()),
+            "clearance_negative_fraction": float(np.mean(eq.clearance[eq.converged] < 0)),
+        }
+        rows.append(row)
+        print(f"{name:>14} {a.n:>6} {nconv:>9} {row['cpu_ms_per_converged_eq']:>10.1f} {row['wall_ms_per_eq']:>10.1f} "
+              f"{row['newton_iterations_mean']:>10.1f} {row['newton_iterations_max']:>9}")
+    # the first model's row at top level (the JSON layout of earlier runs), every row under "models"
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(row, indent=2))
+    out.write_text(json.dumps({**run_meta(), **rows[0], "models": rows}, indent=2))
 
 
 if __name__ == "__main__":

@@ -263,6 +263,7 @@ def main(argv=None) -> int:
                        "figures and report.md")
     _add_experiment_args(r, "runs/reproduce")
     r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
+    r.add_argument("--strut-contact", action="store_true", help="struts collide with each other (C MuJoCo only)")
     r.set_defaults(robot="sim")
     r.set_defaults(func=_reproduce)
     em = sub.add_parser("emulate", help="serve the simulated tower behind the hardware's DDS topics (until SIGINT)")

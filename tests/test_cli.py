@@ -51,6 +51,9 @@ def test_collect_with_strut_contact(tmp_path):
     assert data.load_dataset(out)["config"]["strut_contact"] is True
     with pytest.raises(SystemExit, match="strut-contact.*C MuJoCo only"):
         cli.main(["collect", "--n", "2", "--out", str(tmp_path / "m.npz"), "--backend", "mjx", "--strut-contact"])
+    for cmd in ("reproduce", "active-learn"):  # refused before any work
+        with pytest.raises(SystemExit, match="strut-contact.*C MuJoCo only"):
+            cli.main([cmd, "--backend", "mjx", "--strut-contact", "--out", str(tmp_path / cmd)])
 
 
 def test_load_rejects_foreign_files(tmp_path):
