@@ -297,6 +297,9 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    from .benchmeta import run_meta
+
+    meta = run_meta()  # at the start: the commit whose code this process runs, not HEAD at the end
     t0 = time.time()
     timing = {}
 
@@ -381,9 +384,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     say("done")
     res["timing"] = timing
     res["seconds"] = round(time.time() - t0, 1)
-    from .benchmeta import run_meta
-
-    res["meta"] = run_meta()
+    res["meta"] = meta
     (out / "results.json").write_text(json.dumps(res, indent=1))
     (out / "report.md").write_text(_report(res))
     return res
