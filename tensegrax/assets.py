@@ -32,8 +32,6 @@ def load_model(path: str | pathlib.Path | None = None):
     return mujoco.MjModel.from_xml_string(model_xml(path))
 
 
-
-
 _STRUT_GEOM = re.compile(r'(<geom name="g\d\d" type="capsule")')
 
 

@@ -167,9 +167,10 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
     err = 1e3 * (mean_tip - targets)
     per_sample = 1e3 * np.linalg.norm(tip - targets[:, None], axis=-1)
     touch = (np.asarray(eq.clearance) < 0).reshape(T, S) & ok
-    return {"interference_fraction": touch.sum(1) / np.maximum(ok.sum(1), 1),"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
+    return {"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
             "sample_error_mm": np.nanmean(np.where(ok, per_sample, np.nan), axis=1),
-            "settled_fraction": ok.mean(axis=1), "u": u}
+            "settled_fraction": ok.mean(axis=1), "interference_fraction": touch.sum(1) / np.maximum(ok.sum(1), 1),
+            "u": u}
 
 
 def strut_interference(settler, u, rng, n: int = 512) -> dict:

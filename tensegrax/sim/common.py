@@ -17,6 +17,7 @@ def _strut_pairs() -> np.ndarray:
 
 #: Strut pairs [P, 2] that share no node: the pairs whose bodies could touch (the model has no contact).
 STRUT_PAIRS = _strut_pairs()
+_PAIR_ENDS = geo.build_topology().struts[STRUT_PAIRS]  # [P, 2 struts, 2 ends] node indices
 
 
 def segment_distance(p1, q1, p2, q2, xp=np):
@@ -51,8 +52,7 @@ def strut_clearance(nodes, strut_radius: float, xp=np):
     Negative: two struts interpenetrate. Neither backend models strut contact, so an equilibrium with a
     negative clearance is one the real tower would reach only with its struts pressing on each other.
     """
-    s = geo.build_topology().struts[STRUT_PAIRS]  # [P, 2 struts, 2 ends] node indices
-    end = lambda k, j: nodes[..., s[:, k, j], :]  # noqa: E731  [..., P, 3]
+    end = lambda k, j: nodes[..., _PAIR_ENDS[:, k, j], :]  # noqa: E731  [..., P, 3]
     d = segment_distance(end(0, 0), end(0, 1), end(1, 0), end(1, 1), xp=xp)
     return d.min(-1) - 2.0 * strut_radius
 
