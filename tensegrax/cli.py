@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -12,6 +13,25 @@ import time
 import numpy as np
 
 
+def _sim_xml(a) -> str:
+    """The simulated tower's MJCF: the committed asset, with strut contact under --strut-contact."""
+    from . import assets
+
+    xml = assets.model_xml()
+    return assets.with_strut_contact(xml) if a.strut_contact else xml
+
+
+@contextlib.contextmanager
+def _contact_errors(a):
+    """A backend's refusal of the contact model (MJX) as a command-line error."""
+    try:
+        yield
+    except ValueError as e:
+        if a.strut_contact:
+            raise SystemExit(f"--strut-contact: {e}")
+        raise
+
+
 def _collect(a) -> int:
     from tqdm import tqdm
 
@@ -20,15 +40,9 @@ def _collect(a) -> int:
 
     if a.n <= 0:
         raise SystemExit(f"--n must be positive, got {a.n}")
-    xml = assets.model_xml()
-    if a.strut_contact:
-        xml = assets.with_strut_contact(xml)
-    try:
+    xml = _sim_xml(a)
+    with _contact_errors(a):
         settler = make_settler(a.backend, nthread=a.threads, xml=xml)
-    except ValueError as e:
-        if a.strut_contact:
-            raise SystemExit(f"--strut-contact: {e}")
-        raise
     rng = np.random.default_rng(a.seed)
     u = robot.sample_uniform(rng, a.n)
     config = {"command": "collect", "n": a.n, "seed": a.seed, "backend": a.backend, "strut_contact": a.strut_contact,
@@ -112,15 +126,9 @@ def _robot(a):
     from . import robot
 
     if a.robot == "sim":
-        if not a.strut_contact:
-            return robot.SimRobot(backend=a.backend), f"sim:{a.backend}"
-        from . import assets
-
-        xml = assets.with_strut_contact(assets.model_xml())
-        try:
-            return robot.SimRobot(backend=a.backend, xml=xml), f"sim:{a.backend}+strut-contact"
-        except ValueError as e:
-            raise SystemExit(f"--strut-contact: {e}")
+        with _contact_errors(a):
+            rob = robot.SimRobot(backend=a.backend, xml=_sim_xml(a))
+        return rob, f"sim:{a.backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
         try:
             from .hw import config as hwc

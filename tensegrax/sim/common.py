@@ -10,14 +10,11 @@ from .. import geometry as geo
 TOP_NODES = tuple(range(36, 40))
 
 
-def _strut_pairs() -> np.ndarray:
-    s = geo.build_topology().struts
-    return np.array([(a, b) for a in range(len(s)) for b in range(a + 1, len(s)) if not set(s[a]) & set(s[b])])
-
-
-#: Strut pairs [P, 2] that share no node: the pairs whose bodies could touch (the model has no contact).
-STRUT_PAIRS = _strut_pairs()
-_PAIR_ENDS = geo.build_topology().struts[STRUT_PAIRS]  # [P, 2 struts, 2 ends] node indices
+_STRUTS = geo.build_topology().struts
+#: Strut pairs [P, 2] that share no node: the pairs whose bodies could touch.
+STRUT_PAIRS = np.array([(a, b) for a in range(len(_STRUTS)) for b in range(a + 1, len(_STRUTS))
+                        if not set(_STRUTS[a]) & set(_STRUTS[b])])
+_PAIR_ENDS = _STRUTS[STRUT_PAIRS]  # [P, 2 struts, 2 ends] node indices
 
 
 def segment_distance(p1, q1, p2, q2, xp=np):
@@ -49,8 +46,9 @@ def strut_radius_of(model) -> float:
 def strut_clearance(nodes, strut_radius: float, xp=np):
     """Surface gap [...] m between the two closest struts of nodes [..., 40, 3] (capsules of strut_radius).
 
-    Negative: two struts interpenetrate. Neither backend models strut contact, so an equilibrium with a
-    negative clearance is one the real tower would reach only with its struts pressing on each other.
+    Negative: two struts interpenetrate. The committed asset has no strut contact, so an equilibrium with
+    a negative clearance is one the real tower would reach only with its struts pressing on each other
+    (``assets.with_strut_contact`` adds the contact, C MuJoCo only).
     """
     end = lambda k, j: nodes[..., _PAIR_ENDS[:, k, j], :]  # noqa: E731  [..., P, 3]
     d = segment_distance(end(0, 0), end(0, 1), end(1, 0), end(1, 1), xp=xp)
@@ -73,7 +71,7 @@ class Equilibrium:
     residual: [B] max |generalised force| at the returned state, N or N m.
     iterations: [B] solver iterations (Newton steps or integration steps, by backend).
     clearance: [B] m, surface gap between the two closest struts (:func:`strut_clearance`; negative:
-      they interpenetrate, which the model, having no strut contact, does not resist).
+      they interpenetrate, which the committed asset, having no strut contact, does not resist).
     """
 
     tip: np.ndarray
