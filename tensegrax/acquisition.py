@@ -77,6 +77,10 @@ def calibrate(cfg: vae.VAEConfig, params, u, mask, ac: AcqConfig, chunk: int = 8
     u, mask = np.asarray(u), np.asarray(mask, bool)
     if not mask.any():
         raise ValueError("calibrate needs at least one valid row")
+    if len(u) > chunk:  # every chunk one shape, so the function compiles once (padding rows are masked)
+        pad = -len(u) % chunk
+        u = np.concatenate([u, np.broadcast_to(u[:1], (pad, u.shape[1]))])
+        mask = np.concatenate([mask, np.zeros(pad, bool)])
     parts = [np.stack([np.asarray(t) for t in f(jnp.asarray(u[i:i + chunk]))], 1) for i in range(0, len(u), chunk)]
     means = np.concatenate(parts)[mask].mean(0)
     if not np.all(np.isfinite(means) & (means > 0)):

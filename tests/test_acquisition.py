@@ -64,7 +64,10 @@ def test_acquisition_shape_and_weights():
     np.testing.assert_allclose(np.asarray(Fz), np.asarray(sz.mean(-1)), rtol=1e-5)
 
 
-def test_calibrate_divides_each_term_by_its_mean_over_the_valid_rows():
+def test_calibrate_divides_each_term_by_its_mean_over_the_valid_rows(monkeypatch):
+    traces = []
+    real = acq.sigma_terms
+    monkeypatch.setattr(acq, "sigma_terms", lambda *a: traces.append(1) or real(*a))  # runs once per trace
     cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
     u, y = toy.sample(np.random.default_rng(0), 40)
     p = vae.init(cfg, jax.random.PRNGKey(0), toy.BOUNDS, y)
@@ -73,6 +76,8 @@ def test_calibrate_divides_each_term_by_its_mean_over_the_valid_rows():
     u_pad = np.asarray(u).copy()
     u_pad[30:] = 0.0  # padding rows must not enter the means
     ac = acq.calibrate(cfg, p, u_pad, mask, acq.AcqConfig(), chunk=16)  # three chunks, the last partial
+    assert len(traces) == 1  # the ragged last chunk is padded: one shape, one compile
+    monkeypatch.setattr(acq, "sigma_terms", real)
     sy, sz, su = (np.asarray(t) for t in acq.sigma_terms(cfg, p, uj))
     np.testing.assert_allclose([ac.scale_y, ac.scale_z, ac.scale_u],
                                [sy[:30].mean(), sz[:30].mean(), su[:30].mean()], rtol=1e-5)
