@@ -191,3 +191,37 @@ def test_checkpoint_roundtrip(toy_model, tmp_path):
     assert cfg2 == CFG and tc2 == tc and meta["note"] == "x"
     for a, b in zip(jax.tree_util.tree_leaves((p, o)), jax.tree_util.tree_leaves((p2, o2))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_gamma_one_uses_z_only_for_null_directions_that_stand_out():
+    """The README's explanation of 0 active units on uniform random pressures, on a linear robot
+    (toy.linear_robot): at gamma = 1 an isotropic null space leaves every z unit inactive, while
+    `strong` directions above a floor shrunk by `weak` get exactly `strong` active units, each with a
+    KL near |log weak| nats (encoding a direction gains 0.5 log of its variance ratio to the floor)."""
+    from tensegrax import evaluate
+
+    # 20 controls, 3 task, 17 null: the null space is most of control space, as on the tower (37 of
+    # 40). (With 8 controls and 6 null directions the isotropic case does use units: not the regime.)
+    cfg = vae.VAEConfig(n_u=20, n_y=3, n_z=17, hidden=(64, 64))
+    tc = train.TrainConfig(epochs=40, batch_size=100, gamma=1.0)
+    bounds = (np.full(20, -1.0), np.full(20, 1.0))
+    kls = {}
+    for weak in (1.0, 0.2):
+        u, y = toy.linear_robot(np.random.default_rng(0), 4000, bounds, n_y=3, strong=2, weak=weak)
+        kinit, kt = jax.random.split(jax.random.PRNGKey(1))
+        p = vae.init(cfg, kinit, bounds, y)
+        _, _, m = train.fit(cfg, tc, p, train.init_opt_state(tc, p), train.make_dataset(u, y), kt, tc.epochs)
+        kls[weak] = np.sort(np.asarray(m["kl_units"])[-1])[::-1]
+    assert evaluate.active_units(kls[1.0]) == 0, kls[1.0]
+    assert evaluate.active_units(kls[0.2]) == 2, kls[0.2]
+    np.testing.assert_allclose(kls[0.2][:2], abs(np.log(0.2)), rtol=0.25)
+
+
+def test_linear_robot_refuses_bad_shapes():
+    b = (np.zeros(4), np.ones(4))
+    for kw in ({"n_y": 4}, {"strong": 3, "n_y": 2}, {"weak": 0.0}, {"weak": 1.5}):
+        with pytest.raises(ValueError, match="need"):
+            toy.linear_robot(np.random.default_rng(0), 10, b, **{"n_y": 2, **kw})
+    u, y = toy.linear_robot(np.random.default_rng(0), 500, b, n_y=2, strong=1, weak=0.5)
+    assert u.shape == (500, 4) and y.shape == (500, 2)
+    assert (u >= 0).all() and (u <= 1).all() and np.abs(u - 0.5).max() == pytest.approx(0.5)
