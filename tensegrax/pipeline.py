@@ -9,12 +9,20 @@
   newest complete round and reproduces the uninterrupted run (same keys, same data);
 * ``rounds.jsonl``: one line a round (acceptance, F statistics, training loss terms, coverage, timing);
 * ``final.npz``: the final dataset D_T (u, y).
+
+``reproduce(out, ...)`` adds ``eval/``: the reference reachable set (``reference.npz``) and the two
+models trained from scratch (``<name>_model/``, orbax, with their per-epoch metrics), each stored with
+a digest of what it was computed from (data, configuration, seed, robot), so a rerun after an
+interruption, or after more rounds (the random model and the reference set do not change), reuses
+them and recomputes only what changed.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import pathlib
+import shutil
 import time
 
 import jax
@@ -281,6 +289,52 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
 PAPER = {"periphery_z_error_mm": (295.0, 41.0), "active_units": (7, 8)}
 
 
+def digest(*arrays, **info) -> str:
+    """A short hex digest of arrays (dtype, shape and bytes) and JSON-able ``info``: a cache key."""
+    h = hashlib.sha256(json.dumps(info, sort_keys=True, default=str).encode())
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:20]
+
+
+def cached_reference(path, key: str, build) -> tuple[evaluate.ReferenceSet, bool]:
+    """The reference set stored at ``path`` if it was built under ``key``, else ``build()`` (saved
+    atomically under ``key``). Returns (reference set, whether it came from the cache)."""
+    path = pathlib.Path(path)
+    if path.exists():
+        with np.load(path) as d:
+            if str(d["key"]) == key:
+                return evaluate.ReferenceSet(y=d["y"], u=d["u"], kind=d["kind"]), True
+    ref = build()
+    save_npz_atomic(path, y=ref.y, u=ref.u, kind=ref.kind, key=np.array(key))
+    return ref, False
+
+
+def cached_model(directory, key: str, cfg: vae.VAEConfig, fit) -> tuple[dict, dict, bool]:
+    """Parameters and per-epoch metrics stored in ``directory`` if trained under ``key``, else
+    ``fit() -> (params, metrics)`` (metrics saved first, then the orbax checkpoint as the commit
+    mark). Returns (params, metrics, whether they came from the cache)."""
+    directory = pathlib.Path(directory)
+    mpath = directory.parent / (directory.name + ".metrics.npz")
+    step = train.latest_step(directory)
+    if step is not None and mpath.exists():
+        _, meta = train.restore_meta(directory, step)
+        with np.load(mpath) as d:
+            same = meta.get("key") == key and str(d["key"]) == key
+            metrics = {k: d[k] for k in d.files if k != "key"}
+        if same:
+            return train.restore_tree(directory, {"params": train.params_template(cfg)}, step)["params"], metrics, True
+    params, metrics = fit()
+    metrics = {k: np.asarray(v) for k, v in metrics.items()}
+    if directory.exists():  # a model of another key: orbax would not overwrite its step
+        shutil.rmtree(directory)
+    save_npz_atomic(mpath, key=np.array(key), **metrics)
+    train.save_tree(directory, len(metrics["loss"]), {"params": params}, {"key": key}, keep=1)
+    return params, metrics, False
+
+
 def _fmt(v, nd=1):
     return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
@@ -317,26 +371,42 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     cfg, tc = preset.vae, preset.train
     bounds = tuple(np.asarray(b, float) for b in robot.bounds)
     settler = robot.settler
-    models = {}
+    models, cached = {}, {}
     for name, (u, y) in sets.items():  # same seed, same epochs: only the data differ
+        key = digest(u, y, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), epochs=preset.initial_epochs,
+                     seed=seed)
+
+        def fit_from_scratch(u=u, y=y):
+            kinit, kt = jax.random.split(jax.random.PRNGKey(seed + 101))
+            params = vae.init(cfg, kinit, bounds, y)
+            ds = train.make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
+            params, _, m = train.fit(cfg, tc, params, train.init_opt_state(tc, params), ds, kt, preset.initial_epochs)
+            return params, m
+
         say(f"training the {name} model from scratch on {len(u)} points")
-        kinit, kt = jax.random.split(jax.random.PRNGKey(seed + 101))
-        params = vae.init(cfg, kinit, bounds, y)
-        ds = train.make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
-        params, _, m = train.fit(cfg, tc, params, train.init_opt_state(tc, params), ds, kt, preset.initial_epochs)
+        params, m, cached[name] = cached_model(out / "eval" / f"{name}_model", key, cfg, fit_from_scratch)
+        if cached[name]:
+            say(f"the {name} model: read back from eval/ (trained on the same data and configuration)")
         models[name] = (params, m)
 
     say("reference reachable set")
     mid = settler.settle(0.5 * (bounds[0] + bounds[1])[None])
     az = evaluate.cylinder_azimuths(np.asarray(mid.nodes[0]), geo.build_topology().cylinders)
-    ref = evaluate.reference_set(settler, bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
-                                 preset.ref_azimuths, preset.ref_amplitudes)
+    xml = getattr(settler, "xml", None) or assets.model_xml()
+    ref_key = digest(*bounds, np.frombuffer(xml.encode(), np.uint8), robot=robot_name, seed=seed,
+                     sizes=[preset.ref_random, preset.ref_azimuths, preset.ref_amplitudes])
+    ref, cached["reference"] = cached_reference(
+        out / "eval" / "reference.npz", ref_key,
+        lambda: evaluate.reference_set(settler, bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
+                                       preset.ref_azimuths, preset.ref_amplitudes))
+    if cached["reference"]:
+        say("reference reachable set: read back from eval/")
     targets, _, periph = evaluate.ik_targets(ref)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
     res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
-           "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}}
+           "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": cached}
     sweeps = {}
     for name, (params, m) in models.items():
         say(f"evaluating the {name} model")
@@ -377,7 +447,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     sw = sweeps["active"]
     pick = np.linspace(0, len(sw["values"]) - 1, 5).round().astype(int)
     eqq = settler.settle(sw["u"][pick], return_qpos=True)
-    renderer = plots.postures(getattr(settler, "xml", None) or assets.model_xml(), eqq[1], np.asarray(eqq[0].nodes),
+    renderer = plots.postures(xml, eqq[1], np.asarray(eqq[0].nodes),
                               [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
     res["figures"] = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
                       "fig7": "fig7_kl.png", "fig6_renderer": renderer}

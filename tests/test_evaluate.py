@@ -1,6 +1,7 @@
 """Evaluation metrics on cases with known answers, and the small-preset reproduce end to end."""
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -94,6 +95,8 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert res["models"][m]["n_train"] == 300
         assert len(res["models"][m]["error_mm"]) == 16
     assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
+    assert res["cached"] == {"random": False, "active": False, "reference": False}  # a fresh folder
+    assert (out / "eval" / "reference.npz").exists() and (out / "eval" / "active_model.metrics.npz").exists()
     report = (out / "report.md").read_text()
     assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
     assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
@@ -124,3 +127,41 @@ def test_posture_figure_renders_with_mujoco_or_says_wireframe(tmp_path, monkeypa
     monkeypatch.setattr(plots, "_render_in_subprocess", lambda *a, **k: (None, "test: no backend"))
     assert plots.postures(xml, qpos, nodes, ["a", "b"], tmp_path / "w.png") == "wireframe"
     assert (tmp_path / "w.png").stat().st_size > 0
+
+
+def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
+    """reproduce's eval/ caches: read back only under the same key; another key recomputes and replaces."""
+    from tensegrax import pipeline, toy, train, vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
+    tc = train.TrainConfig(epochs=2, batch_size=16)
+    u, y = toy.sample(np.random.default_rng(0), 64)
+    calls = []
+
+    def fit():
+        calls.append(1)
+        p = vae.init(cfg, jax.random.PRNGKey(len(calls)), toy.BOUNDS, y)
+        p, _, m = train.fit(cfg, tc, p, train.init_opt_state(tc, p), train.make_dataset(u, y), jax.random.PRNGKey(1), 2)
+        return p, m
+
+    k1 = pipeline.digest(u, y, epochs=2, seed=0)
+    assert k1 == pipeline.digest(u.copy(), y.copy(), seed=0, epochs=2)
+    assert k1 != pipeline.digest(u, y, epochs=3, seed=0) and k1 != pipeline.digest(u[:-1], y[:-1], epochs=2, seed=0)
+    p1, m1, c1 = pipeline.cached_model(tmp_path / "m", k1, cfg, fit)
+    p2, m2, c2 = pipeline.cached_model(tmp_path / "m", k1, cfg, fit)
+    assert (c1, c2, len(calls)) == (False, True, 1)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, p1, p2)
+    assert m1.keys() == m2.keys() and all(np.array_equal(m1[k], m2[k]) for k in m1)
+    _, _, c3 = pipeline.cached_model(tmp_path / "m", "another key", cfg, fit)
+    assert not c3 and len(calls) == 2
+    assert pipeline.cached_model(tmp_path / "m", "another key", cfg, fit)[2]  # the new one replaced it
+
+    ref = ev.ReferenceSet(y=np.ones((5, 3)), u=np.zeros((5, 40)), kind=np.arange(5) % 2)
+    built = []
+    build = lambda: built.append(1) or ref  # noqa: E731
+    r1, rc1 = pipeline.cached_reference(tmp_path / "ref.npz", "a", build)
+    r2, rc2 = pipeline.cached_reference(tmp_path / "ref.npz", "a", build)
+    assert (rc1, rc2, len(built)) == (False, True, 1)
+    np.testing.assert_array_equal(r2.y, ref.y)
+    np.testing.assert_array_equal(r2.kind, ref.kind)
+    assert not pipeline.cached_reference(tmp_path / "ref.npz", "b", build)[1] and len(built) == 2
