@@ -451,6 +451,11 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
                               [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
     res["figures"] = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
                       "fig7": "fig7_kl.png", "fig6_renderer": renderer}
+    log = out / "active" / "rounds.jsonl"
+    rows = [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
+    if rows:  # none when the preset ran no rounds
+        plots.rounds(rows, out / "fig_rounds.png")
+        res["figures"]["rounds"] = "fig_rounds.png"
     say("done")
     res["timing"] = timing
     res["seconds"] = round(time.time() - t0, 1)
@@ -499,7 +504,8 @@ def _report(r: dict) -> str:
         nd = 3 if isinstance(oa, float) and abs(oa) < 2 else 1
         lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | {_fmt(oa, nd)} | {_fmt(ob, nd)} |")
     lines += ["", "Figures: [tip clouds](fig4_tip_clouds.png), [IK errors](fig5_ik_errors.png), "
-              f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png). "
+              f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png)"
+              + (", [coverage round by round](fig_rounds.png)" if "rounds" in r["figures"] else "") + ". "
               "All numbers: `results.json`.", "",
               "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
               "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "

@@ -37,6 +37,27 @@ def tip_clouds(y0, yT, ref_y, path, labels=("initial D0 (random)", "final DT (ac
     plt.close(fig)
 
 
+def rounds(rows, path):
+    """Active learning round by round (``rounds.jsonl`` rows): tip-cloud coverage (occupied voxels) and
+    tip-radius p90 against the points adopted, each with D_0's value, and the training loss."""
+    plt = _plt()
+    if not rows:
+        raise ValueError("no rounds to plot")
+    x = np.array([r["adopted"] for r in rows])
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    for a, k, lab in ((ax[0], "voxels", "occupied 5 cm voxels"), (ax[1], "radius_p90", "tip radius p90 [m]")):
+        a.plot(x, [r[k] for r in rows], c="tab:orange", label="D_t (active)")
+        a.axhline(rows[0][k + "_initial"], c="tab:blue", ls="--", label="D_0 (random)")
+        a.set(xlabel="points adopted", ylabel=lab)
+        a.legend(fontsize=8)
+    ax[2].plot(x, [r["train_loss"] for r in rows], c="k")
+    ax[2].set(xlabel="points adopted", ylabel="training loss (-L, eq. 6)")
+    fig.suptitle(f"{len(rows)} rounds, {int(x[-1])} points adopted", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def ik_errors(res_a, res_b, path, labels=("random model", "active model")):
     """Fig. 5: per-target error of the mean reached tip, by axis and as a norm [mm]."""
     plt = _plt()

@@ -100,7 +100,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     report = (out / "report.md").read_text()
     assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
     assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
-    for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png"):
+    for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png", "fig_rounds.png"):
         assert (out / f).stat().st_size > 10_000
 
 
