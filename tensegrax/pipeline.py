@@ -299,40 +299,41 @@ def digest(*arrays, **info) -> str:
     return h.hexdigest()[:20]
 
 
-def cached_reference(path, key: str, build) -> tuple[evaluate.ReferenceSet, bool]:
-    """The reference set stored at ``path`` if it was built under ``key``, else ``build()`` (saved
-    atomically under ``key``). Returns (reference set, whether it came from the cache)."""
+def load_reference(path, key: str) -> evaluate.ReferenceSet | None:
+    """The reference set stored at ``path`` if it was built under ``key``, else None."""
     path = pathlib.Path(path)
-    if path.exists():
-        with np.load(path) as d:
-            if str(d["key"]) == key:
-                return evaluate.ReferenceSet(y=d["y"], u=d["u"], kind=d["kind"]), True
-    ref = build()
+    if not path.exists():
+        return None
+    with np.load(path) as d:
+        return evaluate.ReferenceSet(y=d["y"], u=d["u"], kind=d["kind"]) if str(d["key"]) == key else None
+
+
+def save_reference(path, key: str, ref: evaluate.ReferenceSet) -> None:
     save_npz_atomic(path, y=ref.y, u=ref.u, kind=ref.kind, key=np.array(key))
-    return ref, False
 
 
-def cached_model(directory, key: str, cfg: vae.VAEConfig, fit) -> tuple[dict, dict, bool]:
-    """Parameters and per-epoch metrics stored in ``directory`` if trained under ``key``, else
-    ``fit() -> (params, metrics)`` (metrics saved first, then the orbax checkpoint as the commit
-    mark). Returns (params, metrics, whether they came from the cache)."""
+def load_model(directory, key: str, cfg: vae.VAEConfig) -> tuple[dict, dict] | None:
+    """(params, per-epoch metrics) stored in ``directory`` if trained under ``key``, else None."""
     directory = pathlib.Path(directory)
     mpath = directory.parent / (directory.name + ".metrics.npz")
     step = train.latest_step(directory)
-    if step is not None and mpath.exists():
-        _, meta = train.restore_meta(directory, step)
-        with np.load(mpath) as d:
-            same = meta.get("key") == key and str(d["key"]) == key
-            metrics = {k: d[k] for k in d.files if k != "key"}
-        if same:
-            return train.restore_tree(directory, {"params": train.params_template(cfg)}, step)["params"], metrics, True
-    params, metrics = fit()
+    if step is None or not mpath.exists() or train.restore_meta(directory, step)[1].get("key") != key:
+        return None
+    with np.load(mpath) as d:
+        if str(d["key"]) != key:
+            return None
+        metrics = {k: d[k] for k in d.files if k != "key"}
+    return train.restore_tree(directory, {"params": train.params_template(cfg)}, step)["params"], metrics
+
+
+def save_model(directory, key: str, params, metrics: dict) -> None:
+    """Metrics first (``<directory>.metrics.npz``), then the orbax checkpoint, the mark of a complete save."""
+    directory = pathlib.Path(directory)
     metrics = {k: np.asarray(v) for k, v in metrics.items()}
     if directory.exists():  # a model of another key: orbax would not overwrite its step
         shutil.rmtree(directory)
-    save_npz_atomic(mpath, key=np.array(key), **metrics)
+    save_npz_atomic(directory.parent / (directory.name + ".metrics.npz"), key=np.array(key), **metrics)
     train.save_tree(directory, len(metrics["loss"]), {"params": params}, {"key": key}, keep=1)
-    return params, metrics, False
 
 
 def _fmt(v, nd=1):
@@ -373,34 +374,36 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     settler = robot.settler
     models, cached = {}, {}
     for name, (u, y) in sets.items():  # same seed, same epochs: only the data differ
-        key = digest(u, y, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), epochs=preset.initial_epochs,
-                     seed=seed)
-
-        def fit_from_scratch(u=u, y=y):
+        key = digest(u, y, *bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc),
+                     epochs=preset.initial_epochs, seed=seed)
+        hit = load_model(out / "eval" / f"{name}_model", key, cfg)
+        cached[name] = hit is not None
+        if hit:
+            say(f"the {name} model: read back from eval/ (same data, configuration and seed)")
+        else:
+            say(f"training the {name} model from scratch on {len(u)} points")
             kinit, kt = jax.random.split(jax.random.PRNGKey(seed + 101))
             params = vae.init(cfg, kinit, bounds, y)
             ds = train.make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
             params, _, m = train.fit(cfg, tc, params, train.init_opt_state(tc, params), ds, kt, preset.initial_epochs)
-            return params, m
+            save_model(out / "eval" / f"{name}_model", key, params, m)
+            hit = params, m
+        models[name] = hit
 
-        say(f"training the {name} model from scratch on {len(u)} points")
-        params, m, cached[name] = cached_model(out / "eval" / f"{name}_model", key, cfg, fit_from_scratch)
-        if cached[name]:
-            say(f"the {name} model: read back from eval/ (trained on the same data and configuration)")
-        models[name] = (params, m)
-
-    say("reference reachable set")
     mid = settler.settle(0.5 * (bounds[0] + bounds[1])[None])
     az = evaluate.cylinder_azimuths(np.asarray(mid.nodes[0]), geo.build_topology().cylinders)
     xml = getattr(settler, "xml", None) or assets.model_xml()
     ref_key = digest(*bounds, np.frombuffer(xml.encode(), np.uint8), robot=robot_name, seed=seed,
                      sizes=[preset.ref_random, preset.ref_azimuths, preset.ref_amplitudes])
-    ref, cached["reference"] = cached_reference(
-        out / "eval" / "reference.npz", ref_key,
-        lambda: evaluate.reference_set(settler, bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
-                                       preset.ref_azimuths, preset.ref_amplitudes))
-    if cached["reference"]:
+    ref = load_reference(out / "eval" / "reference.npz", ref_key)
+    cached["reference"] = ref is not None
+    if ref is not None:
         say("reference reachable set: read back from eval/")
+    else:
+        say("reference reachable set")
+        ref = evaluate.reference_set(settler, bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
+                                     preset.ref_azimuths, preset.ref_amplitudes)
+        save_reference(out / "eval" / "reference.npz", ref_key, ref)
     targets, _, periph = evaluate.ik_targets(ref)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]

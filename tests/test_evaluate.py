@@ -130,38 +130,34 @@ def test_posture_figure_renders_with_mujoco_or_says_wireframe(tmp_path, monkeypa
 
 
 def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
-    """reproduce's eval/ caches: read back only under the same key; another key recomputes and replaces."""
+    """reproduce's eval/ store: read back only under the key it was saved with; a save under another
+    key replaces it."""
     from tensegrax import pipeline, toy, train, vae
 
     cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
     tc = train.TrainConfig(epochs=2, batch_size=16)
     u, y = toy.sample(np.random.default_rng(0), 64)
-    calls = []
-
-    def fit():
-        calls.append(1)
-        p = vae.init(cfg, jax.random.PRNGKey(len(calls)), toy.BOUNDS, y)
-        p, _, m = train.fit(cfg, tc, p, train.init_opt_state(tc, p), train.make_dataset(u, y), jax.random.PRNGKey(1), 2)
-        return p, m
+    p = vae.init(cfg, jax.random.PRNGKey(0), toy.BOUNDS, y)
+    p, _, m = train.fit(cfg, tc, p, train.init_opt_state(tc, p), train.make_dataset(u, y), jax.random.PRNGKey(1), 2)
 
     k1 = pipeline.digest(u, y, epochs=2, seed=0)
     assert k1 == pipeline.digest(u.copy(), y.copy(), seed=0, epochs=2)
     assert k1 != pipeline.digest(u, y, epochs=3, seed=0) and k1 != pipeline.digest(u[:-1], y[:-1], epochs=2, seed=0)
-    p1, m1, c1 = pipeline.cached_model(tmp_path / "m", k1, cfg, fit)
-    p2, m2, c2 = pipeline.cached_model(tmp_path / "m", k1, cfg, fit)
-    assert (c1, c2, len(calls)) == (False, True, 1)
-    jax.tree_util.tree_map(np.testing.assert_array_equal, p1, p2)
-    assert m1.keys() == m2.keys() and all(np.array_equal(m1[k], m2[k]) for k in m1)
-    _, _, c3 = pipeline.cached_model(tmp_path / "m", "another key", cfg, fit)
-    assert not c3 and len(calls) == 2
-    assert pipeline.cached_model(tmp_path / "m", "another key", cfg, fit)[2]  # the new one replaced it
+    d = tmp_path / "m"
+    assert pipeline.load_model(d, k1, cfg) is None  # nothing stored yet
+    pipeline.save_model(d, k1, p, m)
+    p2, m2 = pipeline.load_model(d, k1, cfg)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, p, p2)
+    assert m.keys() == m2.keys() and all(np.array_equal(m[k], m2[k]) for k in m)
+    assert pipeline.load_model(d, "another key", cfg) is None
+    pipeline.save_model(d, "another key", p, m)  # replaces the first
+    assert pipeline.load_model(d, "another key", cfg) is not None and pipeline.load_model(d, k1, cfg) is None
 
     ref = ev.ReferenceSet(y=np.ones((5, 3)), u=np.zeros((5, 40)), kind=np.arange(5) % 2)
-    built = []
-    build = lambda: built.append(1) or ref  # noqa: E731
-    r1, rc1 = pipeline.cached_reference(tmp_path / "ref.npz", "a", build)
-    r2, rc2 = pipeline.cached_reference(tmp_path / "ref.npz", "a", build)
-    assert (rc1, rc2, len(built)) == (False, True, 1)
+    f = tmp_path / "ref.npz"
+    assert pipeline.load_reference(f, "a") is None
+    pipeline.save_reference(f, "a", ref)
+    r2 = pipeline.load_reference(f, "a")
     np.testing.assert_array_equal(r2.y, ref.y)
     np.testing.assert_array_equal(r2.kind, ref.kind)
-    assert not pipeline.cached_reference(tmp_path / "ref.npz", "b", build)[1] and len(built) == 2
+    assert pipeline.load_reference(f, "b") is None
