@@ -14,7 +14,7 @@ import time
 import jax
 import numpy as np
 
-from tensegrax import evaluate, pipeline, robot, train, vae
+from tensegrax import evaluate, pipeline, robot, train
 from tensegrax.benchmeta import run_meta
 
 
@@ -33,15 +33,12 @@ def main():
     ok = d["settled"] if "settled" in d.files else np.all(np.isfinite(d["y"]), axis=1)
     u, y = d["u"][ok], d["y"][ok]
     P = pipeline.get_preset("paper")
-    ds = train.make_dataset(u, y, n_u=P.vae.n_u, n_y=P.vae.n_y)
     rows = []
     print(f"{'gamma':>6} {'loss':>9} {'active':>6} {'seconds':>7}  largest per-unit KL [nats]")
     for g in gammas:
         tc = dataclasses.replace(P.train, gamma=g)
-        kinit, kt = jax.random.split(jax.random.PRNGKey(a.seed))
-        params = vae.init(P.vae, kinit, robot.paper_bounds(), y)
         t = time.time()
-        params, _, m = train.fit(P.vae, tc, params, train.init_opt_state(tc, params), ds, kt, a.epochs)
+        _, m = train.fit_from_scratch(P.vae, tc, robot.paper_bounds(), u, y, jax.random.PRNGKey(a.seed), a.epochs)
         kl = np.asarray(m["kl_units"])[-1]
         row = {"gamma": g, "epochs": a.epochs, "n": int(len(u)), "seconds": round(time.time() - t, 1),
                "loss": float(np.asarray(m["loss"])[-1]), "active_units": evaluate.active_units(kl),

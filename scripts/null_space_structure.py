@@ -22,7 +22,7 @@ import time
 import jax
 import numpy as np
 
-from tensegrax import evaluate, pipeline, robot, toy, train, vae
+from tensegrax import evaluate, pipeline, robot, toy, train
 from tensegrax.benchmeta import run_meta
 
 
@@ -46,11 +46,8 @@ def main():
     print(f"{'weak':>5} {'active':>6} {'predicted KL':>12} {'seconds':>7}  largest per-unit KL [nats]")
     for w in weaks:
         u, y = toy.linear_robot(np.random.default_rng(a.seed), a.n, bounds, strong=a.strong, weak=w)
-        kinit, kt = jax.random.split(jax.random.PRNGKey(a.seed + 101))
-        params = vae.init(P.vae, kinit, bounds, y)
         t = time.time()
-        params, _, m = train.fit(P.vae, tc, params, train.init_opt_state(tc, params),
-                                 train.make_dataset(u, y, n_u=40, n_y=3), kt, a.epochs)
+        _, m = train.fit_from_scratch(P.vae, tc, bounds, u, y, jax.random.PRNGKey(a.seed + 101), a.epochs)
         kl = np.asarray(m["kl_units"])[-1]
         # a strong unit's KL if the floor is the weak directions' spread: 0.5 log(1 / weak^2)
         row = {"weak": w, "strong": a.strong, "gamma": a.gamma, "n": a.n, "epochs": a.epochs,

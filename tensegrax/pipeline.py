@@ -382,12 +382,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             say(f"the {name} model: read back from eval/ (same data, configuration and seed)")
         else:
             say(f"training the {name} model from scratch on {len(u)} points")
-            kinit, kt = jax.random.split(jax.random.PRNGKey(seed + 101))
-            params = vae.init(cfg, kinit, bounds, y)
-            ds = train.make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
-            params, _, m = train.fit(cfg, tc, params, train.init_opt_state(tc, params), ds, kt, preset.initial_epochs)
-            save_model(out / "eval" / f"{name}_model", key, params, m)
-            hit = params, m
+            hit = train.fit_from_scratch(cfg, tc, bounds, u, y, jax.random.PRNGKey(seed + 101), preset.initial_epochs)
+            save_model(out / "eval" / f"{name}_model", key, *hit)
         models[name] = hit
 
     mid = settler.settle(0.5 * (bounds[0] + bounds[1])[None])

@@ -197,6 +197,16 @@ def fit(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, k
     return params, opt_state, metrics
 
 
+def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int):
+    """A fresh model (initialised from ``key``, normalised by ``bounds`` and y) trained ``epochs``
+    epochs on u [N, n_u] MPa, y [N, n_y] m; returns (params, per-epoch metrics)."""
+    kinit, kt = jax.random.split(key)
+    params = vae.init(cfg, kinit, bounds, y)
+    ds = make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
+    params, _, m = fit(cfg, tc, params, init_opt_state(tc, params), ds, kt, epochs)
+    return params, m
+
+
 # ------------------------------------------------------------------------------ checkpoints (orbax)
 def save_tree(directory, step: int, tree, meta: dict, keep: int = 3):
     """Save a pytree of arrays and a JSON ``meta`` under ``directory/step`` (orbax; atomic per step)."""

@@ -208,9 +208,7 @@ def test_gamma_one_uses_z_only_for_null_directions_that_stand_out():
     kls = {}
     for weak in (1.0, 0.2):
         u, y = toy.linear_robot(np.random.default_rng(0), 4000, bounds, n_y=3, strong=2, weak=weak)
-        kinit, kt = jax.random.split(jax.random.PRNGKey(1))
-        p = vae.init(cfg, kinit, bounds, y)
-        _, _, m = train.fit(cfg, tc, p, train.init_opt_state(tc, p), train.make_dataset(u, y), kt, tc.epochs)
+        _, m = train.fit_from_scratch(cfg, tc, bounds, u, y, jax.random.PRNGKey(1), tc.epochs)
         kls[weak] = np.sort(np.asarray(m["kl_units"])[-1])[::-1]
     assert evaluate.active_units(kls[1.0]) == 0, kls[1.0]
     assert evaluate.active_units(kls[0.2]) == 2, kls[0.2]
