@@ -303,3 +303,18 @@ def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs,
 def test_converges_on_4096_random_inputs(mjx_settler):
     eq = mjx_settler.settle(robot.sample_uniform(np.random.default_rng(4096), 4096))
     assert eq.converged.mean() >= 0.995
+
+
+def test_unpaired_mujoco_and_mjx_releases_name_both_versions(monkeypatch):
+    """A field mujoco-mjx expects but mujoco lacks (mujoco 4.1 beside mujoco-mjx 3.17) says so."""
+    import mujoco
+    from mujoco import mjx
+
+    from tensegrax.sim import mjx as sim_mjx
+
+    def put_model(m):
+        raise AttributeError("'mujoco._structs.MjModel' object has no attribute 'geom_solmix'")
+
+    monkeypatch.setattr(mjx, "put_model", put_model)
+    with pytest.raises(RuntimeError, match=r"mujoco .* and mujoco-mjx .* do not pair .*geom_solmix"):
+        sim_mjx.put_model(mujoco.MjModel.from_xml_string("<mujoco/>"))

@@ -195,6 +195,26 @@ def broyden_inverse_update(H: jax.Array, dx: jax.Array, dr: jax.Array, mask: jax
     return jnp.where(good[:, None, None], H + upd / jnp.where(good, den, 1.0)[:, None, None], H)
 
 
+def put_model(m: mujoco.MjModel):
+    """``mjx.put_model`` with a clear error when mujoco and mujoco-mjx are releases that don't pair.
+
+    mujoco-mjx reads every MjModel field it knows by name; a mujoco release that renamed or dropped
+    one (mujoco 4.1 beside mujoco-mjx 3.17: ``geom_solmix``) fails deep inside it with an
+    AttributeError. Installing the two from the same release fixes it.
+    """
+    try:
+        return mjx.put_model(m)
+    except AttributeError as e:
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            mjx_version = version("mujoco-mjx")
+        except PackageNotFoundError:
+            mjx_version = "unknown"
+        raise RuntimeError(
+            f"mujoco {mujoco.__version__} and mujoco-mjx {mjx_version} do not pair ({e}); install both "
+            f"from one release, e.g. pip install -U 'mujoco-mjx<4.2' 'mujoco<4.2'") from e
+
+
 class MjxSettler:
     """Batched static equilibria with MJX (JAX backend), jit-compiled and sharded over local devices.
 
@@ -262,7 +282,7 @@ class MjxSettler:
                              "is C MuJoCo only (backend='mujoco')")
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
         self.layout = _Layout(m)
-        self.mx = mjx.put_model(m)
+        self.mx = put_model(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()
