@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU benchmarks on a lent device machine (see BENCHMARKS.md). The device image has jax+CUDA, flax and optax;
-# mujoco / mujoco-mjx come as cp312 wheels carried in .whl/. Results land in $OUT.
+# mujoco / mujoco-mjx come as cp312 wheels carried in .whl/ (scripts/fetch_device_wheels.sh). Results land in $OUT.
 #   JOBS="train train_flags settle conv al compile scale alrun reproduce" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
 # compile: the traced round's compile time vs its parts' (scripts/bench_compile.py).
 # train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Fill the ignored .whl/ with the Python 3.12 wheels the device image lacks (it has jax+CUDA, flax,
+# optax, numpy, scipy, absl, etils): mujoco and mujoco-mjx at the versions installed here, so the GPU
+# runs the same physics code as the tests, plus what those two import. ~35 MB; carry ".whl" in `run`.
+#   bash scripts/fetch_device_wheels.sh      (after `pip install -e .`)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+v() { python -c "from importlib.metadata import version; print(version('$1'))"; }
+MJ=$(v mujoco) MJX=$(v mujoco-mjx)
+pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh websockets glfw pyopengl)
+# mujoco 4.1 split its compiled core and viewer into packages of their own
+python - <<PY && pkgs+=("mujoco-core==$MJ" "mujoco-studio==$MJ" "mujoco-studio-wasm==$MJ")
+import sys
+from importlib.metadata import PackageNotFoundError, version
+try:
+    version("mujoco-core")
+except PackageNotFoundError:
+    sys.exit(1)
+PY
+rm -rf .whl && mkdir .whl
+python -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
+  --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform any -d .whl "${pkgs[@]}"
+ls .whl && du -sh .whl
