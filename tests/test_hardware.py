@@ -247,8 +247,23 @@ def test_emulator_watchdog_vents_when_client_is_killed(emulated, cfg, fast_toml)
     assert "watchdog_vent" in events and np.all(em.p_cmd == 0)
 
 
-def test_active_learning_on_the_emulator_survives_a_kill(emulated, fast_toml, tmp_path):
-    _, dom, _ = emulated
+def test_active_learning_on_the_emulator_survives_a_kill(fast_toml, tmp_path):
+    # The emulator runs as `tensegrax emulate` in its own process, as beside the rig: inside this test
+    # process, whose heap holds every earlier test's compiled JAX objects, a full garbage collection
+    # can stop its pose thread past the client's 1 s stale-pose limit (seen in the full suite only).
+    dom = _domain()
+    emu = subprocess.Popen([sys.executable, "-m", "tensegrax.cli", "emulate", "--hw-config", str(fast_toml),
+                            "--domain", str(dom), "--log", str(tmp_path / "emu.jsonl")],
+                           env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert json.loads(emu.stdout.readline())["emulating"], emu.communicate()
+        _active_learning_survives_a_kill(dom, fast_toml, tmp_path)
+    finally:
+        emu.terminate()
+        emu.wait(timeout=10)
+
+
+def _active_learning_survives_a_kill(dom, fast_toml, tmp_path):
     out = tmp_path / "al"
     args = [sys.executable, "-m", "tensegrax.cli", "active-learn", "--robot", "hardware", "--arm",
             "--hw-config", str(fast_toml), "--domain", str(dom), "--n-initial", "24", "--rounds", "2",
