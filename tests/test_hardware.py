@@ -170,6 +170,24 @@ def test_unarmed_sends_nothing(cfg):
     assert r.sent == 0 and tap.poll() == []
 
 
+def test_poses_held_by_the_middleware_are_not_stale(emulated, cfg, monkeypatch):
+    """The pose thread stood still (as in a long garbage collection) while the motion capture streamed:
+    the stale check takes what the reader holds instead of venting; with nothing there it vents."""
+    _, dom, _ = emulated
+    monkeypatch.setattr(HardwareRobot, "_pose_loop", lambda self: None)  # no pose thread
+    with HardwareRobot(cfg, armed=False, domain=dom, handle_signals=False) as r:
+        t0 = time.monotonic()
+        while r._reader.read(N=1) == [] and time.monotonic() - t0 < 30:  # the emulator's poses reach us
+            time.sleep(0.05)
+        assert r._last_pose_t is None
+        r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)  # would have raised: 5 limits, no pose taken
+        assert r._last_pose_t is not None and len(r._poses) > 0
+    lone = _domain()  # no emulator on this domain: nothing to take, so it vents and raises
+    with HardwareRobot(cfg, armed=False, domain=lone if lone != dom else dom + 1, handle_signals=False) as r:
+        with pytest.raises(HardwareError, match="no pose"):
+            r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)
+
+
 _EMU = "from tensegrax import cli; cli.main(['emulate', '--hw-config', {toml!r}, '--domain', '{dom}', '--log', {log!r}])"
 
 

@@ -70,6 +70,7 @@ class HardwareRobot:
                                   qos=msgs.qos_pose())
         self._lock = threading.RLock()
         self._io_lock = threading.Lock()
+        self._take_lock = threading.Lock()  # the pose thread and _stale_check both take from the reader
         self._current = np.zeros(40)
         self._target = np.zeros(40)
         self._poses = collections.deque(maxlen=20000)  # (receipt time, tip in base frame)
@@ -189,8 +190,9 @@ class HardwareRobot:
                 self._current += np.clip(self._target - self._current, -step, step)
                 self._publish(self._current)
 
-    def _pose_loop(self):
-        while not self._stop.is_set():
+    def _take_poses(self) -> int:
+        """Move the poses the middleware holds into ``_poses`` (stamped with the time taken). Returns how many."""
+        with self._take_lock:
             got = self._reader.take(N=256)
             now = time.monotonic()
             got = [m for m in got if isinstance(m, msgs.PoseStamped)]  # drop InvalidSample (writer gone)
@@ -200,7 +202,11 @@ class HardwareRobot:
                 self._poses.append((now, tip))
                 self._last_pose_t = now
                 self._logio("pose", p=np.round(tip, 6).tolist())
-            if not got:
+        return len(got)
+
+    def _pose_loop(self):
+        while not self._stop.is_set():
+            if not self._take_poses():
                 time.sleep(0.002)
 
     # ------------------------------------------------------------------ measuring
@@ -208,6 +214,12 @@ class HardwareRobot:
         """Raise (after venting) when no pose arrived for stale_pose_s (counting from ``since`` if none yet)."""
         last = since if self._last_pose_t is None else self._last_pose_t
         if time.monotonic() - last > self.cfg.stale_pose_s:
+            # Poses may be waiting in the middleware, which receives on its own native threads, while
+            # this process's Python stood still (a full garbage collection over a large JAX heap, a
+            # compile holding the GIL): then the pose thread is merely late, and only an empty reader
+            # means the motion capture is silent.
+            if self._take_poses():
+                return
             self.vent("stale pose")
             raise HardwareError(f"no pose on {msgs.ros_topic(self.cfg.pose_topic)} for more than "
                                 f"{self.cfg.stale_pose_s:.1f} s (motion capture or robot down?); vented")
