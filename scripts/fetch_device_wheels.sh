@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fill the ignored .whl/ with the Python 3.12 wheels the device image lacks (it has jax+CUDA, flax,
 # optax, numpy, scipy, absl, etils): mujoco and mujoco-mjx at the versions installed here, so the GPU
-# runs the same physics code as the tests, plus what those two import. ~35 MB; carry ".whl" in `run`.
+# runs the same physics code as the tests, plus what those two import. ~31 MB; carry ".whl" in `run`.
 #   bash scripts/fetch_device_wheels.sh      (after `pip install -e .`)
 set -euo pipefail
 cd "$(dirname "$0")/.."

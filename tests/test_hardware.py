@@ -265,13 +265,18 @@ def test_emulator_watchdog_vents_when_client_is_killed(emulated, cfg, fast_toml)
     assert "watchdog_vent" in events and np.all(em.p_cmd == 0)
 
 
-def test_active_learning_on_the_emulator_survives_a_kill(fast_toml, tmp_path):
-    # The emulator runs as `tensegrax emulate` in its own process, as beside the rig: inside this test
-    # process, whose heap holds every earlier test's compiled JAX objects, a full garbage collection
-    # can stop its pose thread past the client's 1 s stale-pose limit (seen in the full suite only).
+def test_active_learning_on_the_emulator_survives_a_kill(tmp_path):
+    # The emulator runs as `tensegrax emulate` in its own process, as beside the rig (inside this test
+    # process, whose heap holds every earlier test's JAX objects, a full garbage collection stopped its
+    # pose thread). Its poses come from its physics loop, which shares the 2 cores with the learner's
+    # compiles: a settle slowed past 1 s silences them (seen once in 5 runs even in its own process),
+    # where a real motion capture runs on its own machine. So this test of kill-and-resume gives the
+    # stale-pose limit 5 s; the limit itself is tested by the emulator-killed test (1 s).
+    fast_toml = tmp_path / "fast_stale5.toml"
+    fast_toml.write_text(FAST_TOML.replace("stale_pose_s = 1.0", "stale_pose_s = 5.0"))
+    assert hwc.load(fast_toml).stale_pose_s == 5.0
     dom = _domain()
-    emu = subprocess.Popen([sys.executable, "-m", "tensegrax.cli", "emulate", "--hw-config", str(fast_toml),
-                            "--domain", str(dom), "--log", str(tmp_path / "emu.jsonl")],
+    emu = subprocess.Popen([sys.executable, "-c", _EMU.format(toml=str(fast_toml), dom=dom, log=str(tmp_path / "e"))],
                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert json.loads(emu.stdout.readline())["emulating"], emu.communicate()
