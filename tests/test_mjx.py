@@ -189,6 +189,19 @@ def test_broyden_settle_agrees_with_c(agree_inputs, settler):
     assert np.all(eb.residual < 1e-2)
 
 
+def test_unstable_verdicts_flag_equilibria_without_moving_them(agree_inputs, settler):
+    """The stability check runs inside the loop, at each sample's final state: with a check that
+    rejects every stiffness, the same equilibria come back (residual below tol, tips within the C
+    agreement bound) and all are flagged as not converged."""
+    s = MjxSettler()
+    s._is_pd = lambda A: jnp.zeros(A.shape[0], bool)  # traced into this instance's settle only
+    u = agree_inputs[:8]
+    eq, ec = s.settle(u), settler.settle(u)
+    assert not eq.converged.any()
+    assert np.all(eq.residual < s.tol) and ec.converged.all()
+    assert_agrees_with_c(eq, ec)
+
+
 def test_split_and_padded_batches_compile_one_shape(agree_inputs, mjx_batch):
     """batch_sizes (16,) over 40 inputs: three calls of the one padded shape (a single compile), the
     results in input order and equal to the one-call settle within the tolerance's reach."""

@@ -26,7 +26,10 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
 * Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
 * Convergence: max |r| < ``tol`` (float32 floor measured at ~5e-3 N at a float64 solution, hence the
   default 1e-2 N) AND a positive-definite tangent stiffness at the returned state (Cholesky of a
-  fresh Jacobian), so unstable equilibria are flagged, never returned as good.
+  fresh Jacobian), so unstable equilibria are flagged, never returned as good. That Jacobian is
+  taken inside the loop: a converged sample waits for a Jacobian slot like a stale one and is
+  checked there, so the program traces the Jacobian once (a separate check after the loop was a
+  second copy of the 40 JVPs: ~30 % of the settle's lowering and compile time).
 * Devices: the batch axis is split over all local devices with ``jax.shard_map``; each device runs its
   own loop (no cross-device synchronisation per iteration). Batches are padded to a multiple of the
   device count with mid-range pressures and the padding is dropped from the result.
@@ -421,31 +424,42 @@ class MjxSettler:
         r = jax.vmap(self.residual)(q, u) if r is None else r
         # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
+        # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
                     stale=jnp.full(B, self.jacobian_mode == "newton"), scale=jnp.ones(B),
-                    it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32))
+                    it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
+                    chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
 
-    def _iterate(self, s, u, active, n_slots):
+    def _iterate(self, s, u, active, n_slots, check):
         """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
 
-        Returns (new state, whether any sample asked for a re-linearisation)."""
+        ``check`` [B] (converged, frozen samples whose stability is not known yet) take Jacobian slots
+        too: their tangent stiffness at q is tested for positive definiteness (``stable``, ``chk``).
+        Returns (new state, whether any sample asked for a Jacobian)."""
         B = u.shape[0]
         newton = self.jacobian_mode == "newton"
-        need = s["stale"] & active
+        need = (s["stale"] & active) | check
+        no = jnp.zeros_like(need)
+
+        def pd_of(J, mask):  # the Cholesky only on iterations where a checked sample holds a slot
+            return jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), lambda: jnp.zeros(J.shape[0], bool))
 
         def relinearise():
             if n_slots >= B:
-                return jnp.where(need[:, None, None], self._inv(self._jac_batched(s["q"], u)), s["Kinv"]), need
+                J = self._jac_batched(s["q"], u)
+                return jnp.where(need[:, None, None], self._inv(J), s["Kinv"]), need, pd_of(J, check)
             # first come, first served (longest wait first, then largest residual), so none starves;
             # slots beyond the needy are not written
             prio = s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"])
             _, idx = jax.lax.top_k(jnp.where(need, prio, -1.0), n_slots)
-            fresh = self._inv(self._jac_batched(s["q"][idx], u[idx]))
+            J = self._jac_batched(s["q"][idx], u[idx])
             take = need[idx]
-            Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], fresh, s["Kinv"][idx]))
-            return Kinv, jnp.zeros_like(need).at[idx].set(take)
+            Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], self._inv(J), s["Kinv"][idx]))
+            pd = pd_of(J, take & check[idx])
+            return Kinv, no.at[idx].set(take), no.at[idx].set(pd & take)
 
-        Kinv, served = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], jnp.zeros_like(need)))
+        Kinv, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], no, no))
+        checked = served & check
         dx = -jnp.einsum("bij,bj->bi", Kinv, s["r"])
         smax = jnp.max(jnp.abs(dx), axis=-1)
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
@@ -467,32 +481,37 @@ class MjxSettler:
         scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]), 1.0)
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, scale=scale,
                     it=s["it"] + active.astype(jnp.int32),
-                    wait=jnp.where(waiting, s["wait"] + 1, 0)), jnp.any(need)
+                    wait=jnp.where(waiting, s["wait"] + 1, 0),
+                    chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"])), jnp.any(need)
 
-    def _result(self, q, rmax, it, u):
-        """Equilibrium of final states q [B, nq] (stability check and nodes, chunked like the Jacobian)."""
-        if self.check_stability:  # a fresh tangent stiffness at the returned state must be PD
-            stable = self._is_pd(self._jac_batched(q, u))
-        else:
-            stable = jnp.ones(q.shape[0], bool)
+    def _result(self, q, rmax, it, stable):
+        """Equilibrium of final states q [B, nq]; stable [B]: the loop's stability verdict at q."""
         nodes, cyl = jax.vmap(self.nodes)(q)
         return Equilibrium(tip=tip_of(nodes), nodes=nodes, cylinder_length=cyl,
                            converged=(rmax < self.tol) & stable, residual=rmax, iterations=it,
                            clearance=strut_clearance(nodes, self.strut_radius, xp=jnp))
 
     def _solve_batch(self, const: _Const, u: jax.Array):
-        n_slots = self._n_slots(u.shape[0])
+        B = u.shape[0]
+        n_slots = self._n_slots(B)
+        k_max = self.max_iter + -(-B // n_slots) + 1  # a guard only: the checks after the last step
+
+        def masks(s):  # (stepping, waiting for the stability check)
+            c = s["c"]
+            return (c["rmax"] >= self.tol) & (s["k"] < self.max_iter), (c["rmax"] < self.tol) & ~c["chk"]
 
         def cond(s):
-            return (s["k"] < self.max_iter) & jnp.any(s["c"]["rmax"] >= self.tol)
+            active, check = masks(s)
+            return (s["k"] < k_max) & (jnp.any(active) | jnp.any(check))
 
         def body(s):
-            c, asked = self._iterate(s["c"], u, s["c"]["rmax"] >= self.tol, n_slots)
+            active, check = masks(s)
+            c, asked = self._iterate(s["c"], u, active, n_slots, check)
             return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
         s = jax.lax.while_loop(cond, body, dict(c=self._start(const, u), nj=jnp.int32(0), k=jnp.int32(0)))
         c = s["c"]
-        return self._result(c["q"], c["rmax"], c["it"], u), c["q"], s["nj"][None]
+        return self._result(c["q"], c["rmax"], c["it"], c["stable"]), c["q"], s["nj"][None]
 
     def solve_stream(self, const: _Const, U: jax.Array, pool: int):
         """Pure streamed settle of U [N, 40] MPa through ``pool`` slots (N >= pool); traceable.
@@ -517,11 +536,12 @@ class MjxSettler:
         q_ref = const.qpos_ref
         r0 = jax.lax.map(lambda u: self.residual(q_ref, u), U, batch_size=B)  # [N, nk] at the start pose
         out = dict(q=jnp.broadcast_to(q_ref, (N,) + q_ref.shape), rmax=jnp.full(N, jnp.inf, jnp.float32),
-                   it=jnp.zeros(N, jnp.int32))
+                   it=jnp.zeros(N, jnp.int32), stable=jnp.zeros(N, bool))
         state = dict(c=self._start(const, U[:B], r0[:B]), idx=jnp.arange(B, dtype=jnp.int32),
                      nxt=jnp.int32(B), out=out, nj=jnp.int32(0), k=jnp.int32(0))
         # a guard only: every input needs <= max_iter iterations plus <= ceil(B / n_fill) waiting for a slot
-        k_max = (self.max_iter + -(-B // n_fill) + 1) * -(-N // B)
+        # and <= ceil(B / n_slots) waiting for its stability check
+        k_max = (self.max_iter + -(-B // n_fill) + -(-B // n_slots) + 1) * -(-N // B)
 
         def write(out, c, mask, idx):
             w = jnp.where(mask, idx, N)  # out-of-range rows are dropped
@@ -535,8 +555,9 @@ class MjxSettler:
             live = idx < N
             u = U[jnp.minimum(idx, N - 1)]
             active = live & (c["rmax"] >= self.tol)  # a slot that spent max_iter was emptied last iteration
-            c, asked = self._iterate(c, u, active, n_slots)
-            done = live & ((c["rmax"] < self.tol) | (c["it"] >= self.max_iter))
+            c, asked = self._iterate(c, u, active, n_slots, live & (c["rmax"] < self.tol) & ~c["chk"])
+            conv = c["rmax"] < self.tol
+            done = live & ((conv & c["chk"]) | (~conv & (c["it"] >= self.max_iter)))
             out = write(s["out"], c, done, idx)
             idx = jnp.where(done, N, idx)
             # refill: the first n_fill empty slots (top_k keeps index order among ties) take the next inputs
@@ -558,7 +579,7 @@ class MjxSettler:
 
         s = jax.lax.while_loop(cond, body, state)
         out = write(s["out"], s["c"], s["idx"] < N, s["idx"])  # only if the guard stopped the loop
-        return self._result(out["q"], out["rmax"], out["it"], U), out["q"], s["nj"][None]
+        return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], s["nj"][None]
 
     def replicate(self, tree):
         """Place a pytree replicated on the settler's mesh, as a compiled round that traces
