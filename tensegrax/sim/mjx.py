@@ -430,6 +430,10 @@ class MjxSettler:
                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
                     chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
 
+    def _unchecked(self, c):
+        """[B] converged samples of solver state c whose stability is not known yet."""
+        return (c["rmax"] < self.tol) & ~c["chk"]
+
     def _iterate(self, s, u, active, n_slots, check):
         """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
 
@@ -498,7 +502,7 @@ class MjxSettler:
 
         def masks(s):  # (stepping, waiting for the stability check)
             c = s["c"]
-            return (c["rmax"] >= self.tol) & (s["k"] < self.max_iter), (c["rmax"] < self.tol) & ~c["chk"]
+            return (c["rmax"] >= self.tol) & (s["k"] < self.max_iter), self._unchecked(c)
 
         def cond(s):
             active, check = masks(s)
@@ -555,7 +559,7 @@ class MjxSettler:
             live = idx < N
             u = U[jnp.minimum(idx, N - 1)]
             active = live & (c["rmax"] >= self.tol)  # a slot that spent max_iter was emptied last iteration
-            c, asked = self._iterate(c, u, active, n_slots, live & (c["rmax"] < self.tol) & ~c["chk"])
+            c, asked = self._iterate(c, u, active, n_slots, live & self._unchecked(c))
             conv = c["rmax"] < self.tol
             done = live & ((conv & c["chk"]) | (~conv & (c["it"] >= self.max_iter)))
             out = write(s["out"], c, done, idx)
