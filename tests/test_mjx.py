@@ -97,6 +97,19 @@ def test_c_reference_jacobian_is_affine_in_pressure(settler):
     assert np.abs(0.5 * (A + A.T) - Ka).max() < 1e-3 * np.abs(Ka).max()
 
 
+def test_start_residual_is_mjx_residual_at_reference_pose(mjx_settler):
+    # the precomputed affine residual stands in for MJX's own at the start pose, also for
+    # pressures outside the control range (both clamp ctrl)
+    s = mjx_settler
+    u = np.concatenate([robot.sample_uniform(np.random.default_rng(7), 6),
+                        np.random.default_rng(8).uniform(-0.3, 0.9, (2, 40))]).astype(np.float32)
+    q = jnp.broadcast_to(s.const.qpos_ref, (len(u),) + s.const.qpos_ref.shape)
+    traced = np.asarray(jax.jit(jax.vmap(s.residual))(q, jnp.asarray(u)), float)
+    pre = np.asarray(s.start_residual(s.const, jnp.asarray(u)), float)
+    assert np.abs(traced).max() > 1.0  # the start pose is not an equilibrium of these inputs
+    assert np.abs(pre - traced).max() < 1e-4 * np.abs(traced).max()  # float32 MJX vs float64 C
+
+
 def assert_agrees_with_c(eq, ec, rows=slice(None)):
     """The issue's agreement bounds on ``rows``: tips within 1 mm, nodes within 2 mm of C MuJoCo."""
     assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[rows].max() < 1e-3

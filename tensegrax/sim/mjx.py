@@ -14,7 +14,7 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
   is exact at zero.
 * Jacobian: forward mode (``jax.jacfwd``, 92 tangent directions at once) of MJX's residual. The first
   Jacobian of every sample is affine in the pressures at the reference pose, ``K0 + sum_c u_c K_c``,
-  precomputed once; afterwards a chord scheme re-linearises only when a step fails or converges slowly.
+  precomputed once, and so is the residual there (``r0 + sum_c u_c R_c``); afterwards a chord scheme re-linearises only when a step fails or converges slowly.
   The re-linearisation decision is made for the whole local batch (``lax.cond`` on a scalar), so its
   cost is paid only on iterations that need it; in a large batch some sample needs one on nearly
   every iteration, so a fixed number of Jacobian slots (``relin_frac`` of the batch) serves the
@@ -71,6 +71,10 @@ class _Const:
     qpos_ref: jax.Array  # [nq]
     K0: jax.Array  # [nk, nk] tangent stiffness at the reference pose with u = 0
     Kc: jax.Array  # [nu, nk, nk] its change per MPa of each cylinder
+    r0: jax.Array  # [nk] residual at the reference pose with u = 0
+    Rc: jax.Array  # [nu, nk] its change per MPa of each cylinder
+    ctrl_lo: jax.Array  # [nu] MPa, the clamp MuJoCo applies to ctrl
+    ctrl_hi: jax.Array  # [nu] MPa
 
 
 class _Layout:
@@ -315,7 +319,9 @@ class MjxSettler:
         ref = MujocoSettler(xml=self.xml, nthread=1)
         assert np.array_equal(ref.keep, self.layout.keep)
         self.const = _Const(qpos_ref=qref, K0=jnp.asarray(ref._K0, jnp.float32),
-                            Kc=jnp.asarray(ref._Kc, jnp.float32))
+                            Kc=jnp.asarray(ref._Kc, jnp.float32), r0=jnp.asarray(ref._r0, jnp.float32),
+                            Rc=jnp.asarray(ref._Rc, jnp.float32), ctrl_lo=jnp.asarray(self.ctrl_lo, jnp.float32),
+                            ctrl_hi=jnp.asarray(self.ctrl_hi, jnp.float32))
         spec = P("batch")
         per_device = lambda f: _shard_map(f, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
         self._solve_sharded = per_device(lambda u: self.solve_batch(self.const, u))
@@ -417,11 +423,17 @@ class MjxSettler:
     def _n_slots(self, B: int) -> int:
         return min(B, max(1, int(np.ceil(self.relin_frac * B))))
 
-    def _start(self, const: _Const, u: jax.Array, r: jax.Array | None = None):
-        """Solver state of a batch at the reference pose; r [B, nk]: its residual there (computed if None)."""
+    @staticmethod
+    def start_residual(const: _Const, u: jax.Array) -> jax.Array:
+        """Residual [B, nk] at the reference pose under u [B, 40] MPa: affine in the (clamped)
+        pressures, from C MuJoCo's float64 r0 + u.Rc, so the settle traces no residual for it."""
+        return const.r0 + jnp.clip(u, const.ctrl_lo, const.ctrl_hi) @ const.Rc
+
+    def _start(self, const: _Const, u: jax.Array):
+        """Solver state of a batch u [B, 40] MPa at the reference pose."""
         B = u.shape[0]
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
-        r = jax.vmap(self.residual)(q, u) if r is None else r
+        r = self.start_residual(const, u)
         # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
         # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
@@ -538,10 +550,9 @@ class MjxSettler:
             raise ValueError(f"stream of {N} inputs is shorter than its pool of {B}")
         n_slots, n_fill = self._n_slots(B), max(1, -(-B // 8))
         q_ref = const.qpos_ref
-        r0 = jax.lax.map(lambda u: self.residual(q_ref, u), U, batch_size=B)  # [N, nk] at the start pose
         out = dict(q=jnp.broadcast_to(q_ref, (N,) + q_ref.shape), rmax=jnp.full(N, jnp.inf, jnp.float32),
                    it=jnp.zeros(N, jnp.int32), stable=jnp.zeros(N, bool))
-        state = dict(c=self._start(const, U[:B], r0[:B]), idx=jnp.arange(B, dtype=jnp.int32),
+        state = dict(c=self._start(const, U[:B]), idx=jnp.arange(B, dtype=jnp.int32),
                      nxt=jnp.int32(B), out=out, nj=jnp.int32(0), k=jnp.int32(0))
         # a guard only: every input needs <= max_iter iterations plus <= ceil(B / n_fill) waiting for a slot
         # and <= ceil(B / n_slots) waiting for its stability check
@@ -572,7 +583,7 @@ class MjxSettler:
             newc = jnp.minimum(new, N - 1)
 
             def fill():
-                fresh = self._start(const, U[newc], r0[newc])
+                fresh = self._start(const, U[newc])
                 put = lambda a, b: a.at[p].set(jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a[p]))
                 return {k: put(c[k], fresh[k]) for k in c}
 

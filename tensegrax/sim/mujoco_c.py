@@ -58,6 +58,9 @@ class MujocoSettler:
         # The stiffness at the start pose is affine in the pressures (actuator force = gain * ctrl), so
         # the first Jacobian of every sample comes from 41 precomputed ones: K(u) = K0 + sum_c u_c Kc.
         self._K0, self._Kc = self._reference_jacobians(d)
+        # So is the residual there (the pose, hence tendon lengths and moment arms, is fixed):
+        # r(u) = r0 + sum_c u_c Rc, the MJX settle's start residual without a trace of its own.
+        self._r0, self._Rc = self._reference_residuals(d)
 
     def _reference_jacobians(self, d):
         m = self.model
@@ -74,6 +77,20 @@ class MujocoSettler:
         K0 = jac(np.zeros(m.nu))
         Kc = np.stack([(jac(probe[c] * np.eye(m.nu)[c]) - K0) / probe[c] for c in range(m.nu)])
         return K0, Kc
+
+    def _reference_residuals(self, d):
+        """Reduced residual at the reference pose: r0 [nk] at u = 0 and Rc [nu, nk] per MPa (float64)."""
+        m = self.model
+
+        def res(ctrl):
+            d.qpos[:] = self.qpos_ref
+            d.ctrl[:] = ctrl
+            return self.residual(d)[self.keep].copy()
+
+        probe = 0.5 * (self.ctrl_lo + self.ctrl_hi)
+        r0 = res(np.zeros(m.nu))
+        Rc = np.stack([(res(probe[c] * np.eye(m.nu)[c]) - r0) / probe[c] for c in range(m.nu)])
+        return r0, Rc
 
     def tangent_stiffness(self, d: mujoco.MjData, K: np.ndarray) -> np.ndarray:
         """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch)."""
