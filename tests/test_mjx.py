@@ -110,6 +110,21 @@ def test_start_residual_is_mjx_residual_at_reference_pose(mjx_settler):
     assert np.abs(pre - traced).max() < 1e-4 * np.abs(traced).max()  # float32 MJX vs float64 C
 
 
+def test_after_keeps_the_value_and_a_dependency_xla_cannot_drop():
+    # the settle chains its two batched LAPACK kernels (Cholesky, then LU) with _after, because two
+    # running at once can deadlock XLA's CPU thread pool; the chain must survive XLA's optimiser
+    import re
+
+    from tensegrax.sim.mjx import _after
+
+    x = jnp.asarray(np.random.default_rng(9).normal(size=(3, 4, 4)), jnp.float32)
+    dep = jnp.asarray([True, False, True])
+    np.testing.assert_array_equal(np.asarray(jax.jit(_after)(x, dep)), np.asarray(x))
+    hlo = jax.jit(_after).lower(x, dep).compile().as_text()
+    name = re.search(r"(%\S+) = pred\[3\]\S* parameter\(1\)", hlo).group(1)
+    assert re.search(re.escape(name) + r"[,)]", hlo), "the dependency on dep was optimised away"
+
+
 def assert_agrees_with_c(eq, ec, rows=slice(None)):
     """The issue's agreement bounds on ``rows``: tips within 1 mm, nodes within 2 mm of C MuJoCo."""
     assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[rows].max() < 1e-3

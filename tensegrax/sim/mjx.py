@@ -14,7 +14,9 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
   is exact at zero.
 * Jacobian: forward mode (``jax.jacfwd``, 92 tangent directions at once) of MJX's residual. The first
   Jacobian of every sample is affine in the pressures at the reference pose, ``K0 + sum_c u_c K_c``,
-  precomputed once, and so is the residual there (``r0 + sum_c u_c R_c``); afterwards a chord scheme re-linearises only when a step fails or converges slowly.
+  precomputed once, and so is the residual there (``r0 + sum_c u_c R_c``, u clamped to the control
+  range as MuJoCo clamps ctrl); afterwards a chord scheme re-linearises only when a step fails or
+  converges slowly.
   The re-linearisation decision is made for the whole local batch (``lax.cond`` on a scalar), so its
   cost is paid only on iterations that need it; in a large batch some sample needs one on nearly
   every iteration, so a fixed number of Jacobian slots (``relin_frac`` of the batch) serves the
@@ -133,7 +135,8 @@ def _inv_gauss_jordan(A: jax.Array) -> jax.Array:
     """Inverse of A [n, n] by Gauss-Jordan elimination with partial pivoting, in plain JAX ops.
 
     Used instead of ``jnp.linalg.inv`` where the LAPACK custom call is not usable: inside
-    ``shard_map`` over several forced host (CPU) devices it never returns (jax 0.10, 2 cores).
+    ``shard_map`` over several forced host (CPU) devices it never returns (jax 0.10, 2 cores: the
+    devices' batched LAPACK kernels run at once and deadlock XLA's thread pool, see :func:`_after`).
     Singular input gives non-finite entries, like LAPACK.
     """
     n = A.shape[-1]
@@ -167,6 +170,19 @@ def _is_pd_elimination(A: jax.Array) -> jax.Array:
         return M, ok
 
     return jax.lax.fori_loop(0, n, step, (A, jnp.bool_(True)))[1]
+
+
+def _after(x: jax.Array, dep: jax.Array) -> jax.Array:
+    """x, made data-dependent on dep (a zero added that XLA cannot fold: it tests dep for NaN).
+
+    Why: jaxlib's batched LAPACK kernels on CPU (LU for ``inv``, Cholesky) split their batch over
+    XLA's intra-op thread pool and block until the pieces are done, so two of them running at once
+    on a pool of two workers (the 2-core CI box) each wait for a worker the other holds, forever
+    (seen: a hung ``settle``, both workers in ``ParallelBatchMap`` of sgetrf and spotrf). XLA's CPU
+    runtime runs data-independent ops concurrently; this makes one wait for the other.
+    """
+    z = jnp.sum(dep.astype(x.dtype))
+    return x + jnp.where(jnp.isnan(z), z, jnp.zeros((), x.dtype))
 
 
 def _exp_quat(w: jax.Array) -> jax.Array:
@@ -434,8 +450,10 @@ class MjxSettler:
         B = u.shape[0]
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
         r = self.start_residual(const, u)
-        # Inverse tangent stiffness used for the steps; the first is exact at the reference pose.
-        Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", u, const.Kc))
+        # Inverse tangent stiffness used for the steps; the first is exact at the reference pose
+        # (with ctrl clamped as in the residual).
+        uc = jnp.clip(u, const.ctrl_lo, const.ctrl_hi)
+        Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
         # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
                     stale=jnp.full(B, self.jacobian_mode == "newton"), scale=jnp.ones(B),
@@ -457,21 +475,25 @@ class MjxSettler:
         need = (s["stale"] & active) | check
         no = jnp.zeros_like(need)
 
-        def pd_of(J, mask):  # the Cholesky only on iterations where a checked sample holds a slot
-            return jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), lambda: jnp.zeros(J.shape[0], bool))
+        def factor(J, mask):
+            """(inverses, PD verdicts) of J; the Cholesky only on iterations where a checked sample
+            (mask) holds a slot, and the inverse after it (_after: never two LAPACK kernels at once)."""
+            pd = jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), lambda: jnp.zeros(J.shape[0], bool))
+            return self._inv(_after(J, pd) if self.linalg == "lapack" else J), pd
 
         def relinearise():
             if n_slots >= B:
                 J = self._jac_batched(s["q"], u)
-                return jnp.where(need[:, None, None], self._inv(J), s["Kinv"]), need, pd_of(J, check)
+                inv, pd = factor(J, check)
+                return jnp.where(need[:, None, None], inv, s["Kinv"]), need, pd
             # first come, first served (longest wait first, then largest residual), so none starves;
             # slots beyond the needy are not written
             prio = s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"])
             _, idx = jax.lax.top_k(jnp.where(need, prio, -1.0), n_slots)
             J = self._jac_batched(s["q"][idx], u[idx])
             take = need[idx]
-            Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], self._inv(J), s["Kinv"][idx]))
-            pd = pd_of(J, take & check[idx])
+            inv, pd = factor(J, take & check[idx])
+            Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], inv, s["Kinv"][idx]))
             return Kinv, no.at[idx].set(take), no.at[idx].set(pd & take)
 
         Kinv, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], no, no))
