@@ -55,42 +55,24 @@ class MujocoSettler:
         spin = [m.jnt_dofadr[j] + 2 for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL]
         assert len(spin) == geo.N_STRUTS
         self.keep = np.setdiff1d(np.arange(m.nv), spin)
-        # The stiffness at the start pose is affine in the pressures (actuator force = gain * ctrl), so
-        # the first Jacobian of every sample comes from 41 precomputed ones: K(u) = K0 + sum_c u_c Kc.
-        self._K0, self._Kc = self._reference_jacobians(d)
-        # So is the residual there (the pose, hence tendon lengths and moment arms, is fixed):
-        # r(u) = r0 + sum_c u_c Rc, the MJX settle's start residual without a trace of its own.
-        self._r0, self._Rc = self._reference_residuals(d)
-
-    def _reference_jacobians(self, d):
-        m = self.model
+        # At the start pose the residual and its stiffness are affine in the pressures (the pose fixes
+        # tendon lengths and moment arms; actuator force = gain * ctrl), so every sample's first
+        # Jacobian, K(u) = K0 + sum_c u_c Kc, comes from 41 precomputed ones, and the MJX settle's
+        # start residual, r(u) = r0 + sum_c u_c Rc, needs no trace of its own.
         K = np.zeros((m.nv, m.nv))
 
-        def jac(ctrl):
+        def at_reference(ctrl):  # (reduced residual [nk], tangent stiffness [nk, nk]) at the start pose
             d.qpos[:] = self.qpos_ref
             d.ctrl[:] = ctrl
-            self.residual(d)
-            return self.tangent_stiffness(d, K)
+            r = self.residual(d)[self.keep].copy()
+            return r, self.tangent_stiffness(d, K)
 
         # Probe with a pressure inside the control range (MuJoCo clamps ctrl to ctrlrange).
         probe = 0.5 * (self.ctrl_lo + self.ctrl_hi)
-        K0 = jac(np.zeros(m.nu))
-        Kc = np.stack([(jac(probe[c] * np.eye(m.nu)[c]) - K0) / probe[c] for c in range(m.nu)])
-        return K0, Kc
-
-    def _reference_residuals(self, d):
-        """Reduced residual at the reference pose: r0 [nk] at u = 0 and Rc [nu, nk] per MPa (float64)."""
-        m = self.model
-
-        def res(ctrl):
-            d.qpos[:] = self.qpos_ref
-            d.ctrl[:] = ctrl
-            return self.residual(d)[self.keep].copy()
-
-        probe = 0.5 * (self.ctrl_lo + self.ctrl_hi)
-        r0 = res(np.zeros(m.nu))
-        Rc = np.stack([(res(probe[c] * np.eye(m.nu)[c]) - r0) / probe[c] for c in range(m.nu)])
-        return r0, Rc
+        self._r0, self._K0 = at_reference(np.zeros(m.nu))
+        per_c = [at_reference(probe[c] * np.eye(m.nu)[c]) for c in range(m.nu)]
+        self._Rc = np.stack([(r - self._r0) / probe[c] for c, (r, _) in enumerate(per_c)])
+        self._Kc = np.stack([(k - self._K0) / probe[c] for c, (_, k) in enumerate(per_c)])
 
     def tangent_stiffness(self, d: mujoco.MjData, K: np.ndarray) -> np.ndarray:
         """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch)."""
