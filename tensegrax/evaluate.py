@@ -178,15 +178,17 @@ def strut_interference(settler, u, rng, n: int = 512) -> dict:
 
     The model has no strut contact (``Equilibrium.clearance``): the fraction of equilibria with a negative
     clearance says how much of a dataset lies where the real tower's struts would press on each other.
-    Returns n, fraction (of the settled sample) and the clearance's 1st / 50th percentiles [mm].
+    Returns sampled (rows re-settled), n (of them converged), fraction (of the converged) and the
+    clearance's 1st / 50th percentiles [mm].
     """
     u = np.asarray(u, float)
     idx = rng.choice(len(u), size=min(n, len(u)), replace=False)
     eq = settler.settle(u[idx])
     c = np.asarray(eq.clearance)[np.asarray(eq.converged)]
     if c.size == 0:
-        return {"n": 0, "fraction": float("nan"), "clearance_p1_mm": float("nan"), "clearance_p50_mm": float("nan")}
-    return {"n": int(c.size), "fraction": float(np.mean(c < 0)),
+        return {"sampled": int(len(idx)), "n": 0, "fraction": float("nan"), "clearance_p1_mm": float("nan"),
+                "clearance_p50_mm": float("nan")}
+    return {"sampled": int(len(idx)), "n": int(c.size), "fraction": float(np.mean(c < 0)),
             "clearance_p1_mm": float(1e3 * np.percentile(c, 1)), "clearance_p50_mm": float(1e3 * np.median(c))}
 
 

@@ -56,6 +56,7 @@ class Preset:
     ref_azimuths: int = 32  # coordinated bends: azimuths x amplitudes x 2 sharpnesses
     ref_amplitudes: int = 8
     ik_samples: int = 100  # z* samples per IK target (paper: 100)
+    interference_samples: int = 512  # training rows re-settled per model for the strut-clearance row
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -72,7 +73,7 @@ PRESETS = {
         # relative; random D0 0.0); at the paper's size it is the other way round (acquisition.py).
         acq=acq.AcqConfig(populations=16, samples=64, elites=8, iterations=6, a=0.5, relative=False),
         al=active.ALConfig(new_per_round=48, cem_budget=3, candidates=64, epochs_per_round=10),
-        ref_random=400, ref_azimuths=16, ref_amplitudes=4, ik_samples=16),
+        ref_random=400, ref_azimuths=16, ref_amplitudes=4, ik_samples=16, interference_samples=128),
     # The paper (section IV): 40,000 initial points, 500 epochs at batch 100, ~170 new points a round
     # until 30,000 were adopted (~176 rounds). Training per round is a short warm-started fine-tune
     # (the paper trained for the ~5 min the robot needed for 170 points).
@@ -428,7 +429,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             "sample_error_mm": float(np.nanmean(ik["sample_error_mm"])),
             "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
             "ik_interference_fraction": float(np.mean(ik["interference_fraction"])),
-            "data_interference": evaluate.strut_interference(settler, u, np.random.default_rng(seed + 13)),
+            "data_interference": evaluate.strut_interference(settler, u, np.random.default_rng(seed + 13),
+                                                              preset.interference_samples),
             "error_xyz_mm": e.tolist(), "error_mm": ik["error_mm"].tolist(),
             "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
             "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]),
@@ -480,7 +482,7 @@ def _report(r: dict) -> str:
         ("coverage of reference voxels", None, None, a["coverage"], b["coverage"]),
         ("coverage of outer-shell voxels", None, None, a["coverage_shell"], b["coverage_shell"]),
         ("tip radius, 90th percentile [m]", None, None, a["radius_p90_m"], b["radius_p90_m"]),
-        ("training tips with struts interpenetrating (of 512 re-settled)", None, None,
+        (f"training tips with struts interpenetrating (of {a['data_interference']['sampled']} re-settled)", None, None,
          a["data_interference"]["fraction"], b["data_interference"]["fraction"]),
         ("IK postures with struts interpenetrating", None, None, a["ik_interference_fraction"], b["ik_interference_fraction"]),
         ("null-space sweep: tip drift [mm]", None, None, a["sweep"]["tip_drift_mm"], b["sweep"]["tip_drift_mm"]),
