@@ -129,7 +129,7 @@ def test_strut_interference_counts_interpenetrating_equilibria(settler, formfoun
     eq = settler.settle(u)
     assert np.all(eq.clearance[:6] > 0) and np.all(eq.clearance[6:] < 0)
     r = evaluate.strut_interference(settler, u, np.random.default_rng(0), n=64)
-    assert r["n"] == 8 and r["fraction"] == 2 / 8
+    assert r["sampled"] == 8 and r["n"] == 8 and r["fraction"] == 2 / 8
     assert np.isclose(r["clearance_p50_mm"], 1e3 * eq.clearance[0])
 
 
