@@ -106,9 +106,10 @@ class Emulator:
                     self.vented = True
                 self.p_cmd, self._last_cmd = p, t_loop
             if self._last_cmd is not None and t_loop - self._last_cmd > c.watchdog_s and np.any(self.p_cmd > 0):
+                # logged before `vented` flips, as the other vents are: whoever sees the flag finds the event
+                self.event("watchdog_vent", silent_s=round(t_loop - self._last_cmd, 3))
                 self.p_cmd = np.zeros(40)
                 self.vented = True
-                self.event("watchdog_vent", silent_s=round(t_loop - self._last_cmd, 3))
             a = 1.0 - np.exp(-(t_loop - t_prev) / c.pressure_tau_s)
             t_prev = t_loop
             self.p_act = self.p_act + a * (self.p_cmd - self.p_act)
