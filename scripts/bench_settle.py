@@ -37,6 +37,8 @@ def main():
                          "(MjxSettler.pool; rows with P >= batch are skipped)")
     ap.add_argument("--broyden", default="0", help="comma list of 0/1: without / with Broyden updates "
                     "of the stored inverses between Jacobians (MjxSettler.broyden)")
+    ap.add_argument("--stiffness", default="closed_form", help="comma list: mjx (Jacobians through MJX's pipeline) "
+                    "and/or closed_form (tensegrax.sim.statics; MjxSettler.stiffness)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -45,7 +47,8 @@ def main():
     print(meta, flush=True)
     t0 = time.perf_counter()
     fracs = [float(f) for f in a.relin_frac.split(",")]
-    mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=fracs[0])
+    stiff = a.stiffness.split(",")
+    mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=fracs[0], stiffness=stiff[0])
     meta["mjx_init_s"] = time.perf_counter() - t0
     c = MujocoSettler()  # all cores
 
@@ -70,26 +73,32 @@ def main():
     dump()
     c_rate = rows[-1]["eq_per_s"]
 
-    # agreement on the accelerator
+    # agreement on the accelerator, per stiffness mode
     ua = robot.sample_uniform(rng, a.agree)
-    em, ecc = mj.settle(ua), c.settle(ua)
-    both = em.converged & ecc.converged
-    agree = {"n": a.agree, "both_converged": int(both.sum()),
-             "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
-             "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
-    print("agreement", agree, flush=True)
-    dump()
+    ecc = c.settle(ua)
+    for k, st in enumerate(stiff):
+        if k:
+            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=fracs[0], stiffness=st)
+        em = mj.settle(ua)
+        both = em.converged & ecc.converged
+        agree[st] = {"n": a.agree, "both_converged": int(both.sum()),
+                     "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
+                     "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
+        print("agreement", st, agree[st], flush=True)
+        dump()
 
     pools = [int(p) for p in a.pools.split(",")]
     broydens = [bool(int(x)) for x in a.broyden.split(",")]
-    grid = [(f, p, br, int(b)) for f in fracs for p in pools for br in broydens for b in a.batches.split(",")]
-    for frac, pool, br, B in grid:
-        if frac != mj.relin_frac or (pool or None) != mj.pool or br != mj.broyden:
+    grid = [(st, f, p, br, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
+            for b in a.batches.split(",")]
+    for st, frac, pool, br, B in grid:
+        if frac != mj.relin_frac or (pool or None) != mj.pool or br != mj.broyden or st != mj.stiffness:
             mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac, pool=pool or None,
-                            broyden=br)
+                            broyden=br, stiffness=st)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
-        name = f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden)" if br else ")")
+        name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "")
+                + (", closed-form K)" if st == "closed_form" else ")"))
         try:
             t = time.perf_counter()
             jax.block_until_ready(mj.settle(np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))).tip)
@@ -103,7 +112,8 @@ def main():
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "seconds": dt, "first_call_s": compile_s,
+        rows.append({"backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "stiffness": st,
+                     "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
                      "relinearisations": mj.last_jacobians.tolist(),
@@ -111,13 +121,13 @@ def main():
         print(rows[-1], flush=True)
         dump()
 
-    hdr = f"{'backend':<44} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
+    hdr = f"{'backend':<56} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
     print(hdr)
     for r in rows:
         if "error" in r:
-            print(f"{r['backend']:<44} {r['batch']:>7} {r['error']}")
+            print(f"{r['backend']:<56} {r['batch']:>7} {r['error']}")
             continue
-        print(f"{r['backend']:<44} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
+        print(f"{r['backend']:<56} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
               f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
     dump()
 

@@ -31,6 +31,12 @@ def mjx_batch(mjx_settler, agree_inputs):
     return mjx_settler.settle(agree_inputs, return_qpos=True)
 
 
+@pytest.fixture(scope="session")
+def mjx_jacobian(mjx_settler):
+    """The coloured Jacobian through MJX's pipeline, jitted once for [nq], [40] inputs."""
+    return jax.jit(lambda q, u: mjx_settler.jacobian(q, u, "mjx"))
+
+
 def _perturbed(s, B=8, seed=0):
     rng = np.random.default_rng(seed)
     q = jnp.broadcast_to(s.const.qpos_ref, (B,) + s.const.qpos_ref.shape)
@@ -66,11 +72,11 @@ def test_exp_map_matches_mj_integratepos(mjx_settler, settler):
     np.testing.assert_allclose(q1, q2, atol=1e-6)
 
 
-def test_coloured_jacobian(mjx_settler, settler):
+def test_coloured_jacobian(mjx_settler, mjx_jacobian, settler):
     s = mjx_settler
     u = robot.sample_uniform(np.random.default_rng(5), 1)[0]
     uj = jnp.asarray(u, jnp.float32)
-    K = np.asarray(jax.jit(s.jacobian)(s.const.qpos_ref, uj), float)
+    K = np.asarray(mjx_jacobian(s.const.qpos_ref, uj), float)
     # the colouring recovers exactly what plain forward mode gives
     f = lambda dx: s.residual(s.integrate(s.const.qpos_ref, dx), uj)
     J = np.asarray(jax.jit(jax.jacfwd(f))(jnp.zeros(s.layout.nk)), float)
@@ -82,6 +88,60 @@ def test_coloured_jacobian(mjx_settler, settler):
     # float32 forward mode vs float64 finite differences: measured 1.6 % of the largest entry
     # (MJX in float64 agrees with the C value to 1e-9; the gap is float32 cancellation in stiff cables)
     assert np.abs(K - Kc).max() < 0.03 * np.abs(Kc).max()
+
+
+def test_closed_form_statics_match_mjx_including_end_stops(mjx_settler, mjx_jacobian):
+    """The closed-form rest force (tensegrax.sim.statics) and its Jacobian equal MJX's at perturbed
+    poses, some of them pushed into the cylinders' end stops (the soft-limit term)."""
+    s, cf = mjx_settler, mjx_settler.statics
+    q, u = _perturbed(s, B=8, seed=11)
+    q2, _ = _perturbed(s, B=8, seed=12)
+    q2 = jax.vmap(s.integrate)(q2, 4.0 * jnp.asarray(np.random.default_rng(13).normal(size=(8, s.layout.nk)) * 0.01,
+                                                      jnp.float32))  # ~5 cm / 0.05 rad: into the stops
+    q = jnp.concatenate([q, q2])
+    u = jnp.concatenate([u, u])
+    lo, hi = np.asarray(cf.range).T
+    L = np.asarray(jax.vmap(cf.lengths)(q))
+    into = ((L < lo) | (L > hi)) & np.asarray(cf.limited)
+    assert into[:8].sum() < into[8:].sum() and into[8:].any(axis=1).all()  # the stops are exercised
+    r_mjx = np.asarray(jax.jit(jax.vmap(s.residual))(q, u), float)
+    r_cf = np.asarray(jax.jit(jax.vmap(cf.residual))(q, u), float)
+    scale = np.abs(r_mjx).max(axis=1, keepdims=True)
+    assert np.all(np.abs(r_cf - r_mjx) < 1e-4 * scale)  # float32 round-off of two orders of evaluation
+    x_mjx = np.asarray(jax.vmap(lambda a: s.nodes(a)[0])(q))
+    np.testing.assert_allclose(np.asarray(jax.vmap(cf.sites)(q))[:, s.site_ids], x_mjx, atol=1e-6)
+    cf_jac = jax.jit(lambda a, b: s.jacobian(a, b, "closed_form"))
+    for i in (6, 9):  # one state off the stops, one in them
+        K, Kcf = (np.asarray(f(q[i], u[i]), float) for f in (mjx_jacobian, cf_jac))
+        assert np.linalg.norm(Kcf - K) < 1e-5 * np.linalg.norm(K)
+
+
+def test_closed_form_stiffness_settles_the_same_equilibria(agree_inputs, mjx_batch, settler):
+    """stiffness="closed_form": the residuals (and so every verdict) stay MJX's, only the Jacobians
+    change; the equilibria agree with C MuJoCo and with the MJX-Jacobian settle."""
+    u = agree_inputs[:16]
+    s = MjxSettler(stiffness="closed_form")
+    eq = s.settle(u)
+    ec = settler.settle(u)
+    assert eq.converged.all() and ec.converged.all()
+    assert_agrees_with_c(eq, ec)
+    assert np.all(eq.residual < 1e-2)
+    ref = mjx_batch[0]
+    assert np.linalg.norm(eq.tip - ref.tip[:16], axis=-1).max() < 5e-4
+    with pytest.raises(ValueError, match="stiffness"):
+        MjxSettler(stiffness="analytic")
+
+
+def test_closed_form_statics_refuse_models_they_do_not_describe():
+    from tensegrax import assets
+    from tensegrax.sim.statics import ClosedFormStatics
+
+    m = mujoco.MjModel.from_xml_string(assets.with_strut_contact(assets.model_xml()))
+    with pytest.raises(ValueError, match="contact"):
+        ClosedFormStatics(m, None, 92)
+    xml = assets.model_xml().replace('type="ball" damping', 'type="ball" stiffness="1" damping', 1)
+    with pytest.raises(ValueError, match="joint springs"):
+        ClosedFormStatics(mujoco.MjModel.from_xml_string(xml), None, 92)
 
 
 def test_c_reference_jacobian_is_affine_in_pressure(settler):

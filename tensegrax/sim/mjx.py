@@ -12,7 +12,11 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
   stiffness): slides move additively, ball joints by a right-multiplied exponential map (the body-frame
   convention of ``mj_integratePos``), written here with a series-safe sinc so ``jax.jacfwd`` through it
   is exact at zero.
-* Jacobian: forward mode (``jax.jacfwd``, 92 tangent directions at once) of MJX's residual. The first
+* Jacobian: forward mode (40 coloured tangent directions) of the tower's closed-form rest force
+  (:mod:`tensegrax.sim.statics`, read from the same MjModel; a test holds it and its Jacobian to
+  MJX's), 9-15x cheaper per sample than the same forward mode through MJX's pipeline on CPU
+  (``stiffness="mjx"`` keeps that). Every residual, step acceptance and convergence verdict is
+  MJX's own; the Jacobian only shapes the steps and decides stability. The first
   Jacobian of every sample is affine in the pressures at the reference pose, ``K0 + sum_c u_c K_c``,
   precomputed once, and so is the residual there (``r0 + sum_c u_c R_c``, u clamped to the control
   range as MuJoCo clamps ctrl); afterwards a chord scheme re-linearises only when a step fails or
@@ -49,6 +53,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import assets
 from .. import geometry as geo
 from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures
+from .statics import ClosedFormStatics, _exp_quat, _quat_mul
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -64,6 +69,7 @@ from mujoco.mjx._src import smooth as _smooth
 
 JACOBIAN_MODES = ("chord", "newton")
 LINALG_MODES = ("auto", "lapack", "jax")
+STIFFNESS_MODES = ("mjx", "closed_form")
 
 
 @struct.dataclass
@@ -185,28 +191,6 @@ def _after(x: jax.Array, dep: jax.Array) -> jax.Array:
     return x + jnp.where(jnp.isnan(z), z, jnp.zeros((), x.dtype))
 
 
-def _exp_quat(w: jax.Array) -> jax.Array:
-    """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
-    t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
-    small = t2 < 1e-6
-    t2s = jnp.where(small, 1.0, t2)
-    t = jnp.sqrt(t2s)
-    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
-    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)  # sin(t/2)/t
-    return jnp.concatenate([c, s * w], axis=-1)
-
-
-def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
-    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
-    return jnp.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
 def broyden_inverse_update(H: jax.Array, dx: jax.Array, dr: jax.Array, mask: jax.Array) -> jax.Array:
     """"Good" Broyden update of inverse Jacobians H [B, n, n] from steps dx [B, n] and residual changes
     dr [B, n]: H + (dx - H dr)(dx^T H) / (dx^T H dr), so that the new H maps dr to dx (the secant
@@ -271,6 +255,11 @@ class MjxSettler:
         consecutive calls of the largest. Each new shape costs a compile (~35 s on the H100 for this
         model) while the GPU is latency-bound below a few thousand samples, so on an accelerator
         :func:`~tensegrax.sim.make_settler` uses (256, 8192): a reproduction compiles two shapes, not seven.
+      stiffness: "closed_form" (default): Jacobians (the chord steps' stiffness and the stability
+        check) are forward-mode derivatives of :class:`~tensegrax.sim.statics.ClosedFormStatics`'
+        rest force, equal to MJX's within float32 round-off (tested) and 9-15x cheaper per sample on
+        CPU; a settle of 256 random inputs ran 5.3x faster at the same iteration count (BENCHMARKS).
+        "mjx": the same derivatives through MJX's pipeline. Residuals are MJX's either way.
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
@@ -281,7 +270,9 @@ class MjxSettler:
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
                  relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto",
-                 broyden: bool = False, batch_sizes: tuple[int, ...] | None = None):
+                 broyden: bool = False, batch_sizes: tuple[int, ...] | None = None, stiffness: str = "closed_form"):
+        if stiffness not in STIFFNESS_MODES:
+            raise ValueError(f"stiffness must be one of {STIFFNESS_MODES}; got {stiffness!r}")
         if linalg not in LINALG_MODES:
             raise ValueError(f"linalg must be one of {LINALG_MODES}; got {linalg!r}")
         if jacobian_mode not in JACOBIAN_MODES:
@@ -305,6 +296,9 @@ class MjxSettler:
                              "is C MuJoCo only (backend='mujoco')")
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
         self.layout = _Layout(m)
+        self.stiffness = stiffness
+        # built for both settings: a test and the benchmark compare the two Jacobians
+        self.statics = ClosedFormStatics(m, self.integrate, self.layout.nk)
         self.mx = put_model(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
@@ -390,10 +384,12 @@ class MjxSettler:
         """Reduced residual [nk] (spin dofs dropped)."""
         return self.residual_full(qpos, u)[self.layout.keep]
 
-    def jacobian(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
-        """Symmetrised tangent stiffness [nk, nk] = d residual / d tangent at qpos (forward mode)."""
+    def jacobian(self, qpos: jax.Array, u: jax.Array, stiffness: str | None = None) -> jax.Array:
+        """Symmetrised tangent stiffness [nk, nk] = d residual / d tangent at qpos (forward mode), of
+        MJX's residual or of the closed form (``stiffness``, default the settler's)."""
         L = self.layout
-        f = lambda dx: self.residual(self.integrate(qpos, dx), u)
+        res = self.residual if (stiffness or self.stiffness) == "mjx" else self.statics.residual
+        f = lambda dx: res(self.integrate(qpos, dx), u)
         x0 = jnp.zeros(L.nk, qpos.dtype)
         if self.colored:  # one JVP per colour, then scatter by the structural pattern
             JS = jax.vmap(lambda v: jax.jvp(f, (x0,), (v,))[1])(jnp.asarray(L.seeds.T, qpos.dtype))

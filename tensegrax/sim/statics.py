@@ -1,0 +1,216 @@
+"""Closed-form rest force of the tower, read from the MjModel: a cheap stand-in for MJX's pipeline.
+
+The settle's cost is its Jacobians (BENCHMARKS, "MJX settle on one H100": ~90 % of the time, 40
+coloured forward-mode passes through MJX's kinematics, tendon, constraint and RNE stages). At rest
+the tower's generalised force has a short closed form, which this module evaluates from the same
+model numbers MJX reads:
+
+* kinematics: each strut is a root body (world parent) with three slide joints and a ball joint, or
+  a slider body (one slide joint) carrying the strut on a ball joint; nodes are sites on the struts;
+* every tendon is a straight two-site spatial tendon with force F along it (positive pushes its
+  ends apart): spring ``-k (l - clip(l, lo, hi))`` (``springlength``), actuator
+  ``gain * clip(ctrl)`` on its tendon, and the soft end-stop of a limited tendon as MuJoCo's
+  inverse dynamics gives it at v = 0, qacc = 0: ``efc_force = -k_ref imp^2 / ((1 - imp) w0) dist``
+  for ``dist < 0`` (``solref``/``solimp``, ``tendon_invweight0`` as ``efc_diagApprox``);
+* gravity on every body's centre of mass.
+
+The rest force is then ``r = d/dx [sum_b m_b (-g) . com_b(q + x) - sum_t F_t l_t(q + x)]`` at x = 0
+(F held at its value at q), the derivative taken in the settle's reduced tangent space (``integrate``),
+so a forward-mode Jacobian of it costs a fraction of MJX's (CPU: 1.5 vs 22.5 ms per sample). A test
+holds it and its Jacobian to MJX's; :class:`tensegrax.sim.mjx.MjxSettler` uses it only for Jacobians
+(``stiffness="closed_form"``, the default) while every residual, and so every convergence verdict,
+stays MJX's.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+
+def _quat_rotate(q: jax.Array, v: jax.Array) -> jax.Array:
+    """Rotate v [..., 3] by unit quaternions q [..., 4] (w, x, y, z)."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * jnp.cross(u, v)
+    return v + w * t + jnp.cross(u, t)
+
+
+def _exp_quat(w: jax.Array) -> jax.Array:
+    """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
+    t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
+    small = t2 < 1e-6
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
+    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)  # sin(t/2)/t
+    return jnp.concatenate([c, s * w], axis=-1)
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
+    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+class ClosedFormStatics:
+    """Rest force of a strut-and-tendon MjModel in closed form. Static numpy tables, pure methods.
+
+    Args:
+      m: the model (the tower asset; other structures raise ``ValueError`` naming what is unsupported).
+      integrate: ``(qpos [nq], x [nk]) -> qpos``, the settle's tangent map; nk: its dimension.
+    """
+
+    def __init__(self, m: mujoco.MjModel, integrate, nk: int):
+        self.integrate, self.nk = integrate, int(nk)
+        J = mujoco.mjtJoint
+        dis = mujoco.mjtDisableBit
+        if not m.opt.disableflags & dis.mjDSBL_CONTACT:
+            raise ValueError("closed-form statics: contact must be disabled")
+        if m.opt.disableflags & (dis.mjDSBL_GRAVITY | dis.mjDSBL_SPRING | dis.mjDSBL_LIMIT | dis.mjDSBL_ACTUATION
+                                 | dis.mjDSBL_CONSTRAINT | dis.mjDSBL_CLAMPCTRL | dis.mjDSBL_REFSAFE):
+            raise ValueError("closed-form statics: gravity, springs, limits, actuation, constraints, ctrl "
+                             "clamping and refsafe must be enabled")
+        if np.any(m.jnt_stiffness) or np.any(m.jnt_limited) or np.any(m.dof_frictionloss) or m.neq:
+            raise ValueError("closed-form statics: joint springs, joint limits, friction loss and equality "
+                             "constraints are not modelled")
+        if np.any(m.jnt_pos):
+            raise ValueError("closed-form statics: joints must sit at their body's origin")
+        # one chain per strut: [slider (1 slide)] -> strut (3 slides + ball | ball)
+        struts = [b for b in range(1, m.nbody) if m.body_jntnum[b] and
+                  m.jnt_type[m.body_jntadr[b] + m.body_jntnum[b] - 1] == J.mjJNT_BALL]
+        S = len(struts)
+        P, Q, C, Cq = np.zeros((S, 3)), np.zeros((S, 4)), np.zeros((S, 3)), np.zeros((S, 4))
+        axes, sq = np.zeros((S, 3, 3)), np.full((S, 3), -1)
+        ball = np.zeros(S, int)
+        mass = [[], [], []]  # slider carriages: (strut index, mass, COM offset in the slider frame)
+        for i, b in enumerate(struts):
+            jnts = list(range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]))
+            ball[i] = m.jnt_qposadr[jnts[-1]]
+            parent = m.body_parentid[b]
+            if parent == 0:  # root strut: slides then the ball, on the same body
+                root, slides = b, jnts[:-1]
+                C[i], Cq[i] = 0.0, (1, 0, 0, 0)
+            else:  # slider carriage (slides only, world parent) carrying the strut
+                root = parent
+                if m.body_parentid[root] != 0 or any(m.jnt_type[j] != J.mjJNT_SLIDE for j in
+                                                     range(m.body_jntadr[root], m.body_jntadr[root] + m.body_jntnum[root])):
+                    raise ValueError(f"closed-form statics: body {b}'s parent must be a world-child slider")
+                if len(jnts) != 1:
+                    raise ValueError(f"closed-form statics: body {b} must carry only its ball joint")
+                slides = list(range(m.body_jntadr[root], m.body_jntadr[root] + m.body_jntnum[root]))
+                C[i], Cq[i] = m.body_pos[b], m.body_quat[b]
+                mass[0].append(i), mass[1].append(m.body_mass[root]), mass[2].append(m.body_ipos[root])
+            if len(slides) > 3 or any(m.jnt_type[j] != J.mjJNT_SLIDE for j in slides):
+                raise ValueError(f"closed-form statics: body {b}'s chain must be <= 3 slides and a ball")
+            P[i], Q[i] = m.body_pos[root], m.body_quat[root]
+            for k, j in enumerate(slides):
+                axes[i, k], sq[i, k] = m.jnt_axis[j], m.jnt_qposadr[j]
+        if sum(m.body_jntnum[1:] > 0) != S + len(mass[0]) or np.any(m.body_mass[[b for b in range(1, m.nbody)
+                                                                             if m.body_jntnum[b] == 0]]):
+            raise ValueError("closed-form statics: every moving body must be a strut or its slider")
+        self.P, self.Q, self.C, self.Cq = (jnp.asarray(a, jnp.float32) for a in (P, Q, C, Cq))
+        self.axes = jnp.asarray(axes, jnp.float32)
+        self.sq = np.where(sq < 0, 0, sq)
+        self.smask = jnp.asarray(sq >= 0, jnp.float32)
+        self.ball = ball
+        self.strut_mass = jnp.asarray(m.body_mass[struts], jnp.float32)
+        self.strut_ipos = jnp.asarray(m.body_ipos[struts], jnp.float32)
+        self.car_idx = np.array(mass[0], int)
+        self.car_mass = jnp.asarray(np.array(mass[1], float), jnp.float32)
+        self.car_ipos = jnp.asarray(np.array(mass[2], float).reshape(-1, 3), jnp.float32)
+        self.gravity = jnp.asarray(m.opt.gravity, jnp.float32)
+        # tendons: two sites each, on struts
+        body_to_strut = {b: i for i, b in enumerate(struts)}
+        ends = []
+        for t in range(m.ntendon):
+            adr, num = m.tendon_adr[t], m.tendon_num[t]
+            if num != 2 or np.any(m.wrap_type[adr:adr + 2] != mujoco.mjtWrap.mjWRAP_SITE):
+                raise ValueError(f"closed-form statics: tendon {t} must be a straight two-site tendon")
+            ends.append(m.wrap_objid[adr:adr + 2])
+        ends = np.array(ends)
+        try:
+            self.site_strut = np.array([body_to_strut[int(b)] for b in m.site_bodyid])
+        except KeyError as e:
+            raise ValueError(f"closed-form statics: site on body {e}, which is not a strut") from None
+        if np.any(self.site_strut[ends[:, 0]] == self.site_strut[ends[:, 1]]):
+            raise ValueError("closed-form statics: a tendon must join two different struts")
+        self.site_pos = jnp.asarray(m.site_pos, jnp.float32)
+        self.ends = ends
+        self.k = jnp.asarray(m.tendon_stiffness, jnp.float32)
+        self.spring = jnp.asarray(m.tendon_lengthspring, jnp.float32)  # [T, 2] (lo, hi)
+        # end stops (MuJoCo's soft-constraint parameters, refsafe timeconst >= 2 dt)
+        lim = m.tendon_limited.astype(bool)
+        if np.any(m.tendon_margin[lim]):
+            raise ValueError("closed-form statics: tendon limit margins are not modelled")
+        sr, si = m.tendon_solref_lim, m.tendon_solimp_lim
+        if np.any(sr[lim, 0] <= 0):
+            raise ValueError("closed-form statics: direct (negative) solref is not modelled")
+        dmax = si[:, 1]
+        tc = np.maximum(sr[:, 0], 2 * m.opt.timestep)
+        self.kref = jnp.asarray(1.0 / (dmax ** 2 * tc ** 2 * sr[:, 1] ** 2), jnp.float32)
+        self.solimp = jnp.asarray(si, jnp.float32)  # [T, 5] d0, dmax, width, mid, power
+        self.range = jnp.asarray(m.tendon_range, jnp.float32)
+        self.limited = jnp.asarray(lim)
+        self.invweight = jnp.asarray(m.tendon_invweight0, jnp.float32)
+        # actuators on tendons: force = gain * clip(ctrl)
+        if np.any(m.actuator_trntype != mujoco.mjtTrn.mjTRN_TENDON) or np.any(m.actuator_dyntype) \
+                or np.any(m.actuator_gaintype) or np.any(m.actuator_biastype) or np.any(m.actuator_forcelimited):
+            raise ValueError("closed-form statics: actuators must be plain gains on tendons")
+        self.act_tendon = m.actuator_trnid[:, 0].copy()
+        self.gain = jnp.asarray(m.actuator_gainprm[:, 0] * m.actuator_gear[:, 0], jnp.float32)
+        self.ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
+        self.ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
+        self.ctrl_limited = jnp.asarray(m.actuator_ctrllimited.astype(bool))
+
+    # ------------------------------------------------------------------ pure functions
+    def frames(self, qpos: jax.Array):
+        """Strut frames at qpos [nq]: (positions [S, 3] m, unit quaternions [S, 4], carriage COMs [Ns, 3] m)."""
+        slide = qpos[self.sq] * self.smask  # [S, 3]
+        root = self.P + _quat_rotate(self.Q, jnp.einsum("sk,ski->si", slide, self.axes))
+        pos = root + _quat_rotate(self.Q, self.C)
+        qb = qpos[self.ball[:, None] + np.arange(4)]
+        qb = qb / jnp.linalg.norm(qb, axis=-1, keepdims=True)
+        quat = _quat_mul(_quat_mul(self.Q, self.Cq), qb)
+        car = root[self.car_idx] + _quat_rotate(self.Q[self.car_idx], self.car_ipos)
+        return pos, quat, car
+
+    def sites(self, qpos: jax.Array) -> jax.Array:
+        """Site positions [nsite, 3] m."""
+        pos, quat, _ = self.frames(qpos)
+        return pos[self.site_strut] + _quat_rotate(quat[self.site_strut], self.site_pos)
+
+    def lengths(self, qpos: jax.Array) -> jax.Array:
+        """Tendon lengths [T] m."""
+        x = self.sites(qpos)
+        return jnp.linalg.norm(x[self.ends[:, 1]] - x[self.ends[:, 0]], axis=-1)
+
+    def tendon_force(self, l: jax.Array, u: jax.Array) -> jax.Array:
+        """Force along each tendon [T] N (positive pushes its ends apart) at lengths l [T] m, ctrl u [nu]."""
+        F = -self.k * (l - jnp.clip(l, self.spring[:, 0], self.spring[:, 1]))
+        uc = jnp.where(self.ctrl_limited, jnp.clip(u, self.ctrl_lo, self.ctrl_hi), u)
+        F = F.at[self.act_tendon].add(self.gain * uc)
+        d0, dmax, width, mid, power = (self.solimp[:, i] for i in range(5))
+
+        def stop(dist):  # MuJoCo's impedance and the inverse-dynamics force of an active limit row
+            x = jnp.clip(jnp.abs(dist) / width, 0.0, 1.0)
+            y = jnp.where(x <= mid, x ** power / mid ** (power - 1), 1 - (1 - x) ** power / (1 - mid) ** (power - 1))
+            imp = jnp.clip(d0 + y * (dmax - d0), 1e-4, 0.9999)
+            f = -self.kref * imp * imp / ((1 - imp) * self.invweight) * dist
+            return jnp.where(self.limited & (dist < 0), f, 0.0)
+
+        return F + stop(l - self.range[:, 0]) - stop(self.range[:, 1] - l)
+
+    def residual(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
+        """Reduced rest force [nk] (N, N m) at qpos [nq] under ctrl u [nu] (MPa for the tower)."""
+        F = self.tendon_force(self.lengths(qpos), u)
+
+        def work(x):  # potential of gravity minus the work of the tendon forces, F held at q
+            q = self.integrate(qpos, x)
+            pos, quat, car = self.frames(q)
+            com = pos + _quat_rotate(quat, self.strut_ipos)
+            pot = -(jnp.sum(self.strut_mass * (com @ self.gravity)) + jnp.sum(self.car_mass * (car @ self.gravity)))
+            return pot - jnp.sum(F * self.lengths(q))
+
+        return jax.grad(work)(jnp.zeros(self.nk, qpos.dtype))
