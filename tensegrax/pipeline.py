@@ -190,8 +190,18 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     lo, hi = (np.asarray(b, float) for b in robot.bounds)
     u0 = rng.uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
     t_start = time.time()
+    phases = {}
+    marks = out / "phases.jsonl"  # appended as each phase ends, so a killed call still says where its time went
+    call = time.strftime("%Y-%m-%dT%H:%M:%S")
+
+    def mark(name, t_from):
+        phases[name] = time.time() - t_from
+        with marks.open("a") as f:
+            f.write(json.dumps({"call": call, "phase": name, "s": round(phases[name], 2),
+                                "since_start_s": round(time.time() - t_start, 2)}) + "\n")
+
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
-    phases = {"collect_s": time.time() - t_start}
+    mark("collect_s", t_start)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     if ok0.sum() < 2:
         raise RuntimeError(f"only {int(ok0.sum())} of {len(ok0)} initial points settled; cannot train")
@@ -214,7 +224,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
             params, opt_state, _ = train.fit(cfg, tc, params, opt_state, data0, ktrain, P.initial_epochs,
                                              on_chunk=tick)
         jax.block_until_ready(params)
-        phases["initial_train_s"] = time.time() - t_phase
+        mark("initial_train_s", t_phase)
         state = active.init_state(params, opt_state, data0, kal)
         train.save_tree(ck, 0, _to_tree(state), meta)
         log_path.write_text("")
@@ -232,10 +242,12 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     if scales_path.exists():
         ac = dataclasses.replace(ac, **json.loads(scales_path.read_text()))
     else:  # round 0 (or an interrupted round 0): state holds model 0 and D_0
+        t_cal = time.time()
         ac = acq.calibrate(cfg, state.params, state.data.u, state.data.mask, ac)
         tmp = scales_path.with_suffix(".json.tmp")  # atomic: a kill here leaves no half-written file
         tmp.write_text(json.dumps({k: getattr(ac, k) for k in ("scale_y", "scale_z", "scale_u")}))
         tmp.replace(scales_path)
+        mark("calibrate_s", t_cal)
 
     fn = getattr(robot, "traceable", None) if traced is not False else None
     if fn is not None:
@@ -271,6 +283,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
             t_r = time.perf_counter()
             state, m, timing = run_round(state)
             took.append(time.perf_counter() - t_r)
+            if len(took) == 1:  # this call's first round compiles its programs
+                mark("first_round_s", time.time() - took[0])
             row = round_log(state, m, timing, y0)
             lf.write(json.dumps(row) + "\n")  # log first: a kill before the save redoes this round
             lf.flush()

@@ -239,3 +239,8 @@ def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
     s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)
     assert s["stopped"] == "rounds" and s["rounds"] == 4
     assert len((tmp_path / "rounds.jsonl").read_text().splitlines()) == 4
+    # each call appended its phase marks as they ended (a killed call keeps those it reached)
+    marks = [json.loads(x) for x in (tmp_path / "phases.jsonl").read_text().splitlines()]
+    assert [m["phase"] for m in marks] == ["collect_s", "initial_train_s", "calibrate_s",
+                                           "collect_s", "first_round_s", "collect_s", "first_round_s"]
+    assert all(m["s"] >= 0 and m["since_start_s"] >= m["s"] - 0.01 for m in marks)
