@@ -142,6 +142,9 @@ def test_closed_form_statics_refuse_models_they_do_not_describe():
     xml = assets.model_xml().replace('type="ball" damping', 'type="ball" stiffness="1" damping', 1)
     with pytest.raises(ValueError, match="joint springs"):
         ClosedFormStatics(mujoco.MjModel.from_xml_string(xml), None, 92)
+    xml = assets.model_xml().replace('<spatial name="cab00"', '<spatial name="cab00" frictionloss="1"', 1)
+    with pytest.raises(ValueError, match="friction loss"):
+        ClosedFormStatics(mujoco.MjModel.from_xml_string(xml), None, 92)
 
 
 def test_c_reference_jacobian_is_affine_in_pressure(settler):

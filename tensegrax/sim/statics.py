@@ -72,7 +72,8 @@ class ClosedFormStatics:
                                  | dis.mjDSBL_CONSTRAINT | dis.mjDSBL_CLAMPCTRL | dis.mjDSBL_REFSAFE):
             raise ValueError("closed-form statics: gravity, springs, limits, actuation, constraints, ctrl "
                              "clamping and refsafe must be enabled")
-        if np.any(m.jnt_stiffness) or np.any(m.jnt_limited) or np.any(m.dof_frictionloss) or m.neq:
+        if np.any(m.jnt_stiffness) or np.any(m.jnt_limited) or np.any(m.dof_frictionloss) \
+                or np.any(m.tendon_frictionloss) or m.neq:
             raise ValueError("closed-form statics: joint springs, joint limits, friction loss and equality "
                              "constraints are not modelled")
         if np.any(m.jnt_pos):
