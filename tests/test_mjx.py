@@ -325,6 +325,18 @@ def test_bad_pool_raises_at_construction(pool):
         MjxSettler(pool=pool)
 
 
+@pytest.mark.parametrize("chunk", [0, -8, 2.5, "8", True])
+def test_bad_jac_chunk_raises_at_construction(chunk):
+    with pytest.raises(ValueError, match="jac_chunk"):
+        MjxSettler(jac_chunk=chunk)
+
+
+def test_jacobian_chunk_follows_the_stiffness():
+    # the closed form's Jacobian needs ~20x less working memory per sample than MJX's (BENCHMARKS)
+    assert MjxSettler().jac_chunk == 8192 and MjxSettler(stiffness="mjx").jac_chunk == 1024
+    assert MjxSettler(jac_chunk=64).jac_chunk == 64
+
+
 @pytest.mark.parametrize("frac", [0.0, -0.5, 1.5, float("nan")])
 def test_bad_relin_frac_raises_at_construction(frac):
     with pytest.raises(ValueError, match="relin_frac"):

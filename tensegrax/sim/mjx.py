@@ -230,9 +230,10 @@ class MjxSettler:
       tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2).
       max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
       max_step: per-iteration cap on any tangent coordinate [m or rad].
-      jac_chunk: samples per Jacobian evaluation (sequential chunks above it). The coloured forward-mode
-        Jacobian needs ~13.4 MB of working memory per sample (measured: 4,096 samples at once asked XLA
-        for 55 GB on CPU), so 1,024 (~14 GB) bounds it on an 80 GB GPU.
+      jac_chunk: samples per Jacobian evaluation (sequential chunks above it). None (default): 8,192
+        with the closed-form Jacobian (0.52 MB of XLA temporaries per sample, ~4.3 GB), 1,024 through
+        MJX (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples at once asked
+        for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
       relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
         that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
         iterations). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
@@ -268,7 +269,7 @@ class MjxSettler:
 
     def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
-                 check_stability: bool = True, colored: bool = True, jac_chunk: int = 1024,
+                 check_stability: bool = True, colored: bool = True, jac_chunk: int | None = None,
                  relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto",
                  broyden: bool = False, batch_sizes: tuple[int, ...] | None = None, stiffness: str = "closed_form"):
         if stiffness not in STIFFNESS_MODES:
@@ -279,6 +280,10 @@ class MjxSettler:
             raise ValueError(f"jacobian_mode must be one of {JACOBIAN_MODES}; got {jacobian_mode!r}")
         self.jacobian_mode = jacobian_mode
         self.refresh_ratio, self.check_stability = float(refresh_ratio), bool(check_stability)
+        if jac_chunk is None:
+            jac_chunk = 8192 if stiffness == "closed_form" else 1024
+        if isinstance(jac_chunk, bool) or int(jac_chunk) != jac_chunk or jac_chunk < 1:
+            raise ValueError(f"jac_chunk must be a positive integer or None; got {jac_chunk!r}")
         self.colored, self.jac_chunk = bool(colored), int(jac_chunk)
         if not 0.0 < relin_frac <= 1.0:
             raise ValueError(f"relin_frac must be in (0, 1]; got {relin_frac}")
