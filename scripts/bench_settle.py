@@ -30,7 +30,7 @@ def main():
     ap.add_argument("--agree", type=int, default=64)
     ap.add_argument("--mode", default="chord", choices=("chord", "newton"))
     ap.add_argument("--jac-chunk", type=int, default=None,
-                    help="samples per Jacobian evaluation (default: MjxSettler's, 8192 closed form / 1024 MJX)")
+                    help="samples per Jacobian evaluation (default: MjxSettler's)")
     ap.add_argument("--relin-frac", default="0.375,1.0",
                     help="comma list: Jacobian slots per iteration as a fraction of the batch (MjxSettler.relin_frac)")
     ap.add_argument("--pools", default="0",

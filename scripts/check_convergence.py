@@ -26,7 +26,7 @@ def main():
     ap.add_argument("--n", type=int, default=4096)
     ap.add_argument("--seed", type=int, default=4096)
     ap.add_argument("--jac-chunk", type=int, default=None,
-                    help="samples per Jacobian evaluation (default: MjxSettler's, 8192 closed form / 1024 MJX)")
+                    help="samples per Jacobian evaluation (default: MjxSettler's)")
     ap.add_argument("--relin-frac", type=float, default=0.375)
     ap.add_argument("--pool", type=int, default=0, help="0: one batch loop; P: stream through P slots per device")
     ap.add_argument("--broyden", action="store_true", help="rank-1 Broyden updates of the stored inverses")

@@ -333,7 +333,8 @@ def test_bad_jac_chunk_raises_at_construction(chunk):
 
 def test_jacobian_chunk_follows_the_stiffness():
     # the closed form's Jacobian needs ~20x less working memory per sample than MJX's (BENCHMARKS)
-    assert MjxSettler().jac_chunk == 8192 and MjxSettler(stiffness="mjx").jac_chunk == 1024
+    cf = 64 if jax.default_backend() == "cpu" else 8192  # CPU caches favour small vmaps
+    assert MjxSettler().jac_chunk == cf and MjxSettler(stiffness="mjx").jac_chunk == 1024
     assert MjxSettler(jac_chunk=64).jac_chunk == 64
 
 

@@ -53,7 +53,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import assets
 from .. import geometry as geo
 from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures
-from .statics import ClosedFormStatics, _exp_quat, _quat_mul
+from .statics import ClosedFormStatics, _quat_mul
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -191,6 +191,17 @@ def _after(x: jax.Array, dep: jax.Array) -> jax.Array:
     return x + jnp.where(jnp.isnan(z), z, jnp.zeros((), x.dtype))
 
 
+def _exp_quat(w: jax.Array) -> jax.Array:
+    """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
+    t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
+    small = t2 < 1e-6
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
+    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)  # sin(t/2)/t
+    return jnp.concatenate([c, s * w], axis=-1)
+
+
 def broyden_inverse_update(H: jax.Array, dx: jax.Array, dr: jax.Array, mask: jax.Array) -> jax.Array:
     """"Good" Broyden update of inverse Jacobians H [B, n, n] from steps dx [B, n] and residual changes
     dr [B, n]: H + (dx - H dr)(dx^T H) / (dx^T H dr), so that the new H maps dr to dx (the secant
@@ -230,10 +241,11 @@ class MjxSettler:
       tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2).
       max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
       max_step: per-iteration cap on any tangent coordinate [m or rad].
-      jac_chunk: samples per Jacobian evaluation (sequential chunks above it). None (default): 8,192
-        with the closed-form Jacobian (0.52 MB of XLA temporaries per sample, ~4.3 GB), 1,024 through
-        MJX (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples at once asked
-        for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
+      jac_chunk: samples per Jacobian evaluation (sequential chunks above it). None (default): with
+        the closed-form Jacobian (0.52 MB of XLA temporaries per sample) 8,192 on an accelerator
+        (~4.3 GB) and 64 on CPU (per sample 1.65 ms in chunks of 64 vs 2.85 ms in one vmap of 1,024);
+        through MJX 1,024 (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples
+        at once asked for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
       relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
         that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
         iterations). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
@@ -280,11 +292,9 @@ class MjxSettler:
             raise ValueError(f"jacobian_mode must be one of {JACOBIAN_MODES}; got {jacobian_mode!r}")
         self.jacobian_mode = jacobian_mode
         self.refresh_ratio, self.check_stability = float(refresh_ratio), bool(check_stability)
-        if jac_chunk is None:
-            jac_chunk = 8192 if stiffness == "closed_form" else 1024
-        if isinstance(jac_chunk, bool) or int(jac_chunk) != jac_chunk or jac_chunk < 1:
+        if jac_chunk is not None and (isinstance(jac_chunk, bool) or int(jac_chunk) != jac_chunk or jac_chunk < 1):
             raise ValueError(f"jac_chunk must be a positive integer or None; got {jac_chunk!r}")
-        self.colored, self.jac_chunk = bool(colored), int(jac_chunk)
+        self.colored = bool(colored)
         if not 0.0 < relin_frac <= 1.0:
             raise ValueError(f"relin_frac must be in (0, 1]; got {relin_frac}")
         self.relin_frac = float(relin_frac)
@@ -322,6 +332,10 @@ class MjxSettler:
             batch_sizes = tuple(sorted({int(b) for b in sizes}))
         self.batch_sizes = batch_sizes
         self.mesh = Mesh(np.array(self.devices), ("batch",))
+        if jac_chunk is None:  # measured (BENCHMARKS): small vmaps are faster per sample on a CPU's caches
+            on_cpu = self.devices[0].platform == "cpu"
+            jac_chunk = 1024 if stiffness == "mjx" else (64 if on_cpu else 8192)
+        self.jac_chunk = int(jac_chunk)
         if linalg == "auto":
             multi_cpu = len(self.devices) > 1 and self.devices[0].platform == "cpu"
             linalg = "jax" if multi_cpu else "lapack"

@@ -36,17 +36,6 @@ def _quat_rotate(q: jax.Array, v: jax.Array) -> jax.Array:
     return v + w * t + jnp.cross(u, t)
 
 
-def _exp_quat(w: jax.Array) -> jax.Array:
-    """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
-    t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
-    small = t2 < 1e-6
-    t2s = jnp.where(small, 1.0, t2)
-    t = jnp.sqrt(t2s)
-    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
-    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)  # sin(t/2)/t
-    return jnp.concatenate([c, s * w], axis=-1)
-
-
 def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
     aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
     bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
