@@ -145,6 +145,10 @@ def test_closed_form_statics_refuse_models_they_do_not_describe():
     xml = assets.model_xml().replace('<spatial name="cab00"', '<spatial name="cab00" frictionloss="1"', 1)
     with pytest.raises(ValueError, match="friction loss"):
         ClosedFormStatics(mujoco.MjModel.from_xml_string(xml), None, 92)
+    # the default settler refuses that model at construction; with MJX's own Jacobians it is accepted
+    with pytest.raises(ValueError, match="friction loss"):
+        MjxSettler(xml=xml)
+    assert MjxSettler(xml=xml, stiffness="mjx").stiffness == "mjx"
 
 
 def test_c_reference_jacobian_is_affine_in_pressure(settler):

@@ -42,6 +42,7 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
 """
 from __future__ import annotations
 
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -312,8 +313,8 @@ class MjxSettler:
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
         self.layout = _Layout(m)
         self.stiffness = stiffness
-        # built for both settings: a test and the benchmark compare the two Jacobians
-        self.statics = ClosedFormStatics(m, self.integrate, self.layout.nk)
+        if stiffness == "closed_form":
+            self.statics  # built now: a model the closed form does not describe is refused here
         self.mx = put_model(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
@@ -358,6 +359,11 @@ class MjxSettler:
         self._in_sharding = NamedSharding(self.mesh, spec)
         if self.pool is not None:
             self._stream = jax.jit(per_device(lambda u: self.solve_stream(self.const, u, self.pool)))
+
+    @functools.cached_property
+    def statics(self) -> ClosedFormStatics:
+        """The closed-form rest force of the model (built on first use with ``stiffness="mjx"``)."""
+        return ClosedFormStatics(self.model, self.integrate, self.layout.nk)
 
     # ----------------------------------------------------------------------------- physics (pure)
     def integrate(self, qpos: jax.Array, dx: jax.Array) -> jax.Array:
