@@ -74,7 +74,7 @@ class ClosedFormStatics:
         P, Q, C, Cq = np.zeros((S, 3)), np.zeros((S, 4)), np.zeros((S, 3)), np.zeros((S, 4))
         axes, sq = np.zeros((S, 3, 3)), np.full((S, 3), -1)
         ball = np.zeros(S, int)
-        mass = [[], [], []]  # slider carriages: (strut index, mass, COM offset in the slider frame)
+        car_idx, car_mass, car_ipos = [], [], []  # slider carriages: strut index, mass, COM in the slider frame
         for i, b in enumerate(struts):
             jnts = list(range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]))
             ball[i] = m.jnt_qposadr[jnts[-1]]
@@ -91,13 +91,13 @@ class ClosedFormStatics:
                     raise ValueError(f"closed-form statics: body {b} must carry only its ball joint")
                 slides = list(range(m.body_jntadr[root], m.body_jntadr[root] + m.body_jntnum[root]))
                 C[i], Cq[i] = m.body_pos[b], m.body_quat[b]
-                mass[0].append(i), mass[1].append(m.body_mass[root]), mass[2].append(m.body_ipos[root])
+                car_idx.append(i), car_mass.append(m.body_mass[root]), car_ipos.append(m.body_ipos[root])
             if len(slides) > 3 or any(m.jnt_type[j] != J.mjJNT_SLIDE for j in slides):
                 raise ValueError(f"closed-form statics: body {b}'s chain must be <= 3 slides and a ball")
             P[i], Q[i] = m.body_pos[root], m.body_quat[root]
             for k, j in enumerate(slides):
                 axes[i, k], sq[i, k] = m.jnt_axis[j], m.jnt_qposadr[j]
-        if sum(m.body_jntnum[1:] > 0) != S + len(mass[0]) or np.any(m.body_mass[[b for b in range(1, m.nbody)
+        if sum(m.body_jntnum[1:] > 0) != S + len(car_idx) or np.any(m.body_mass[[b for b in range(1, m.nbody)
                                                                              if m.body_jntnum[b] == 0]]):
             raise ValueError("closed-form statics: every moving body must be a strut or its slider")
         self.P, self.Q, self.C, self.Cq = (jnp.asarray(a, jnp.float32) for a in (P, Q, C, Cq))
@@ -107,9 +107,9 @@ class ClosedFormStatics:
         self.ball = ball
         self.strut_mass = jnp.asarray(m.body_mass[struts], jnp.float32)
         self.strut_ipos = jnp.asarray(m.body_ipos[struts], jnp.float32)
-        self.car_idx = np.array(mass[0], int)
-        self.car_mass = jnp.asarray(np.array(mass[1], float), jnp.float32)
-        self.car_ipos = jnp.asarray(np.array(mass[2], float).reshape(-1, 3), jnp.float32)
+        self.car_idx = np.array(car_idx, int)
+        self.car_mass = jnp.asarray(np.array(car_mass, float), jnp.float32)
+        self.car_ipos = jnp.asarray(np.array(car_ipos, float).reshape(-1, 3), jnp.float32)
         self.gravity = jnp.asarray(m.opt.gravity, jnp.float32)
         # tendons: two sites each, on struts
         body_to_strut = {b: i for i, b in enumerate(struts)}
@@ -169,11 +169,16 @@ class ClosedFormStatics:
     def sites(self, qpos: jax.Array) -> jax.Array:
         """Site positions [nsite, 3] m."""
         pos, quat, _ = self.frames(qpos)
-        return pos[self.site_strut] + _quat_rotate(quat[self.site_strut], self.site_pos)
+        return self._sites(pos, quat)
 
     def lengths(self, qpos: jax.Array) -> jax.Array:
         """Tendon lengths [T] m."""
-        x = self.sites(qpos)
+        return self._lengths(self.sites(qpos))
+
+    def _sites(self, pos: jax.Array, quat: jax.Array) -> jax.Array:
+        return pos[self.site_strut] + _quat_rotate(quat[self.site_strut], self.site_pos)
+
+    def _lengths(self, x: jax.Array) -> jax.Array:
         return jnp.linalg.norm(x[self.ends[:, 1]] - x[self.ends[:, 0]], axis=-1)
 
     def tendon_force(self, l: jax.Array, u: jax.Array) -> jax.Array:
@@ -193,14 +198,17 @@ class ClosedFormStatics:
         return F + stop(l - self.range[:, 0]) - stop(self.range[:, 1] - l)
 
     def residual(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
-        """Reduced rest force [nk] (N, N m) at qpos [nq] under ctrl u [nu] (MPa for the tower)."""
-        F = self.tendon_force(self.lengths(qpos), u)
+        """Reduced rest force [nk] (N, N m) at qpos [nq] under ctrl u [nu] (MPa for the tower).
 
-        def work(x):  # potential of gravity minus the work of the tendon forces, F held at q
+        The gradient of (gravity's potential - F . l) over the tangent x at 0 with the tendon forces F held
+        at q: one pullback of (potential, lengths), so the lengths are computed once.
+        """
+        def pot_len(x):
             q = self.integrate(qpos, x)
             pos, quat, car = self.frames(q)
             com = pos + _quat_rotate(quat, self.strut_ipos)
             pot = -(jnp.sum(self.strut_mass * (com @ self.gravity)) + jnp.sum(self.car_mass * (car @ self.gravity)))
-            return pot - jnp.sum(F * self.lengths(q))
+            return pot, self._lengths(self._sites(pos, quat))
 
-        return jax.grad(work)(jnp.zeros(self.nk, qpos.dtype))
+        (pot, l), pull = jax.vjp(pot_len, jnp.zeros(self.nk, qpos.dtype))
+        return pull((jnp.ones_like(pot), -self.tendon_force(l, u)))[0]
