@@ -49,7 +49,16 @@ def main():
     t0 = time.perf_counter()
     fracs = [float(f) for f in a.relin_frac.split(",")]
     stiff = a.stiffness.split(",")
-    mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=fracs[0], stiffness=stiff[0])
+    settlers = {}
+
+    def settler(st, frac, pool=0, br=False):  # one per configuration, shared by the agreement check and the grid
+        key = (st, frac, pool, br)
+        if key not in settlers:
+            settlers[key] = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac,
+                                       pool=pool or None, broyden=br, stiffness=st)
+        return settlers[key]
+
+    settler(stiff[0], fracs[0])
     meta["mjx_init_s"] = time.perf_counter() - t0
     c = MujocoSettler()  # all cores
 
@@ -77,10 +86,8 @@ def main():
     # agreement on the accelerator, per stiffness mode
     ua = robot.sample_uniform(rng, a.agree)
     ecc = c.settle(ua)
-    for k, st in enumerate(stiff):
-        if k:
-            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=fracs[0], stiffness=st)
-        em = mj.settle(ua)
+    for st in stiff:
+        em = settler(st, fracs[0]).settle(ua)
         both = em.converged & ecc.converged
         agree[st] = {"n": a.agree, "both_converged": int(both.sum()),
                      "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
@@ -93,9 +100,7 @@ def main():
     grid = [(st, f, p, br, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
             for b in a.batches.split(",")]
     for st, frac, pool, br, B in grid:
-        if frac != mj.relin_frac or (pool or None) != mj.pool or br != mj.broyden or st != mj.stiffness:
-            mj = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac, pool=pool or None,
-                            broyden=br, stiffness=st)
+        mj = settler(st, frac, pool, br)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
         name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "")
