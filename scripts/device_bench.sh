@@ -32,6 +32,12 @@ fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/nvidia_smi.txt"
 python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"
 quiet() { grep -v "^W0000\|^I0000\|warp"; }
+# The long jobs' progress (tqdm every TQDM_MININTERVAL s, one line each) goes to a log in the packed folder,
+# so a call killed at the device's limit still says where it was; `timeout -s ABRT` with
+# PYTHONFAULTHANDLER makes a job cut at its own limit print every thread's Python stack first.
+export PYTHONFAULTHANDLER=1 TQDM_MININTERVAL=${TQDM_MININTERVAL:-20}
+logged() { stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "^W0000\|^I0000\|warp\|^ *$" \
+           | while IFS= read -r l; do printf '%s %s\n' "$(date +%T)" "$l"; done | tee -a "$REPRO/log_$1.txt"; }
 # The paper reproduction lives in an ignored folder, so a later call on the still-warm machine resumes
 # it; each call packs what it has (no checkpoints, no datasets) into $OUT (at most 8 files come back).
 REPRO=runs/reproduce_paper
@@ -54,11 +60,11 @@ for job in ${JOBS:-train settle}; do
     compile) timeout ${COMPILE_TIMEOUT:-400} python3 scripts/bench_compile.py --out "$OUT/bench_compile_gpu.json" 2>&1 | quiet ;;
     scale) timeout ${SCALE_TIMEOUT:-500} python3 scripts/bench_scale.py --per-device "${PER_DEVICE:-32768}" \
               --out "$OUT/bench_scale_gpu.json" 2>&1 | quiet ;;
-    alrun) timeout ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx --quiet \
-              --rounds-mode "${AL_MODE:-host}" --max-minutes "${AL_MINUTES:-6}" --out $REPRO/active 2>&1 | quiet | tail -n 20
+    alrun) mkdir -p $REPRO; timeout -s ABRT ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx \
+              --rounds-mode "${AL_MODE:-host}" --max-minutes "${AL_MINUTES:-6}" --out $REPRO/active 2>&1 | logged alrun | tail -n 20
            pack ;;
-    reproduce) timeout ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx --quiet \
-              --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 | quiet | tail -n 40
+    reproduce) mkdir -p $REPRO; timeout -s ABRT ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx \
+              --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 | logged reproduce | tail -n 40
            pack ;;
   esac
 done
