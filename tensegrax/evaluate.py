@@ -185,11 +185,10 @@ def strut_interference(settler, u, rng, n: int = 512) -> dict:
     idx = rng.choice(len(u), size=min(n, len(u)), replace=False)
     eq = settler.settle(u[idx])
     c = np.asarray(eq.clearance)[np.asarray(eq.converged)]
-    if c.size == 0:
-        return {"sampled": int(len(idx)), "n": 0, "fraction": float("nan"), "clearance_p1_mm": float("nan"),
-                "clearance_p50_mm": float("nan")}
-    return {"sampled": int(len(idx)), "n": int(c.size), "fraction": float(np.mean(c < 0)),
-            "clearance_p1_mm": float(1e3 * np.percentile(c, 1)), "clearance_p50_mm": float(1e3 * np.median(c))}
+    stats = ((float(np.mean(c < 0)), float(1e3 * np.percentile(c, 1)), float(1e3 * np.median(c))) if c.size
+             else (float("nan"),) * 3)  # none converged: no statistics
+    return {"sampled": int(len(idx)), "n": int(c.size),
+            **dict(zip(("fraction", "clearance_p1_mm", "clearance_p50_mm"), stats))}
 
 
 # ------------------------------------------------------------------------------ null space (Figs. 6, 7)

@@ -72,6 +72,19 @@ def test_perfect_inverse_model_has_no_ik_error(small_ref, settler):
     np.testing.assert_allclose(res["error_mm"], 1e3 * np.linalg.norm(tip_mid - targets, axis=1), rtol=1e-6)
 
 
+def test_strut_interference_without_converged_rows_has_no_statistics():
+    """A sample where nothing converged reports n = 0 and NaN statistics, not a fraction of nothing."""
+    from types import SimpleNamespace
+
+    class Stub:  # settles every row as non-converged, clearance 1 mm
+        def settle(self, u):
+            return SimpleNamespace(clearance=np.full(len(u), 1e-3), converged=np.zeros(len(u), bool))
+
+    r = ev.strut_interference(Stub(), np.zeros((5, 40)), np.random.default_rng(0), n=3)
+    assert r["sampled"] == 3 and r["n"] == 0
+    assert all(np.isnan(r[k]) for k in ("fraction", "clearance_p1_mm", "clearance_p50_mm"))
+
+
 def test_active_units_threshold():
     assert ev.active_units([0.0, 0.05, 0.2, 3.0]) == 2
     assert ev.active_units([0.0, 0.05, 0.2, 3.0], threshold=0.01) == 3
