@@ -63,6 +63,11 @@ class Emulator:
             self._log.write(json.dumps(row) + "\n")
             self._log.flush()
 
+    def _set_vented(self, vented: bool, kind: str, **kw):
+        """Log the event, then flip ``vented``: whoever sees the flag finds the event in the log."""
+        self.event(kind, **kw)
+        self.vented = vented
+
     def start(self):
         for t in self._threads:
             t.start()
@@ -99,17 +104,13 @@ class Emulator:
                 if self._last_cmd is None:
                     self.event("first_command")
                 if self.vented and np.any(p > 0):
-                    self.event("pressurised")
-                    self.vented = False
+                    self._set_vented(False, "pressurised")
                 if not np.any(p > 0) and not self.vented:
-                    self.event("vent_command")
-                    self.vented = True
+                    self._set_vented(True, "vent_command")
                 self.p_cmd, self._last_cmd = p, t_loop
             if self._last_cmd is not None and t_loop - self._last_cmd > c.watchdog_s and np.any(self.p_cmd > 0):
-                # logged before `vented` flips, as the other vents are: whoever sees the flag finds the event
-                self.event("watchdog_vent", silent_s=round(t_loop - self._last_cmd, 3))
                 self.p_cmd = np.zeros(40)
-                self.vented = True
+                self._set_vented(True, "watchdog_vent", silent_s=round(t_loop - self._last_cmd, 3))
             a = 1.0 - np.exp(-(t_loop - t_prev) / c.pressure_tau_s)
             t_prev = t_loop
             self.p_act = self.p_act + a * (self.p_cmd - self.p_act)
