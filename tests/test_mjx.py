@@ -116,6 +116,20 @@ def test_closed_form_statics_match_mjx_including_end_stops(mjx_settler, mjx_jaco
         assert np.linalg.norm(Kcf - K) < 1e-5 * np.linalg.norm(K)
 
 
+def test_chunked_jacobians_equal_one_vmap_and_trace_once(mjx_settler, monkeypatch):
+    """In chunks (7 samples, jac_chunk 3: three chunks of 3, padded by 2 rows) the batched Jacobians
+    equal one vmap, and the Jacobian is traced once (no remainder copy)."""
+    s = mjx_settler
+    q, u = _perturbed(s, B=7, seed=21)
+    whole = np.asarray(jax.jit(jax.vmap(s.jacobian))(q, u))
+    traced, jac = [], s.jacobian
+    monkeypatch.setattr(s, "jacobian", lambda *a: traced.append(1) or jac(*a))
+    monkeypatch.setattr(s, "jac_chunk", 3)
+    chunked = np.asarray(jax.jit(s._jac_batched)(q, u))
+    assert len(traced) == 1 and chunked.shape == whole.shape
+    np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-5 * np.abs(whole).max())
+
+
 def test_closed_form_stiffness_settles_the_same_equilibria(agree_inputs, mjx_batch, settler):
     """stiffness="closed_form": the residuals (and so every verdict) stay MJX's, only the Jacobians
     change; the equilibria agree with C MuJoCo and with the MJX-Jacobian settle."""

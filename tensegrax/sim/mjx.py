@@ -441,11 +441,20 @@ class MjxSettler:
             return self._solve_batch(const, u)
 
     def _jac_batched(self, q, u):
-        """Jacobians [B, nk, nk], in sequential chunks of ``jac_chunk`` samples to bound memory."""
+        """Jacobians [B, nk, nk], in sequential chunks of at most ``jac_chunk`` samples to bound memory.
+
+        The chunks are equal (B split into k = ceil(B / jac_chunk) chunks, padded by < k repeated rows),
+        so the Jacobian is traced once: ``lax.map``'s ``batch_size`` traces a second copy for a remainder.
+        """
         f = jax.vmap(self.jacobian)
-        if q.shape[0] <= self.jac_chunk:
+        B = q.shape[0]
+        if B <= self.jac_chunk:
             return f(q, u)
-        return jax.lax.map(lambda a: self.jacobian(*a), (q, u), batch_size=self.jac_chunk)
+        k = -(-B // self.jac_chunk)
+        c = -(-B // k)
+        pad = lambda a: jnp.concatenate([a, a[:k * c - B]]).reshape((k, c) + a.shape[1:])
+        J = jax.lax.map(lambda a: f(*a), (pad(q), pad(u)))
+        return J.reshape((k * c,) + J.shape[2:])[:B]
 
     def _inv(self, A: jax.Array) -> jax.Array:
         """Batched inverse [B, n, n]."""
