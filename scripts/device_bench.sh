@@ -25,11 +25,11 @@ if ls .gl/*.deb >/dev/null 2>&1; then
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
   v=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
   [ -f $v ] && export __EGL_VENDOR_LIBRARY_FILENAMES=${__EGL_VENDOR_LIBRARY_FILENAMES:-$v}
-  if MUJOCO_GL=egl python3 -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>'); mujoco.Renderer(m, 8, 8).render()" 2>"$OUT/egl_check.txt"; then
+  if MUJOCO_GL=egl python3 -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>'); mujoco.Renderer(m, 8, 8).render()" 2>/tmp/egl_check.txt; then
     export MUJOCO_GL=egl; echo "MUJOCO_GL=egl (test render ok)"
-  else echo "EGL test render failed (see egl_check.txt): posture figures fall back to wireframes"; fi
+  else tail -n 5 /tmp/egl_check.txt; echo "EGL test render failed: posture figures fall back to wireframes"; fi
 fi
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/nvidia_smi.txt"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv  # (stdout: $OUT holds at most 8 files)
 python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"
 quiet() { grep -v "^W0000\|^I0000\|warp"; }
 # The long jobs' progress (tqdm every TQDM_MININTERVAL s, one line each) goes to a log in the packed folder,
@@ -39,10 +39,19 @@ export PYTHONFAULTHANDLER=1 TQDM_MININTERVAL=${TQDM_MININTERVAL:-20}
 logged() { stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "^W0000\|^I0000\|warp\|^ *$" \
            | while IFS= read -r l; do printf '%s %s\n' "$(date +%T)" "$l"; done | tee -a "$REPRO/log_$1.txt"; }
 # The paper reproduction lives in an ignored folder, so a later call on the still-warm machine resumes
-# it; each call packs what it has (no checkpoints, no datasets) into $OUT (at most 8 files come back).
+# it; each call packs what it has into $OUT (at most 8 files come back): logs, reports and figures in
+# reproduce_paper.tgz, and what a resume needs in state.json + state.tgz.NN (tensegrax/snapshot.py).
+# A fresh machine resumes it from the last call's state pack: copy that call's state.json and
+# state.tgz.NN into an ignored .resume/ and name .resume in carry (with .whl and .gl: 64 MiB in all).
+# RESUME_PACK=0 leaves the state pack out (it is the D_0 data, the newest checkpoints and eval/).
 REPRO=runs/reproduce_paper
-pack() { [ -d $REPRO ] && tar czf /tmp/pack.tgz --exclude=ckpt --exclude='*.npz' -C runs reproduce_paper \
-           && mv -f /tmp/pack.tgz "$OUT/reproduce_paper.tgz"; }
+if [ -f .resume/state.json ] && [ ! -d $REPRO ]; then python3 -m tensegrax.snapshot unpack .resume/state.json --into runs || exit 1; fi
+pack() { [ -d $REPRO ] || return 0
+  ( flock 9  # the minute packer and a job's own pack take turns
+    tar czf /tmp/pack.tgz --exclude=ckpt --exclude='*.npz' -C runs reproduce_paper && mv -f /tmp/pack.tgz "$OUT/reproduce_paper.tgz"
+    [ "${RESUME_PACK:-1}" = 1 ] && python3 -m tensegrax.snapshot pack $REPRO /tmp/state --part-mib 15 >/dev/null \
+      && rm -f "$OUT"/state.json "$OUT"/state.tgz.* && cp /tmp/state.tgz.* "$OUT"/ && cp /tmp/state.json "$OUT"/  # manifest last
+  ) 9>/tmp/pack.lock; }
 # Also every 60 s while the call runs: a command killed at the device's limit still returns what it had.
 (while sleep 60; do pack; done) & PACKER=$!
 trap 'kill $PACKER 2>/dev/null' EXIT

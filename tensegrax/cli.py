@@ -12,6 +12,8 @@ import time
 
 import numpy as np
 
+from . import snapshot
+
 
 def _sim_xml(a) -> str:
     """The simulated tower's MJCF: the committed asset, with strut contact under --strut-contact."""
@@ -280,6 +282,9 @@ def main(argv=None) -> int:
     em.add_argument("--log", default=None, help="JSONL event log (vents, watchdog, bad commands)")
     em.add_argument("--seed", type=int, default=0)
     em.set_defaults(func=_emulate)
+    sn = sub.add_parser("snapshot", help="pack a run folder into checked parts for another machine, or unpack one")
+    snapshot.add_args(sn)
+    sn.set_defaults(func=snapshot.run)
     a = ap.parse_args(argv)
     a.command = "tensegrax " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
     return a.func(a)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tensegrax import acquisition as acq
-from tensegrax import active, toy, train, vae
+from tensegrax import active, snapshot, toy, train, vae
 from tensegrax.robot import Measurement
 
 CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=1, hidden=(64, 32))
@@ -155,10 +155,11 @@ print(pipeline.run_active_learning(sys.argv[1], p, ToyRobot(delay=float(sys.argv
 """
 
 
-def _run_toy(out, delay=0.0, kill_after_round=None):
+def _run_toy(out, delay=0.0, kill_after_round=None, cache=None):
     code = _TOY_RUN.format(tests=os.path.dirname(__file__))
-    # the three runs share XLA's persistent compilation cache (compiles dominate a toy run)
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(out.parent / "xla_cache"),
+    # the runs share XLA's persistent compilation cache (compiles dominate a toy run)
+    cache = out.parent / "xla_cache" if cache is None else cache
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     p = subprocess.Popen([sys.executable, "-c", code, str(out), str(delay)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -184,12 +185,15 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     _run_toy(tmp_path / "b", delay=0.05, kill_after_round=2)
     rows = (tmp_path / "b" / "rounds.jsonl").read_text().splitlines()
     assert 2 <= len(rows) < 5 and not (tmp_path / "b" / "final.npz").exists()
-    _run_toy(tmp_path / "b")
-    a, b = np.load(tmp_path / "a" / "final.npz"), np.load(tmp_path / "b" / "final.npz")
+    # resumed on "another machine": from what tensegrax.snapshot packs (device_bench.sh's state pack)
+    snapshot.pack(tmp_path / "b", tmp_path / "parts" / "state", part_mib=0.5)
+    moved = snapshot.unpack(tmp_path / "parts" / "state.json", tmp_path / "moved")
+    _run_toy(moved, cache=tmp_path / "xla_cache")
+    a, b = np.load(tmp_path / "a" / "final.npz"), np.load(moved / "final.npz")
     np.testing.assert_array_equal(a["u"], b["u"])
     np.testing.assert_array_equal(a["y"], b["y"])
     ra = [json.loads(x) for x in (tmp_path / "a" / "rounds.jsonl").read_text().splitlines()]
-    rb = [json.loads(x) for x in (tmp_path / "b" / "rounds.jsonl").read_text().splitlines()]
+    rb = [json.loads(x) for x in (moved / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rb] == [1, 2, 3, 4, 5]
     assert [r["added"] for r in ra] == [r["added"] for r in rb]
 
