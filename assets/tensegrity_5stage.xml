@@ -11,10 +11,10 @@
   <worldbody>
     <light pos="0 -1.5 3" dir="0 0.5 -1"/>
     <geom name="floor" type="plane" size="1 1 0.01" rgba=".8 .8 .8 1"/>
-    <body name="slider0" pos="0.0947475064 0 0">
+    <body name="slider0" pos="0.0948319348 0 0">
       <joint name="slide0" type="slide" axis="1 0 0" damping="4"/>
       <geom name="carriage0" type="box" size="0.02 0.02 0.01" mass="0.17" rgba=".5 .5 .5 1"/>
-      <body name="strut00" quat="0.9611476077 -0.0411794408 -0.2729460201 0">
+      <body name="strut00" quat="0.9611941346 -0.0411440534 -0.2727874678 0">
         <joint name="ball00" type="ball" damping="0.02"/>
         <inertial pos="0 0 0.175" mass="0.27" diaginertia="0.00520625 0.00520625 2e-05"/>
         <geom name="g00" type="capsule" fromto="0 0 0 0 0 0.35" size="0.006" rgba=".8 .1 .1 1"/>
@@ -22,10 +22,10 @@
         <site name="n05" pos="0 0 0.35" size="0.008"/>
       </body>
     </body>
-    <body name="slider1" pos="0 0.0947822944 0">
+    <body name="slider1" pos="0 0.0948319344 0">
       <joint name="slide1" type="slide" axis="0 1 0" damping="4"/>
       <geom name="carriage1" type="box" size="0.02 0.02 0.01" mass="0.17" rgba=".5 .5 .5 1"/>
-      <body name="strut01" quat="0.961141689 0.272973877 -0.0411329077 0">
+      <body name="strut01" quat="0.961194135 0.2727874656 -0.0411440581 0">
         <joint name="ball01" type="ball" damping="0.02"/>
         <inertial pos="0 0 0.175" mass="0.27" diaginertia="0.00520625 0.00520625 2e-05"/>
         <geom name="g01" type="capsule" fromto="0 0 0 0 0 0.35" size="0.006" rgba=".8 .1 .1 1"/>
@@ -33,10 +33,10 @@
         <site name="n06" pos="0 0 0.35" size="0.008"/>
       </body>
     </body>
-    <body name="slider2" pos="-0.0947855322 0 0">
+    <body name="slider2" pos="-0.0948319355 0 0">
       <joint name="slide2" type="slide" axis="-1 0 0" damping="4"/>
       <geom name="carriage2" type="box" size="0.02 0.02 0.01" mass="0.17" rgba=".5 .5 .5 1"/>
-      <body name="strut02" quat="0.9611423534 0.0412722345 0.2729505068 0">
+      <body name="strut02" quat="0.9611941344 0.0411440524 0.2727874684 0">
         <joint name="ball02" type="ball" damping="0.02"/>
         <inertial pos="0 0 0.175" mass="0.27" diaginertia="0.00520625 0.00520625 2e-05"/>
         <geom name="g02" type="capsule" fromto="0 0 0 0 0 0.35" size="0.006" rgba=".8 .1 .1 1"/>
@@ -44,10 +44,10 @@
         <site name="n07" pos="0 0 0.35" size="0.008"/>
       </body>
     </body>
-    <body name="slider3" pos="0 -0.0947497419 0">
+    <body name="slider3" pos="0 -0.0948319349 0">
       <joint name="slide3" type="slide" axis="0 -1 0" damping="4"/>
       <geom name="carriage3" type="box" size="0.02 0.02 0.01" mass="0.17" rgba=".5 .5 .5 1"/>
-      <body name="strut03" quat="0.961143049 -0.2729437755 0.0413005422 0">
+      <body name="strut03" quat="0.9611941349 -0.2727874661 0.0411440576 0">
         <joint name="ball03" type="ball" damping="0.02"/>
         <inertial pos="0 0 0.175" mass="0.27" diaginertia="0.00520625 0.00520625 2e-05"/>
         <geom name="g03" type="capsule" fromto="0 0 0 0 0 0.35" size="0.006" rgba=".8 .1 .1 1"/>
@@ -55,7 +55,7 @@
         <site name="n04" pos="0 0 0.35" size="0.008"/>
       </body>
     </body>
-    <body name="strut04" pos="0.0041686754 -0.0137572566 0.4108560951" quat="0.9408640294 0.1322172507 -0.311919023 0">
+    <body name="strut04" pos="0.0039910281 -0.0137937357 0.4109032135" quat="0.9408140987 0.1325841879 -0.311913874 0">
       <joint name="s04x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s04y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s04z" type="slide" axis="0 0 1" damping="4"/>
@@ -65,7 +65,7 @@
       <site name="n08" pos="0 0 -0.15" size="0.008"/>
       <site name="n14" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut05" pos="0.0137072952 0.0041716003 0.410854007" quat="0.9408559014 0.311917477 0.1322787223 0">
+    <body name="strut05" pos="0.0137937343 0.0039910277 0.4109032136" quat="0.9408140996 0.3119138733 0.132584183 0">
       <joint name="s05x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s05y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s05z" type="slide" axis="0 0 1" damping="4"/>
@@ -75,7 +75,7 @@
       <site name="n09" pos="0 0 -0.15" size="0.008"/>
       <site name="n15" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut06" pos="-0.0041265794 0.0136937944 0.4108576977" quat="0.9408581727 -0.1323499416 0.3118804126 0">
+    <body name="strut06" pos="-0.0039910283 0.0137937356 0.4109032134" quat="0.9408140982 -0.1325841856 0.3119138765 0">
       <joint name="s06x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s06y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s06z" type="slide" axis="0 0 1" damping="4"/>
@@ -85,7 +85,7 @@
       <site name="n10" pos="0 0 -0.15" size="0.008"/>
       <site name="n12" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut07" pos="-0.0137332459 -0.0041215183 0.4108601733" quat="0.9408585724 -0.3119419675 -0.1322019504 0">
+    <body name="strut07" pos="-0.0137937339 -0.0039910277 0.4109032136" quat="0.9408140997 -0.3119138731 -0.1325841832 0">
       <joint name="s07x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s07y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s07z" type="slide" axis="0 0 1" damping="4"/>
@@ -95,7 +95,7 @@
       <site name="n11" pos="0 0 -0.15" size="0.008"/>
       <site name="n13" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut08" pos="0.0022069773 0.0153446401 0.6362070806" quat="0.932378646 -0.1441295565 -0.3315067593 0">
+    <body name="strut08" pos="0.0023370944 0.0152665287 0.6361673923" quat="0.9322676933 -0.143566082 -0.3320628376 0">
       <joint name="s08x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s08y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s08z" type="slide" axis="0 0 1" damping="4"/>
@@ -105,7 +105,7 @@
       <site name="n16" pos="0 0 -0.15" size="0.008"/>
       <site name="n21" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut09" pos="-0.0153293463 0.0022381245 0.6362067832" quat="0.9323627164 0.3315369262 -0.1441632117 0">
+    <body name="strut09" pos="-0.0152665245 0.0023370923 0.6361673919" quat="0.9322676898 0.3320628439 -0.1435660905 0">
       <joint name="s09x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s09y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s09z" type="slide" axis="0 0 1" damping="4"/>
@@ -115,7 +115,7 @@
       <site name="n17" pos="0 0 -0.15" size="0.008"/>
       <site name="n22" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut10" pos="-0.0022178505 -0.0153020187 0.6362080264" quat="0.9323712105 0.1441917998 0.3315006044 0">
+    <body name="strut10" pos="-0.0023370941 -0.0152665283 0.6361673924" quat="0.9322676929 0.1435660844 0.3320628377 0">
       <joint name="s10x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s10y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s10z" type="slide" axis="0 0 1" damping="4"/>
@@ -125,7 +125,7 @@
       <site name="n18" pos="0 0 -0.15" size="0.008"/>
       <site name="n23" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut11" pos="0.0153050121 -0.0021895738 0.6362062327" quat="0.9323670252 -0.3315328955 0.1441446134 0">
+    <body name="strut11" pos="0.0152665245 -0.0023370924 0.6361673918" quat="0.9322676892 -0.332062847 0.1435660871 0">
       <joint name="s11x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s11y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s11z" type="slide" axis="0 0 1" damping="4"/>
@@ -135,7 +135,7 @@
       <site name="n19" pos="0 0 -0.15" size="0.008"/>
       <site name="n20" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut12" pos="0.0029511809 -0.0137673843 0.86446733" quat="0.9457504347 0.1280177007 -0.2986094163 0">
+    <body name="strut12" pos="0.0028899006 -0.0138126241 0.8644115113" quat="0.945815919 0.1279120208 -0.2984472521 0">
       <joint name="s12x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s12y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s12z" type="slide" axis="0 0 1" damping="4"/>
@@ -145,7 +145,7 @@
       <site name="n24" pos="0 0 -0.15" size="0.008"/>
       <site name="n30" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut13" pos="0.0137746093 0.0029821683 0.8644677605" quat="0.9457457478 0.2985964096 0.1280826481 0">
+    <body name="strut13" pos="0.013812626 0.0028899017 0.8644115112" quat="0.9458159179 0.2984472591 0.1279120125 0">
       <joint name="s13x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s13y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s13z" type="slide" axis="0 0 1" damping="4"/>
@@ -155,7 +155,7 @@
       <site name="n25" pos="0 0 -0.15" size="0.008"/>
       <site name="n31" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut14" pos="-0.0029712933 0.0138107924 0.8644675768" quat="0.9457484876 -0.1281047345 0.2985782564 0">
+    <body name="strut14" pos="-0.0028899002 0.0138126239 0.8644115113" quat="0.9458159182 -0.12791202 0.2984472549 0">
       <joint name="s14x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s14y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s14z" type="slide" axis="0 0 1" damping="4"/>
@@ -165,7 +165,7 @@
       <site name="n26" pos="0 0 -0.15" size="0.008"/>
       <site name="n28" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut15" pos="-0.0138041785 -0.0029475485 0.8644662218" quat="0.9457477164 -0.2986073797 -0.1280425306 0">
+    <body name="strut15" pos="-0.0138126254 -0.0028899016 0.8644115113" quat="0.9458159178 -0.2984472579 -0.127912016 0">
       <joint name="s15x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s15y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s15z" type="slide" axis="0 0 1" damping="4"/>
@@ -175,7 +175,7 @@
       <site name="n27" pos="0 0 -0.15" size="0.008"/>
       <site name="n29" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut16" pos="0.0088762291 0.01118617 1.102453111" quat="0.9495951767 -0.1146762234 -0.2917505169 0">
+    <body name="strut16" pos="0.0089163429 0.0111380319 1.102432736" quat="0.9495910224 -0.1146215045 -0.2917855393 0">
       <joint name="s16x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s16y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s16z" type="slide" axis="0 0 1" damping="4"/>
@@ -185,7 +185,7 @@
       <site name="n32" pos="0 0 -0.15" size="0.008"/>
       <site name="n37" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut17" pos="-0.0111659775 0.0089098885 1.102454366" quat="0.949597212 0.2917387115 -0.1146894031 0">
+    <body name="strut17" pos="-0.0111380328 0.0089163438 1.102432736" quat="0.949591023 0.2917855381 -0.1146215019 0">
       <joint name="s17x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s17y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s17z" type="slide" axis="0 0 1" damping="4"/>
@@ -195,7 +195,7 @@
       <site name="n33" pos="0 0 -0.15" size="0.008"/>
       <site name="n38" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut18" pos="-0.0088888214 -0.0111157563 1.102454619" quat="0.949596847 0.1146476507 0.29175631 0">
+    <body name="strut18" pos="-0.0089163421 -0.0111380315 1.102432736" quat="0.9495910219 0.1146215063 0.2917855402 0">
       <joint name="s18x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s18y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s18z" type="slide" axis="0 0 1" damping="4"/>
@@ -205,7 +205,7 @@
       <site name="n34" pos="0 0 -0.15" size="0.008"/>
       <site name="n39" pos="0 0 0.15" size="0.008"/>
     </body>
-    <body name="strut19" pos="0.0111348414 -0.0088543804 1.102453012" quat="0.9495934688 -0.2917677798 0.1146464416 0">
+    <body name="strut19" pos="0.0111380334 -0.0089163434 1.102432736" quat="0.9495910224 -0.2917855401 0.1146215023 0">
       <joint name="s19x" type="slide" axis="1 0 0" damping="4"/>
       <joint name="s19y" type="slide" axis="0 1 0" damping="4"/>
       <joint name="s19z" type="slide" axis="0 0 1" damping="4"/>
@@ -217,244 +217,244 @@
     </body>
   </worldbody>
   <tendon>
-    <spatial name="cyl00" limited="true" range="0.2943439065 0.3393439065" stiffness="2000" springlength="0.3168439065" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl00" limited="true" range="0.2943983356 0.3393983356" stiffness="2000" springlength="0.3168983356" width="0.006" rgba=".9 .7 .1 1">
       <site site="n00"/><site site="n04"/>
     </spatial>
-    <spatial name="cyl01" limited="true" range="0.2755112371 0.3205112371" stiffness="2000" springlength="0.2980112371" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl01" limited="true" range="0.275577364 0.320577364" stiffness="2000" springlength="0.298077364" width="0.006" rgba=".9 .7 .1 1">
       <site site="n00"/><site site="n07"/>
     </spatial>
-    <spatial name="cyl02" limited="true" range="0.2943755081 0.3393755081" stiffness="2000" springlength="0.3168755081" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl02" limited="true" range="0.2943983361 0.3393983361" stiffness="2000" springlength="0.3168983361" width="0.006" rgba=".9 .7 .1 1">
       <site site="n01"/><site site="n05"/>
     </spatial>
-    <spatial name="cyl03" limited="true" range="0.275514013 0.320514013" stiffness="2000" springlength="0.298014013" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl03" limited="true" range="0.2755773649 0.3205773649" stiffness="2000" springlength="0.2980773649" width="0.006" rgba=".9 .7 .1 1">
       <site site="n01"/><site site="n04"/>
     </spatial>
-    <spatial name="cyl04" limited="true" range="0.2943705845 0.3393705845" stiffness="2000" springlength="0.3168705845" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl04" limited="true" range="0.2943983359 0.3393983359" stiffness="2000" springlength="0.3168983359" width="0.006" rgba=".9 .7 .1 1">
       <site site="n02"/><site site="n06"/>
     </spatial>
-    <spatial name="cyl05" limited="true" range="0.2755125185 0.3205125185" stiffness="2000" springlength="0.2980125185" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl05" limited="true" range="0.2755773642 0.3205773642" stiffness="2000" springlength="0.2980773642" width="0.006" rgba=".9 .7 .1 1">
       <site site="n02"/><site site="n05"/>
     </spatial>
-    <spatial name="cyl06" limited="true" range="0.2943387267 0.3393387267" stiffness="2000" springlength="0.3168387267" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl06" limited="true" range="0.2943983361 0.3393983361" stiffness="2000" springlength="0.3168983361" width="0.006" rgba=".9 .7 .1 1">
       <site site="n03"/><site site="n07"/>
     </spatial>
-    <spatial name="cyl07" limited="true" range="0.2755012979 0.3205012979" stiffness="2000" springlength="0.2980012979" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl07" limited="true" range="0.2755773651 0.3205773651" stiffness="2000" springlength="0.2980773651" width="0.006" rgba=".9 .7 .1 1">
       <site site="n03"/><site site="n06"/>
     </spatial>
-    <spatial name="cyl08" limited="true" range="0.2356793385 0.2806793385" stiffness="2000" springlength="0.2581793385" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl08" limited="true" range="0.2356788222 0.2806788222" stiffness="2000" springlength="0.2581788222" width="0.006" rgba=".9 .7 .1 1">
       <site site="n08"/><site site="n15"/>
     </spatial>
-    <spatial name="cyl09" limited="true" range="0.2104103709 0.2554103709" stiffness="2000" springlength="0.2329103709" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl09" limited="true" range="0.2103564958 0.2553564958" stiffness="2000" springlength="0.2328564958" width="0.006" rgba=".9 .7 .1 1">
       <site site="n08"/><site site="n12"/>
     </spatial>
-    <spatial name="cyl10" limited="true" range="0.2357231211 0.2807231211" stiffness="2000" springlength="0.2582231211" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl10" limited="true" range="0.2356788215 0.2806788215" stiffness="2000" springlength="0.2581788215" width="0.006" rgba=".9 .7 .1 1">
       <site site="n09"/><site site="n12"/>
     </spatial>
-    <spatial name="cyl11" limited="true" range="0.2104016633 0.2554016633" stiffness="2000" springlength="0.2329016633" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl11" limited="true" range="0.2103564969 0.2553564969" stiffness="2000" springlength="0.2328564969" width="0.006" rgba=".9 .7 .1 1">
       <site site="n09"/><site site="n13"/>
     </spatial>
-    <spatial name="cyl12" limited="true" range="0.2357383408 0.2807383408" stiffness="2000" springlength="0.2582383408" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl12" limited="true" range="0.235678822 0.280678822" stiffness="2000" springlength="0.258178822" width="0.006" rgba=".9 .7 .1 1">
       <site site="n10"/><site site="n13"/>
     </spatial>
-    <spatial name="cyl13" limited="true" range="0.2103976007 0.2553976007" stiffness="2000" springlength="0.2328976007" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl13" limited="true" range="0.2103564962 0.2553564962" stiffness="2000" springlength="0.2328564962" width="0.006" rgba=".9 .7 .1 1">
       <site site="n10"/><site site="n14"/>
     </spatial>
-    <spatial name="cyl14" limited="true" range="0.2356769184 0.2806769184" stiffness="2000" springlength="0.2581769184" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl14" limited="true" range="0.2356788217 0.2806788217" stiffness="2000" springlength="0.2581788217" width="0.006" rgba=".9 .7 .1 1">
       <site site="n11"/><site site="n14"/>
     </spatial>
-    <spatial name="cyl15" limited="true" range="0.2103950159 0.2553950159" stiffness="2000" springlength="0.2328950159" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl15" limited="true" range="0.2103564969 0.2553564969" stiffness="2000" springlength="0.2328564969" width="0.006" rgba=".9 .7 .1 1">
       <site site="n11"/><site site="n15"/>
     </spatial>
-    <spatial name="cyl16" limited="true" range="0.2304647216 0.2754647216" stiffness="2000" springlength="0.2529647216" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl16" limited="true" range="0.2303946958 0.2753946958" stiffness="2000" springlength="0.2528946958" width="0.006" rgba=".9 .7 .1 1">
       <site site="n16"/><site site="n20"/>
     </spatial>
-    <spatial name="cyl17" limited="true" range="0.2012500826 0.2462500826" stiffness="2000" springlength="0.2237500826" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl17" limited="true" range="0.2011174713 0.2461174713" stiffness="2000" springlength="0.2236174713" width="0.006" rgba=".9 .7 .1 1">
       <site site="n16"/><site site="n23"/>
     </spatial>
-    <spatial name="cyl18" limited="true" range="0.2304641472 0.2754641472" stiffness="2000" springlength="0.2529641472" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl18" limited="true" range="0.2303946974 0.2753946974" stiffness="2000" springlength="0.2528946974" width="0.006" rgba=".9 .7 .1 1">
       <site site="n17"/><site site="n21"/>
     </spatial>
-    <spatial name="cyl19" limited="true" range="0.2012327657 0.2462327657" stiffness="2000" springlength="0.2237327657" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl19" limited="true" range="0.2011174657 0.2461174657" stiffness="2000" springlength="0.2236174657" width="0.006" rgba=".9 .7 .1 1">
       <site site="n17"/><site site="n20"/>
     </spatial>
-    <spatial name="cyl20" limited="true" range="0.2304607827 0.2754607827" stiffness="2000" springlength="0.2529607827" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl20" limited="true" range="0.230394696 0.275394696" stiffness="2000" springlength="0.252894696" width="0.006" rgba=".9 .7 .1 1">
       <site site="n18"/><site site="n22"/>
     </spatial>
-    <spatial name="cyl21" limited="true" range="0.2012434306 0.2462434306" stiffness="2000" springlength="0.2237434306" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl21" limited="true" range="0.201117471 0.246117471" stiffness="2000" springlength="0.223617471" width="0.006" rgba=".9 .7 .1 1">
       <site site="n18"/><site site="n21"/>
     </spatial>
-    <spatial name="cyl22" limited="true" range="0.2304629737 0.2754629737" stiffness="2000" springlength="0.2529629737" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl22" limited="true" range="0.2303946968 0.2753946968" stiffness="2000" springlength="0.2528946968" width="0.006" rgba=".9 .7 .1 1">
       <site site="n19"/><site site="n23"/>
     </spatial>
-    <spatial name="cyl23" limited="true" range="0.201235202 0.246235202" stiffness="2000" springlength="0.223735202" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl23" limited="true" range="0.2011174662 0.2461174662" stiffness="2000" springlength="0.2236174662" width="0.006" rgba=".9 .7 .1 1">
       <site site="n19"/><site site="n22"/>
     </spatial>
-    <spatial name="cyl24" limited="true" range="0.2388374451 0.2838374451" stiffness="2000" springlength="0.2613374451" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl24" limited="true" range="0.2388867446 0.2838867446" stiffness="2000" springlength="0.2613867446" width="0.006" rgba=".9 .7 .1 1">
       <site site="n24"/><site site="n31"/>
     </spatial>
-    <spatial name="cyl25" limited="true" range="0.2158435397 0.2608435397" stiffness="2000" springlength="0.2383435397" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl25" limited="true" range="0.2159170638 0.2609170638" stiffness="2000" springlength="0.2384170638" width="0.006" rgba=".9 .7 .1 1">
       <site site="n24"/><site site="n28"/>
     </spatial>
-    <spatial name="cyl26" limited="true" range="0.238840417 0.283840417" stiffness="2000" springlength="0.261340417" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl26" limited="true" range="0.2388867432 0.2838867432" stiffness="2000" springlength="0.2613867432" width="0.006" rgba=".9 .7 .1 1">
       <site site="n25"/><site site="n28"/>
     </spatial>
-    <spatial name="cyl27" limited="true" range="0.2158344781 0.2608344781" stiffness="2000" springlength="0.2383344781" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl27" limited="true" range="0.2159170636 0.2609170636" stiffness="2000" springlength="0.2384170636" width="0.006" rgba=".9 .7 .1 1">
       <site site="n25"/><site site="n29"/>
     </spatial>
-    <spatial name="cyl28" limited="true" range="0.2388424401 0.2838424401" stiffness="2000" springlength="0.2613424401" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl28" limited="true" range="0.2388867442 0.2838867442" stiffness="2000" springlength="0.2613867442" width="0.006" rgba=".9 .7 .1 1">
       <site site="n26"/><site site="n29"/>
     </spatial>
-    <spatial name="cyl29" limited="true" range="0.2158369042 0.2608369042" stiffness="2000" springlength="0.2383369042" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl29" limited="true" range="0.215917064 0.260917064" stiffness="2000" springlength="0.238417064" width="0.006" rgba=".9 .7 .1 1">
       <site site="n26"/><site site="n30"/>
     </spatial>
-    <spatial name="cyl30" limited="true" range="0.2388441846 0.2838441846" stiffness="2000" springlength="0.2613441846" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl30" limited="true" range="0.2388867436 0.2838867436" stiffness="2000" springlength="0.2613867436" width="0.006" rgba=".9 .7 .1 1">
       <site site="n27"/><site site="n30"/>
     </spatial>
-    <spatial name="cyl31" limited="true" range="0.2158403142 0.2608403142" stiffness="2000" springlength="0.2383403142" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl31" limited="true" range="0.2159170633 0.2609170633" stiffness="2000" springlength="0.2384170633" width="0.006" rgba=".9 .7 .1 1">
       <site site="n27"/><site site="n31"/>
     </spatial>
-    <spatial name="cyl32" limited="true" range="0.2412976448 0.2862976448" stiffness="2000" springlength="0.2637976448" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl32" limited="true" range="0.2412951521 0.2862951521" stiffness="2000" springlength="0.2637951521" width="0.006" rgba=".9 .7 .1 1">
       <site site="n32"/><site site="n36"/>
     </spatial>
-    <spatial name="cyl33" limited="true" range="0.2202207051 0.2652207051" stiffness="2000" springlength="0.2427207051" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl33" limited="true" range="0.2202170206 0.2652170206" stiffness="2000" springlength="0.2427170206" width="0.006" rgba=".9 .7 .1 1">
       <site site="n32"/><site site="n39"/>
     </spatial>
-    <spatial name="cyl34" limited="true" range="0.2412922246 0.2862922246" stiffness="2000" springlength="0.2637922246" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl34" limited="true" range="0.241295152 0.286295152" stiffness="2000" springlength="0.263795152" width="0.006" rgba=".9 .7 .1 1">
       <site site="n33"/><site site="n37"/>
     </spatial>
-    <spatial name="cyl35" limited="true" range="0.2202161005 0.2652161005" stiffness="2000" springlength="0.2427161005" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl35" limited="true" range="0.2202170215 0.2652170215" stiffness="2000" springlength="0.2427170215" width="0.006" rgba=".9 .7 .1 1">
       <site site="n33"/><site site="n36"/>
     </spatial>
-    <spatial name="cyl36" limited="true" range="0.2412945955 0.2862945955" stiffness="2000" springlength="0.2637945955" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl36" limited="true" range="0.2412951522 0.2862951522" stiffness="2000" springlength="0.2637951522" width="0.006" rgba=".9 .7 .1 1">
       <site site="n34"/><site site="n38"/>
     </spatial>
-    <spatial name="cyl37" limited="true" range="0.2202194595 0.2652194595" stiffness="2000" springlength="0.2427194595" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl37" limited="true" range="0.2202170203 0.2652170203" stiffness="2000" springlength="0.2427170203" width="0.006" rgba=".9 .7 .1 1">
       <site site="n34"/><site site="n37"/>
     </spatial>
-    <spatial name="cyl38" limited="true" range="0.2413023052 0.2863023052" stiffness="2000" springlength="0.2638023052" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl38" limited="true" range="0.2412951518 0.2862951518" stiffness="2000" springlength="0.2637951518" width="0.006" rgba=".9 .7 .1 1">
       <site site="n35"/><site site="n39"/>
     </spatial>
-    <spatial name="cyl39" limited="true" range="0.2202222272 0.2652222272" stiffness="2000" springlength="0.2427222272" width="0.006" rgba=".9 .7 .1 1">
+    <spatial name="cyl39" limited="true" range="0.2202170216 0.2652170216" stiffness="2000" springlength="0.2427170216" width="0.006" rgba=".9 .7 .1 1">
       <site site="n35"/><site site="n38"/>
     </spatial>
-    <spatial name="cab00" stiffness="30328.89455" springlength="0 0.1318874314" width="0.002">
+    <spatial name="cab00" stiffness="30306.42992" springlength="0 0.1319851929" width="0.002">
       <site site="n00"/><site site="n01"/>
     </spatial>
-    <spatial name="cab01" stiffness="30322.48615" springlength="0 0.1319153047" width="0.002">
+    <spatial name="cab01" stiffness="30306.4298" springlength="0 0.1319851934" width="0.002">
       <site site="n01"/><site site="n02"/>
     </spatial>
-    <spatial name="cab02" stiffness="30327.90546" springlength="0 0.1318917327" width="0.002">
+    <spatial name="cab02" stiffness="30306.42973" springlength="0 0.1319851938" width="0.002">
       <site site="n02"/><site site="n03"/>
     </spatial>
-    <spatial name="cab03" stiffness="30334.31711" springlength="0 0.1318638552" width="0.002">
+    <spatial name="cab03" stiffness="30306.42984" springlength="0 0.1319851933" width="0.002">
       <site site="n03"/><site site="n00"/>
     </spatial>
-    <spatial name="cab04" stiffness="45072.32781" springlength="0 0.0887462484" width="0.002">
+    <spatial name="cab04" stiffness="45187.8807" springlength="0 0.0885193096" width="0.002">
       <site site="n04"/><site site="n08"/>
     </spatial>
-    <spatial name="cab05" stiffness="79998.98909" springlength="0 0.0500006318" width="0.002">
+    <spatial name="cab05" stiffness="80170.12659" springlength="0 0.0498938965" width="0.002">
       <site site="n04"/><site site="n09"/>
     </spatial>
-    <spatial name="cab06" stiffness="45065.23388" springlength="0 0.0887602184" width="0.002">
+    <spatial name="cab06" stiffness="45187.8795" springlength="0 0.0885193119" width="0.002">
       <site site="n05"/><site site="n09"/>
     </spatial>
-    <spatial name="cab07" stiffness="80080.47893" springlength="0 0.0499497512" width="0.002">
+    <spatial name="cab07" stiffness="80170.13214" springlength="0 0.0498938931" width="0.002">
       <site site="n05"/><site site="n10"/>
     </spatial>
-    <spatial name="cab08" stiffness="45093.02855" springlength="0 0.0887055079" width="0.002">
+    <spatial name="cab08" stiffness="45187.88025" springlength="0 0.0885193104" width="0.002">
       <site site="n06"/><site site="n10"/>
     </spatial>
-    <spatial name="cab09" stiffness="80255.8088" springlength="0 0.0498406291" width="0.002">
+    <spatial name="cab09" stiffness="80170.12539" springlength="0 0.0498938973" width="0.002">
       <site site="n06"/><site site="n11"/>
     </spatial>
-    <spatial name="cab10" stiffness="45099.80655" springlength="0 0.0886921764" width="0.002">
+    <spatial name="cab10" stiffness="45187.87956" springlength="0 0.0885193118" width="0.002">
       <site site="n07"/><site site="n11"/>
     </spatial>
-    <spatial name="cab11" stiffness="80132.42714" springlength="0 0.0499173698" width="0.002">
+    <spatial name="cab11" stiffness="80170.13233" springlength="0 0.0498938929" width="0.002">
       <site site="n07"/><site site="n08"/>
     </spatial>
-    <spatial name="cab12" stiffness="53833.73378" springlength="0 0.0743028529" width="0.002">
+    <spatial name="cab12" stiffness="53762.38546" springlength="0 0.0744014605" width="0.002">
       <site site="n12"/><site site="n16"/>
     </spatial>
-    <spatial name="cab13" stiffness="56262.38801" springlength="0 0.0710954537" width="0.002">
+    <spatial name="cab13" stiffness="56076.07452" springlength="0 0.0713316692" width="0.002">
       <site site="n12"/><site site="n17"/>
     </spatial>
-    <spatial name="cab14" stiffness="53816.23485" springlength="0 0.0743270132" width="0.002">
+    <spatial name="cab14" stiffness="53762.38267" springlength="0 0.0744014644" width="0.002">
       <site site="n13"/><site site="n17"/>
     </spatial>
-    <spatial name="cab15" stiffness="56282.85571" springlength="0 0.0710695992" width="0.002">
+    <spatial name="cab15" stiffness="56076.07014" springlength="0 0.0713316748" width="0.002">
       <site site="n13"/><site site="n18"/>
     </spatial>
-    <spatial name="cab16" stiffness="53769.68286" springlength="0 0.0743913631" width="0.002">
+    <spatial name="cab16" stiffness="53762.38413" springlength="0 0.0744014624" width="0.002">
       <site site="n14"/><site site="n18"/>
     </spatial>
-    <spatial name="cab17" stiffness="56328.33152" springlength="0 0.0710122223" width="0.002">
+    <spatial name="cab17" stiffness="56076.07414" springlength="0 0.0713316697" width="0.002">
       <site site="n14"/><site site="n19"/>
     </spatial>
-    <spatial name="cab18" stiffness="53806.07652" springlength="0 0.0743410458" width="0.002">
+    <spatial name="cab18" stiffness="53762.38303" springlength="0 0.0744014639" width="0.002">
       <site site="n15"/><site site="n19"/>
     </spatial>
-    <spatial name="cab19" stiffness="56284.15172" springlength="0 0.0710679628" width="0.002">
+    <spatial name="cab19" stiffness="56076.06946" springlength="0 0.0713316757" width="0.002">
       <site site="n15"/><site site="n16"/>
     </spatial>
-    <spatial name="cab20" stiffness="54365.40588" springlength="0 0.0735762004" width="0.002">
+    <spatial name="cab20" stiffness="54294.99802" springlength="0 0.0736716115" width="0.002">
       <site site="n20"/><site site="n24"/>
     </spatial>
-    <spatial name="cab21" stiffness="52234.43673" springlength="0 0.0765778335" width="0.002">
+    <spatial name="cab21" stiffness="52426.40461" springlength="0 0.0762974312" width="0.002">
       <site site="n20"/><site site="n25"/>
     </spatial>
-    <spatial name="cab22" stiffness="54390.91763" springlength="0 0.0735416899" width="0.002">
+    <spatial name="cab22" stiffness="54294.99798" springlength="0 0.0736716116" width="0.002">
       <site site="n21"/><site site="n25"/>
     </spatial>
-    <spatial name="cab23" stiffness="52230.61136" springlength="0 0.0765834421" width="0.002">
+    <spatial name="cab23" stiffness="52426.39977" springlength="0 0.0762974383" width="0.002">
       <site site="n21"/><site site="n26"/>
     </spatial>
-    <spatial name="cab24" stiffness="54390.26076" springlength="0 0.0735425781" width="0.002">
+    <spatial name="cab24" stiffness="54294.99866" springlength="0 0.0736716106" width="0.002">
       <site site="n22"/><site site="n26"/>
     </spatial>
-    <spatial name="cab25" stiffness="52242.49399" springlength="0 0.0765660231" width="0.002">
+    <spatial name="cab25" stiffness="52426.40292" springlength="0 0.0762974337" width="0.002">
       <site site="n22"/><site site="n27"/>
     </spatial>
-    <spatial name="cab26" stiffness="54374.56077" springlength="0 0.0735638126" width="0.002">
+    <spatial name="cab26" stiffness="54294.99902" springlength="0 0.0736716101" width="0.002">
       <site site="n23"/><site site="n27"/>
     </spatial>
-    <spatial name="cab27" stiffness="52234.94901" springlength="0 0.0765770825" width="0.002">
+    <spatial name="cab27" stiffness="52426.3996" springlength="0 0.0762974385" width="0.002">
       <site site="n23"/><site site="n24"/>
     </spatial>
-    <spatial name="cab28" stiffness="55838.65355" springlength="0 0.0716349651" width="0.002">
+    <spatial name="cab28" stiffness="55851.72211" springlength="0 0.0716182035" width="0.002">
       <site site="n28"/><site site="n32"/>
     </spatial>
-    <spatial name="cab29" stiffness="55089.90011" springlength="0 0.0726085905" width="0.002">
+    <spatial name="cab29" stiffness="55033.82137" springlength="0 0.0726825777" width="0.002">
       <site site="n28"/><site site="n33"/>
     </spatial>
-    <spatial name="cab30" stiffness="55839.10228" springlength="0 0.0716343895" width="0.002">
+    <spatial name="cab30" stiffness="55851.72294" springlength="0 0.0716182024" width="0.002">
       <site site="n29"/><site site="n33"/>
     </spatial>
-    <spatial name="cab31" stiffness="55090.41581" springlength="0 0.0726079108" width="0.002">
+    <spatial name="cab31" stiffness="55033.82393" springlength="0 0.0726825744" width="0.002">
       <site site="n29"/><site site="n34"/>
     </spatial>
-    <spatial name="cab32" stiffness="55844.63905" springlength="0 0.0716272872" width="0.002">
+    <spatial name="cab32" stiffness="55851.72102" springlength="0 0.0716182049" width="0.002">
       <site site="n30"/><site site="n34"/>
     </spatial>
-    <spatial name="cab33" stiffness="55074.73751" springlength="0 0.0726285804" width="0.002">
+    <spatial name="cab33" stiffness="55033.82193" springlength="0 0.072682577" width="0.002">
       <site site="n30"/><site site="n35"/>
     </spatial>
-    <spatial name="cab34" stiffness="55839.66204" springlength="0 0.0716336714" width="0.002">
+    <spatial name="cab34" stiffness="55851.7236" springlength="0 0.0716182016" width="0.002">
       <site site="n31"/><site site="n35"/>
     </spatial>
-    <spatial name="cab35" stiffness="55073.55429" springlength="0 0.0726301407" width="0.002">
+    <spatial name="cab35" stiffness="55033.82282" springlength="0 0.0726825758" width="0.002">
       <site site="n31"/><site site="n32"/>
     </spatial>
-    <spatial name="cab36" stiffness="33009.5666" springlength="0 0.1211769924" width="0.002">
+    <spatial name="cab36" stiffness="33018.21349" springlength="0 0.1211452582" width="0.002">
       <site site="n36"/><site site="n37"/>
     </spatial>
-    <spatial name="cab37" stiffness="33004.17671" springlength="0 0.1211967817" width="0.002">
+    <spatial name="cab37" stiffness="33018.21399" springlength="0 0.1211452564" width="0.002">
       <site site="n37"/><site site="n38"/>
     </spatial>
-    <spatial name="cab38" stiffness="32999.91615" springlength="0 0.1212124292" width="0.002">
+    <spatial name="cab38" stiffness="33018.21345" springlength="0 0.1211452584" width="0.002">
       <site site="n38"/><site site="n39"/>
     </spatial>
-    <spatial name="cab39" stiffness="33005.92932" springlength="0 0.1211903462" width="0.002">
+    <spatial name="cab39" stiffness="33018.21372" springlength="0 0.1211452574" width="0.002">
       <site site="n39"/><site site="n36"/>
     </spatial>
   </tendon>

@@ -353,7 +353,11 @@ def form_find(p: TowerParams | None = None, topo: Topology | None = None, verbos
         return np.concatenate([w_hard * pr.hard(v), pr.soft(v)])
 
     sol = least_squares(res, v0, bounds=(lo, np.full(n, np.inf)), jac=lambda v: np.concatenate([w_hard * pr.hard_jac(v), pr.soft_jac(v)]), method="trf",
-                        x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+                        x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=2000)
+    # Unconverged, the result would be wherever this scipy release's path stopped (max_nfev=200 did:
+    # 9 evaluations short, and scipy 1.17 then gave other rest lengths than earlier releases).
+    if sol.status <= 0:
+        raise RuntimeError(f"form-finding did not converge: {sol.message} ({sol.nfev} evaluations)")
     v = sol.x
     # Polish: minimum-norm Gauss-Newton on the hard equations alone (keeps the soft optimum nearly).
     for _ in range(20):

@@ -171,12 +171,14 @@ def test_toy_arm_forward_inverse_and_null_space(toy_model):
         vae.inverse(CFG, p, jnp.asarray(yt, jnp.float32), z)[0], float), *toy.BOUNDS)) - yt, axis=1).mean()
     blind = np.linalg.norm(toy.fk(toy.sample(np.random.default_rng(5), 500)[0]) - yt, axis=1).mean()
     _, _, mz, _ = vae.encode(CFG, p, jnp.asarray(ut, jnp.float32))
-    # measured (seed 0, clip_norm 1.0): forward 0.023 m, inverse with the encoder's z 0.15 m (unclipped:
-    # 0.019 / 0.14 m; sampled z*: 0.20 m unclipped),
-    # y-blind baseline (random joints) ~1.3 m. z* ignores which null coordinates a given y allows,
-    # hence the gap to the encoder's z.
-    assert resim(mz) < 0.2 and resim(mz) < 0.2 * blind
-    assert resim(z) < 0.25 and resim(z) < 0.25 * blind, (resim(z), blind)
+    # Measured: an Intel dev box (seed 0, clip_norm 1.0): forward 0.023 m, inverse with the encoder's z
+    # 0.15 m, sampled z* ~0.20 m. An AMD EPYC box (2026-12-17; float32 rounding differs between CPUs
+    # and 150 epochs of Adam carry it into the weights), training keys 1-5 (1 is this fixture's):
+    # forward 0.018-0.027 m, encoder's z 0.152-0.191 m, sampled z* 0.211-0.257 m; the y-blind
+    # baseline (random joints) is 2.05 m. The bounds sit above the largest of those runs.
+    # z* ignores which null coordinates a given y allows, hence the gap to the encoder's z.
+    assert resim(mz) < 0.22 and resim(mz) < 0.11 * blind, (resim(mz), blind)
+    assert resim(z) < 0.3 and resim(z) < 0.15 * blind, (resim(z), blind)
     kl = np.sort(np.asarray(m["kl_units"][-1]))[::-1]
     assert kl[0] > 0.5 and np.all(kl[1:] < 0.05), kl  # the one null unit is active, the rest collapse
 
