@@ -354,8 +354,8 @@ def form_find(p: TowerParams | None = None, topo: Topology | None = None, verbos
 
     sol = least_squares(res, v0, bounds=(lo, np.full(n, np.inf)), jac=lambda v: np.concatenate([w_hard * pr.hard_jac(v), pr.soft_jac(v)]), method="trf",
                         x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=2000)
-    # Unconverged, the result would be wherever this scipy release's path stopped (max_nfev=200 did:
-    # 9 evaluations short, and scipy 1.17 then gave other rest lengths than earlier releases).
+    # Unconverged, the result would be wherever the solver's path stopped, which depends on the CPU's
+    # BLAS kernels (max_nfev=200 stopped 9 evaluations short: an AMD box then built another asset).
     if sol.status <= 0:
         raise RuntimeError(f"form-finding did not converge: {sol.message} ({sol.nfev} evaluations)")
     v = sol.x

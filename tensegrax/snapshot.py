@@ -68,6 +68,7 @@ def pack(run, prefix, part_mib: float = 15.0) -> dict:
                 tar.addfile(info, io.BytesIO(data))
         blob, size = tgz.read_bytes(), int(part_mib * 2 ** 20)
     prefix.parent.mkdir(parents=True, exist_ok=True)
+    (prefix.parent / (prefix.name + ".json")).unlink(missing_ok=True)  # no manifest names a set being replaced
     for old in prefix.parent.glob(prefix.name + ".tgz.*"):  # parts of an earlier pack
         old.unlink()
     parts = []
