@@ -30,7 +30,15 @@ if ls .gl/*.deb >/dev/null 2>&1; then
   else tail -n 5 /tmp/egl_check.txt; echo "EGL test render failed: posture figures fall back to wireframes"; fi
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv  # (stdout: $OUT holds at most 8 files)
-python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"
+# XLA's fusion autotuner (native vs Triton emitters, timed on the card at compile time) is off unless
+# FUSION_AUTOTUNER=1: session 15's paper run met XLA's "Very slow compile" alarm on a reduce fusion and
+# did not finish its first round in ~9 min. Dropped again if this XLA does not know the flag.
+versions() { python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"; }
+if [ "${FUSION_AUTOTUNER:-0}" = 0 ]; then
+  export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_experimental_enable_fusion_autotuner=false"
+  versions && echo "XLA_FLAGS=$XLA_FLAGS" || { export XLA_FLAGS="${XLA_FLAGS% --xla_gpu_experimental_enable_fusion_autotuner=false}"
+    XLA_FLAGS="${XLA_FLAGS#--xla_gpu_experimental_enable_fusion_autotuner=false}"; echo "fusion-autotuner flag refused; left on"; versions; }
+else versions; fi
 quiet() { grep -v "^W0000\|^I0000\|warp"; }
 # The long jobs' progress (tqdm every TQDM_MININTERVAL s, one line each) goes to a log in the packed folder,
 # so a call killed at the device's limit still says where it was; `timeout -s ABRT` with
