@@ -44,7 +44,10 @@ quiet() { grep -v "^W0000\|^I0000\|warp"; }
 # so a call killed at the device's limit still says where it was; `timeout -s ABRT` with
 # PYTHONFAULTHANDLER makes a job cut at its own limit print every thread's Python stack first.
 export PYTHONFAULTHANDLER=1 TQDM_MININTERVAL=${TQDM_MININTERVAL:-20}
+# These jobs run with JAX_LOG_COMPILES=1 (LOG_COMPILES=0 turns it off): each compile and its time; only
+# those of a second or more are kept, so the log says which program a slow first round waited on.
 logged() { stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "^W0000\|^I0000\|warp\|^ *$" \
+           | grep --line-buffered -v -E "^Compiling |^Finished (tracing|jaxpr to MLIR|XLA compilation).* in ([0-9.]+e-[0-9]+|0\.[0-9]+) sec$" \
            | while IFS= read -r l; do printf '%s %s\n' "$(date +%T)" "$l"; done | tee -a "$REPRO/log_$1.txt"; }
 # The paper reproduction lives in an ignored folder, so a later call on the still-warm machine resumes
 # it; each call packs what it has into $OUT (at most 8 files come back): logs, reports and figures in
@@ -77,10 +80,10 @@ for job in ${JOBS:-train settle}; do
     compile) timeout ${COMPILE_TIMEOUT:-400} python3 scripts/bench_compile.py --out "$OUT/bench_compile_gpu.json" 2>&1 | quiet ;;
     scale) timeout ${SCALE_TIMEOUT:-500} python3 scripts/bench_scale.py --per-device "${PER_DEVICE:-32768}" \
               --out "$OUT/bench_scale_gpu.json" 2>&1 | quiet ;;
-    alrun) mkdir -p $REPRO; timeout -s ABRT ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx \
+    alrun) mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx \
               --rounds-mode "${AL_MODE:-host}" --max-minutes "${AL_MINUTES:-6}" --out $REPRO/active 2>&1 | logged alrun | tail -n 20
            pack ;;
-    reproduce) mkdir -p $REPRO; timeout -s ABRT ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx \
+    reproduce) mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx \
               --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 | logged reproduce | tail -n 40
            pack ;;
   esac
