@@ -47,7 +47,7 @@ export PYTHONFAULTHANDLER=1 TQDM_MININTERVAL=${TQDM_MININTERVAL:-20}
 # These jobs run with JAX_LOG_COMPILES=1 (LOG_COMPILES=0 turns it off): each compile and its time; only
 # those of a second or more are kept, so the log says which program a slow first round waited on.
 logged() { stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "^W0000\|^I0000\|warp\|^ *$" \
-           | grep --line-buffered -v -E "^Compiling |^Finished (tracing|jaxpr to MLIR|XLA compilation).* in ([0-9.]+e-[0-9]+|0\.[0-9]+) sec$" \
+           | grep --line-buffered -v -E "^(WARNING:[^ ]*:)?(Compiling |Finished (tracing|jaxpr to MLIR|XLA compilation).* in ([0-9.]+e-[0-9]+|0\.[0-9]+) sec$)" \
            | while IFS= read -r l; do printf '%s %s\n' "$(date +%T)" "$l"; done | tee -a "$REPRO/log_$1.txt"; }
 # The paper reproduction lives in an ignored folder, so a later call on the still-warm machine resumes
 # it; each call packs what it has into $OUT (at most 8 files come back): logs, reports and figures in
