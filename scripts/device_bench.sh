@@ -34,10 +34,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv  # (stdout:
 # FUSION_AUTOTUNER=1: session 15's paper run met XLA's "Very slow compile" alarm on a reduce fusion and
 # did not finish its first round in ~9 min. Dropped again if this XLA does not know the flag.
 versions() { python3 -c "import jax, mujoco, flax; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__)"; }
+XLA_BASE=${XLA_FLAGS:-}
 if [ "${FUSION_AUTOTUNER:-0}" = 0 ]; then
-  export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_experimental_enable_fusion_autotuner=false"
-  versions && echo "XLA_FLAGS=$XLA_FLAGS" || { export XLA_FLAGS="${XLA_FLAGS% --xla_gpu_experimental_enable_fusion_autotuner=false}"
-    XLA_FLAGS="${XLA_FLAGS#--xla_gpu_experimental_enable_fusion_autotuner=false}"; echo "fusion-autotuner flag refused; left on"; versions; }
+  export XLA_FLAGS="${XLA_BASE:+$XLA_BASE }--xla_gpu_experimental_enable_fusion_autotuner=false"
+  versions && echo "XLA_FLAGS=$XLA_FLAGS" || { export XLA_FLAGS=$XLA_BASE; echo "fusion-autotuner flag refused; left on"; versions; }
 else versions; fi
 quiet() { grep -v "^W0000\|^I0000\|warp"; }
 # The long jobs' progress (tqdm every TQDM_MININTERVAL s, one line each) goes to a log in the packed folder,
