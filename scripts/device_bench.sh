@@ -55,6 +55,10 @@ logged() { stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "^W0000\|^I0000\|wa
 # A fresh machine resumes it from the last call's state pack: copy that call's state.json and
 # state.tgz.NN into an ignored .resume/ and name .resume in carry (with .whl and .gl: 64 MiB in all).
 # RESUME_PACK=0 leaves the state pack out (it is the D_0 data, the newest checkpoints and eval/).
+# A state made elsewhere resumes the same way: e.g. D_0 and model 0 on a CPU with the MJX settle
+#   tensegrax active-learn --preset paper --backend mjx --rounds-mode host --max-minutes 0 --out runs/reproduce_paper/active
+#   tensegrax snapshot pack runs/reproduce_paper .resume/state --part-mib 15     (~28 MiB)
+# then JOBS=alrun spends the call on rounds; beside that pack carry the MINIMAL=1 wheels and no .gl.
 REPRO=runs/reproduce_paper
 if [ -f .resume/state.json ] && [ ! -d $REPRO ]; then python3 -m tensegrax.snapshot unpack .resume/state.json --into runs || exit 1; fi
 pack() { [ -d $REPRO ] || return 0

@@ -3,13 +3,16 @@
 # optax, numpy, scipy, absl, etils): mujoco and mujoco-mjx at the versions installed here, so the GPU
 # runs the same physics code as the tests, plus what those two import. ~31 MB; carry ".whl" in `run`.
 #   bash scripts/fetch_device_wheels.sh      (after `pip install -e .`)
+# MINIMAL=1: only what the settle and training import (mujoco, mujoco-core, mujoco-mjx, trimesh; ~18 MB,
+# no viewer or GL, so no posture renders), leaving room in the 64 MiB a call carries for a state pack.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 v() { python -c "from importlib.metadata import version; print(version('$1'))"; }
 MJ=$(v mujoco) MJX=$(v mujoco-mjx)
-pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh websockets glfw pyopengl)
+pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh)
+[ "${MINIMAL:-0}" = 1 ] || pkgs+=(websockets glfw pyopengl)
 # mujoco 4.1 split its compiled core and viewer into packages of their own
-python - <<PY && pkgs+=("mujoco-core==$MJ" "mujoco-studio==$MJ" "mujoco-studio-wasm==$MJ")
+python - <<PY && { pkgs+=("mujoco-core==$MJ"); [ "${MINIMAL:-0}" = 1 ] || pkgs+=("mujoco-studio==$MJ" "mujoco-studio-wasm==$MJ"); }
 import sys
 from importlib.metadata import PackageNotFoundError, version
 try:
