@@ -9,10 +9,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 v() { python -c "from importlib.metadata import version; print(version('$1'))"; }
 MJ=$(v mujoco) MJX=$(v mujoco-mjx)
-pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh)
-[ "${MINIMAL:-0}" = 1 ] || pkgs+=(websockets glfw pyopengl)
+pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh) viewer=(websockets glfw pyopengl)
 # mujoco 4.1 split its compiled core and viewer into packages of their own
-python - <<PY && { pkgs+=("mujoco-core==$MJ"); [ "${MINIMAL:-0}" = 1 ] || pkgs+=("mujoco-studio==$MJ" "mujoco-studio-wasm==$MJ"); }
+python - <<PY && pkgs+=("mujoco-core==$MJ") && viewer+=("mujoco-studio==$MJ" "mujoco-studio-wasm==$MJ")
 import sys
 from importlib.metadata import PackageNotFoundError, version
 try:
@@ -20,6 +19,7 @@ try:
 except PackageNotFoundError:
     sys.exit(1)
 PY
+[ "${MINIMAL:-0}" = 1 ] || pkgs+=("${viewer[@]}")
 rm -rf .whl && mkdir .whl
 python -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform any -d .whl "${pkgs[@]}"
