@@ -479,10 +479,10 @@ class MjxSettler:
         """Solver state of a batch u [B, 40] MPa at the reference pose."""
         B = u.shape[0]
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
-        r = self.start_residual(const, u)
-        # Inverse tangent stiffness used for the steps; the first is exact at the reference pose
-        # (with ctrl clamped as in the residual).
+        # ctrl clamped once, as MuJoCo clamps it: the residual and the inverse tangent stiffness used
+        # for the steps (the first step is exact at the reference pose) see the same pressures.
         uc = jnp.clip(u, const.ctrl_lo, const.ctrl_hi)
+        r = self.start_residual(const, uc)
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
         # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
