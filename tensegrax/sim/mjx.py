@@ -479,8 +479,9 @@ class MjxSettler:
         """Solver state of a batch u [B, 40] MPa at the reference pose."""
         B = u.shape[0]
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
-        # ctrl clamped once, as MuJoCo clamps it: the residual and the inverse tangent stiffness used
-        # for the steps (the first step is exact at the reference pose) see the same pressures.
+        # ctrl clamped as MuJoCo clamps it; the residual and the inverse tangent stiffness used for the
+        # steps (the first step is exact at the reference pose) see the same pressures uc
+        # (start_residual clips again for callers with raw u: a no-op on uc).
         uc = jnp.clip(u, const.ctrl_lo, const.ctrl_hi)
         r = self.start_residual(const, uc)
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
