@@ -24,6 +24,21 @@ def _sim_xml(a) -> str:
 
 
 @contextlib.contextmanager
+def log_above_bars():
+    """Console log records (JAX_LOG_COMPILES's compile lines among them) on lines of their own above
+    tqdm's progress bars, not glued to a bar's last draw: a root stderr handler if none is set, its
+    output routed through ``tqdm.write`` while the block runs."""
+    import logging
+
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    if not logging.root.handlers:
+        logging.basicConfig(format="%(message)s")
+    with logging_redirect_tqdm():
+        yield
+
+
+@contextlib.contextmanager
 def _contact_errors(a):
     """A backend's refusal of the contact model (MJX) as a command-line error."""
     try:
@@ -287,7 +302,8 @@ def main(argv=None) -> int:
     sn.set_defaults(func=snapshot.run)
     a = ap.parse_args(argv)
     a.command = "tensegrax " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
-    return a.func(a)
+    with log_above_bars():
+        return a.func(a)
 
 
 if __name__ == "__main__":

@@ -89,3 +89,21 @@ def test_train_command_writes_metrics_and_checkpoint(tmp_path):
     assert [r["epoch"] for r in rows] == [1, 2, 3] and len(rows[0]["kl_units"]) == 37
     params, _, cfg, tc, meta = train.load_checkpoint(out / "checkpoint")
     assert cfg.hidden == (32, 32) and tc.epochs == 3 and meta["n_valid"] == 119
+
+
+def test_log_records_print_above_progress_bars():
+    # JAX_LOG_COMPILES's lines arrive through `logging` while a bar is drawn; each must start a line of
+    # its own instead of following the bar's last draw. A fresh interpreter: pytest owns this one's logging.
+    import subprocess
+    import sys
+
+    code = ("import logging\nfrom tqdm import tqdm\nfrom tensegrax.cli import log_above_bars\n"
+            "with log_above_bars():\n"
+            "    with tqdm(total=2, desc='bar') as bar:\n"
+            "        for i in range(2):\n"
+            "            logging.getLogger('jax._src.dispatch').warning('compiled %d', i)\n"
+            "            bar.update(1)\n")
+    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stderr
+    shown = [line.split("\r")[-1] for line in err.split("\n")]  # what a terminal leaves on each line
+    assert "compiled 0" in shown and "compiled 1" in shown, err
+    assert any(line.startswith("bar: 100%") for line in shown), err
