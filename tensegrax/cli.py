@@ -27,15 +27,20 @@ def _sim_xml(a) -> str:
 def log_above_bars():
     """Console log records (JAX_LOG_COMPILES's compile lines among them) on lines of their own above
     tqdm's progress bars, not glued to a bar's last draw: a root stderr handler if none is set, its
-    output routed through ``tqdm.write`` while the block runs."""
+    output routed through ``tqdm.write`` while the block runs; the logging setup is restored after."""
     import logging
 
     from tqdm.contrib.logging import logging_redirect_tqdm
 
-    if not logging.root.handlers:
-        logging.basicConfig(format="%(message)s")
-    with logging_redirect_tqdm():
-        yield
+    own = None if logging.root.handlers else logging.StreamHandler()  # stderr, "%(message)s"
+    if own is not None:
+        logging.root.addHandler(own)
+    try:
+        with logging_redirect_tqdm():
+            yield
+    finally:
+        if own is not None:
+            logging.root.removeHandler(own)
 
 
 @contextlib.contextmanager
