@@ -23,6 +23,16 @@ def formfound(params, topo):
 
 
 @pytest.fixture(scope="session")
+def coordinated(formfound, topo):
+    """[8, 40] MPa: one side of the tower at max pressure and the opposite side at min, for 8 azimuths
+    (the one-sided bends that reach the periphery, where active learning acquires its points)."""
+    mid = 0.5 * (formfound.nodes[topo.cylinders[:, 0]] + formfound.nodes[topo.cylinders[:, 1]])
+    az = np.arctan2(mid[:, 1], mid[:, 0])
+    lo, hi = robot.paper_bounds()
+    return np.array([np.where(np.cos(az - phi) > 0, hi, lo) for phi in np.radians(np.arange(0, 360, 45))])
+
+
+@pytest.fixture(scope="session")
 def settler():
     return MujocoSettler(nthread=2)
 

@@ -221,6 +221,17 @@ def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, settler, agree_inpu
     assert np.abs(eq.clearance - ec.clearance).max() < 2e-3  # a function of the nodes, computed by each backend
 
 
+def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settler, coordinated, agree_inputs):
+    """The one-sided bends need more chord iterations than random inputs (the budget of 40 that once
+    was the default settled none of them) and reach C MuJoCo's equilibria. Padded with random inputs
+    to the 64-row shape the session has compiled."""
+    u = np.concatenate([coordinated, agree_inputs[:56]])
+    eq, ec = mjx_settler.settle(u), settler.settle(coordinated)
+    assert eq.converged.all() and eq.iterations[:8].min() > 40
+    assert np.linalg.norm(eq.tip[:8] - ec.tip, axis=-1).max() < 1e-3
+    assert np.linalg.norm(eq.nodes[:8] - ec.nodes, axis=-1).max() < 2e-3
+
+
 def test_compiles_once_per_batch_shape(mjx_settler, mjx_batch):
     before = mjx_settler._solve._cache_size()
     assert before >= 1

@@ -11,14 +11,6 @@ def _tilt_deg(tip):
     return np.degrees(np.arctan2(np.linalg.norm(tip[:, :2], axis=1), tip[:, 2]))
 
 
-def _coordinated(formfound, topo):
-    """One side of the tower at max pressure and the opposite side at min, for 8 azimuths."""
-    mid = 0.5 * (formfound.nodes[topo.cylinders[:, 0]] + formfound.nodes[topo.cylinders[:, 1]])
-    az = np.arctan2(mid[:, 1], mid[:, 0])
-    lo, hi = robot.paper_bounds()
-    return np.array([np.where(np.cos(az - phi) > 0, hi, lo) for phi in np.radians(np.arange(0, 360, 45))])
-
-
 def test_stands_at_mid_pressure(settler):
     lo, hi = robot.paper_bounds()
     eq = settler.settle((lo + hi) / 2)
@@ -71,9 +63,9 @@ def test_random_inputs_converge_within_stroke(settler, random_batch):
     assert np.all(eq.residual[eq.converged] < settler.tol)
 
 
-def test_tip_cloud_is_a_cap_near_the_axis(settler, random_batch, formfound, topo):
+def test_tip_cloud_is_a_cap_near_the_axis(settler, random_batch, coordinated):
     _, eq = random_batch
-    eqc = settler.settle(_coordinated(formfound, topo))
+    eqc = settler.settle(coordinated)
     assert eqc.converged.all()
     tilt_c = _tilt_deg(eqc.tip)
     assert tilt_c.min() >= 25.0
@@ -119,13 +111,13 @@ def test_dynamics_hold_a_newton_equilibrium(settler):
     assert np.abs(d.site_xpos[settler.site_ids] - eq.nodes[0]).max() < 1e-5
 
 
-def test_strut_interference_counts_interpenetrating_equilibria(settler, formfound, topo):
+def test_strut_interference_counts_interpenetrating_equilibria(settler, coordinated):
     """The coordinated bends of the periphery press struts into each other (the model has no strut
     contact); the mid pose does not: a 6 + 2 mix reports 2/8 interpenetrating."""
     from tensegrax import evaluate
 
     lo, hi = robot.paper_bounds()
-    u = np.concatenate([np.repeat(((lo + hi) / 2)[None], 6, 0), _coordinated(formfound, topo)[:2]])
+    u = np.concatenate([np.repeat(((lo + hi) / 2)[None], 6, 0), coordinated[:2]])
     eq = settler.settle(u)
     assert np.all(eq.clearance[:6] > 0) and np.all(eq.clearance[6:] < 0)
     r = evaluate.strut_interference(settler, u, np.random.default_rng(0), n=64)
@@ -133,7 +125,7 @@ def test_strut_interference_counts_interpenetrating_equilibria(settler, formfoun
     assert np.isclose(r["clearance_p50_mm"], 1e3 * eq.clearance[0])
 
 
-def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, formfound, topo):
+def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, coordinated):
     """With the contact variant of the asset the coordinated bends converge with the struts touching,
     not passing through each other; the mid pose (clear by 5 mm) does not change."""
     from tensegrax import assets
@@ -141,7 +133,7 @@ def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, 
 
     sc = MujocoSettler(xml=assets.with_strut_contact(assets.model_xml()), nthread=2)
     lo, hi = robot.paper_bounds()
-    u = np.concatenate([((lo + hi) / 2)[None], _coordinated(formfound, topo)[:3]])
+    u = np.concatenate([((lo + hi) / 2)[None], coordinated[:3]])
     free, touch = settler.settle(u), sc.settle(u)
     assert touch.converged.all()
     assert np.all(free.clearance[1:] < -0.003) and np.all(touch.clearance > -0.001)

@@ -241,6 +241,11 @@ class MjxSettler:
       xml: MJCF text (default: the committed asset).
       tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2).
       max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
+        Default 150, measured on CPU: random inputs need 21 chord iterations (median; max 50 of 2,048),
+        but the one-sided bends that reach the periphery, where active learning acquires its points,
+        need 70-110 (C MuJoCo's full Newton: 35-46). A budget of 40 settled none of 256 points the
+        paper preset's CPU run acquired; 150 settles 255 within 0.25 mm of C MuJoCo. A loop spends
+        the extra iterations only while some sample still needs them.
       max_step: per-iteration cap on any tangent coordinate [m or rad].
       jac_chunk: samples per Jacobian evaluation (sequential chunks above it). None (default): with
         the closed-form Jacobian (0.52 MB of XLA temporaries per sample) 8,192 on an accelerator
@@ -280,7 +285,7 @@ class MjxSettler:
         where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
     """
 
-    def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 40,
+    def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 150,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int | None = None,
                  relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto",
