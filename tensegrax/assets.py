@@ -40,7 +40,8 @@ def with_strut_contact(xml: str, timeconst: float = 0.002) -> str:
     floor), frictionless (condim 1), as stiff soft contacts (solref ``timeconst`` s, critically damped).
 
     The committed asset has no contact (README, "Strut clearance"); this variant measures what contact
-    changes. The C MuJoCo settle includes it through ``mj_inverse``; the MJX settle does not and refuses it.
+    changes. The C MuJoCo settle includes it through ``mj_inverse``, the MJX settle through MJX's collision
+    and inverse constraint forces (and its closed-form Jacobian through the same contact law).
     """
     flag = '<flag contact="disable"/>'
     if flag not in xml or len(_STRUT_GEOM.findall(xml)) != 20:

@@ -43,17 +43,6 @@ def log_above_bars():
             logging.root.removeHandler(own)
 
 
-@contextlib.contextmanager
-def _contact_errors(a):
-    """A backend's refusal of the contact model (MJX) as a command-line error."""
-    try:
-        yield
-    except ValueError as e:
-        if a.strut_contact:
-            raise SystemExit(f"--strut-contact: {e}")
-        raise
-
-
 def _collect(a) -> int:
     from tqdm import tqdm
 
@@ -63,8 +52,7 @@ def _collect(a) -> int:
     if a.n <= 0:
         raise SystemExit(f"--n must be positive, got {a.n}")
     xml = _sim_xml(a)
-    with _contact_errors(a):
-        settler = make_settler(a.backend, nthread=a.threads, xml=xml)
+    settler = make_settler(a.backend, nthread=a.threads, xml=xml)
     rng = np.random.default_rng(a.seed)
     u = robot.sample_uniform(rng, a.n)
     config = {"command": "collect", "n": a.n, "seed": a.seed, "backend": a.backend, "strut_contact": a.strut_contact,
@@ -148,8 +136,7 @@ def _robot(a):
     from . import robot
 
     if a.robot == "sim":
-        with _contact_errors(a):
-            rob = robot.SimRobot(backend=a.backend, xml=_sim_xml(a))
+        rob = robot.SimRobot(backend=a.backend, xml=_sim_xml(a))
         return rob, f"sim:{a.backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
         try:
@@ -166,7 +153,7 @@ def _add_robot_args(p):
     p.add_argument("--robot", default="sim", choices=["sim", "hardware"])
     p.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"], help="simulator backend")
     p.add_argument("--strut-contact", action="store_true",
-                   help="sim: struts collide with each other (C MuJoCo only; README, 'Strut clearance')")
+                   help="sim: struts collide with each other (README, 'Strut clearance')")
     p.add_argument("--hw-config", default=None, help="hardware TOML (default: the packaged default.toml)")
     p.add_argument("--arm", action="store_true", help="hardware: allow sending commands (nothing is sent without it)")
     p.add_argument("--domain", type=int, default=None, help="DDS domain (default: config, then ROS_DOMAIN_ID)")
@@ -265,7 +252,7 @@ def main(argv=None) -> int:
     c.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"],
                    help="auto: MJX on an accelerator, C MuJoCo on CPU")
     c.add_argument("--threads", type=int, default=None)
-    c.add_argument("--strut-contact", action="store_true", help="struts collide with each other (C MuJoCo only)")
+    c.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
     c.add_argument("--chunk", type=int, default=64)
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_collect)
@@ -293,7 +280,7 @@ def main(argv=None) -> int:
                        "figures and report.md")
     _add_experiment_args(r, "runs/reproduce")
     r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
-    r.add_argument("--strut-contact", action="store_true", help="struts collide with each other (C MuJoCo only)")
+    r.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
     r.set_defaults(robot="sim")
     r.set_defaults(func=_reproduce)
     em = sub.add_parser("emulate", help="serve the simulated tower behind the hardware's DDS topics (until SIGINT)")

@@ -522,7 +522,10 @@ def _report(r: dict) -> str:
               f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png)"
               + (", [coverage round by round](fig_rounds.png)" if "rounds" in r["figures"] else "") + ". "
               "All numbers: `results.json`.", "",
-              "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
-              "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
-              "other (README, \"Strut clearance\").", ""]
+              ("The struts collide (--strut-contact): a negative clearance is the small overlap of MuJoCo's soft "
+               "contact where two struts press on each other (README, \"Strut clearance\")."
+               if "strut-contact" in str(r.get("robot", "")) else
+               "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
+               "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
+               "other (README, \"Strut clearance\")."), ""]
     return "\n".join(lines)

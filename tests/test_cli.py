@@ -49,11 +49,10 @@ def test_collect_with_strut_contact(tmp_path):
     out = tmp_path / "c.npz"
     assert cli.main(["collect", "--n", "2", "--out", str(out), "--backend", "mujoco", "--strut-contact", "--quiet"]) == 0
     assert data.load_dataset(out)["config"]["strut_contact"] is True
-    with pytest.raises(SystemExit, match="strut-contact.*C MuJoCo only"):
-        cli.main(["collect", "--n", "2", "--out", str(tmp_path / "m.npz"), "--backend", "mjx", "--strut-contact"])
-    for cmd in ("reproduce", "active-learn"):  # refused before any work
-        with pytest.raises(SystemExit, match="strut-contact.*C MuJoCo only"):
-            cli.main([cmd, "--backend", "mjx", "--strut-contact", "--out", str(tmp_path / cmd)])
+    import argparse
+
+    rob, name = cli._robot(argparse.Namespace(robot="sim", backend="mjx", strut_contact=True))  # MJX takes the contact model too (built, not compiled, here)
+    assert name == "sim:mjx+strut-contact" and rob.settler.contact and len(rob.settler.contact_pairs) == 190
 
 
 def test_load_rejects_foreign_files(tmp_path):

@@ -373,11 +373,58 @@ def test_bad_relin_frac_raises_at_construction(frac):
         MjxSettler(relin_frac=frac)
 
 
-def test_contact_model_is_refused_at_construction():
+@pytest.fixture(scope="module")
+def contact_case(coordinated):
+    """The contact variant of the asset: its MJX settler and C MuJoCo's equilibria of the mid pose
+    and three one-sided bends (struts touching in the bends)."""
     from tensegrax import assets
+    from tensegrax.sim.mujoco_c import MujocoSettler
 
-    with pytest.raises(ValueError, match="no contact term"):
-        MjxSettler(xml=assets.with_strut_contact(assets.model_xml()))
+    xml = assets.with_strut_contact(assets.model_xml())
+    lo, hi = robot.paper_bounds()
+    u = np.concatenate([((lo + hi) / 2)[None], coordinated[:3]])
+    ec, qc = MujocoSettler(xml=xml, nthread=2).settle(u, return_qpos=True)
+    assert ec.converged.all() and np.all(ec.clearance[1:] < 0)  # touching (MuJoCo's soft contact)
+    return MjxSettler(xml=xml), u, ec, qc
+
+
+def test_closed_form_contact_law_matches_mjx(contact_case):
+    """At C MuJoCo's equilibria with touching struts, the closed form's rest force (its contact law in
+    place of MJX's collision and constraint rows) is as close to zero as MJX's own, against contact
+    forces of tens of newtons, and its derivatives along random tangent directions equal MJX's there."""
+    s, u, _, qc = contact_case
+    assert s.contact and s.stiffness == "closed_form" and s.tol == 3e-2 and s.relin_frac == 1.0
+    assert s.layout.ncolor == s.layout.nk  # any two struts may touch: the coloured Jacobian is dense
+    q, uu = jnp.asarray(qc, jnp.float32), jnp.asarray(u, jnp.float32)
+    V = jnp.asarray(np.random.default_rng(3).normal(size=(3, s.layout.nk)), jnp.float32)
+
+    @jax.jit
+    @jax.vmap
+    def case(q, u):
+        pos, quat, _ = s.statics.frames(q)
+        force = s.statics.contact_force(s.statics.gaps(pos, quat))
+        x0 = jnp.zeros(s.layout.nk)
+        dirs = lambda res: jax.vmap(lambda v: jax.jvp(lambda x: res(s.integrate(q, x), u), (x0,), (v,))[1])(V)  # noqa: E731
+        return force, s.statics.residual(q, u), s.residual(q, u), dirs(s.statics.residual), dirs(s.residual)
+
+    force, r_cf, r_mjx, d_cf, d_mjx = (np.asarray(a) for a in case(q, uu))
+    assert force[0].max() == 0 and np.all(force[1:].max(axis=1) > 10.0)
+    assert np.abs(r_mjx).max() < 3e-2 and np.abs(r_cf).max() < 6e-2  # float32 round-off of stiff contact
+    err = np.linalg.norm(d_cf - d_mjx, axis=-1) / np.linalg.norm(d_mjx, axis=-1)
+    assert err[1:].max() < 1e-3, err
+
+
+def test_settles_touching_struts_like_c_mujoco(contact_case, settler):
+    """The MJX settle of the contact model reaches C MuJoCo's equilibria (the bends with their struts
+    touching, not passing through each other), away from the contact-free ones."""
+    s, u, ec, _ = contact_case
+    eq = s.settle(u)
+    assert eq.converged.all() and np.all(eq.residual < s.tol)
+    assert_agrees_with_c(eq, ec)
+    assert np.all(eq.clearance > -1e-3)
+    free = settler.settle(u)
+    assert np.all(free.clearance[1:] < -3e-3)
+    assert np.all(np.linalg.norm(eq.tip[1:] - free.tip[1:], axis=1) > 1e-3)
 
 
 def test_backend_choice():

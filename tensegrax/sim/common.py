@@ -48,7 +48,7 @@ def strut_clearance(nodes, strut_radius: float, xp=np):
 
     Negative: two struts interpenetrate. The committed asset has no strut contact, so an equilibrium with
     a negative clearance is one the real tower would reach only with its struts pressing on each other
-    (``assets.with_strut_contact`` adds the contact, C MuJoCo only).
+    (``assets.with_strut_contact`` adds the contact, both backends settle it).
     """
     end = lambda k, j: nodes[..., _PAIR_ENDS[:, k, j], :]  # noqa: E731  [..., P, 3]
     d = segment_distance(end(0, 0), end(0, 1), end(1, 0), end(1, 1), xp=xp)

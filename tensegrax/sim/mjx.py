@@ -3,7 +3,8 @@
 The same root as the C backend (:mod:`tensegrax.sim.mujoco_c`): the generalised force needed to hold
 the tower at rest, ``r(q, u) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``, evaluated by MJX
 itself (kinematics, tendons, tendon springs, gravity via RNE, the soft end-stop constraints through
-MJX's inverse constraint model, cylinder pulls through the actuator model). Why Newton and not damped
+MJX's inverse constraint model, cylinder pulls through the actuator model; with
+``assets.with_strut_contact``, MJX's capsule collisions and their frictionless contact rows too). Why Newton and not damped
 time stepping: measured on the C backend, time stepping needs 10-20k steps of 0.5 ms (1 ms is unstable
 with the cable stiffness) because the sway modes are ~10^5 times softer than the cables; Newton needs
 ~10.
@@ -62,6 +63,7 @@ except AttributeError:  # pragma: no cover - older jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
 from mujoco import mjx
+from mujoco.mjx._src import collision_driver as _collision_driver
 from mujoco.mjx._src import constraint as _constraint
 from mujoco.mjx._src import inverse as _inverse
 from mujoco.mjx._src import passive as _passive
@@ -107,7 +109,7 @@ class _Layout:
         self.keep = np.setdiff1d(np.arange(m.nv), spin)
         self.nv, self.nk = m.nv, len(self.keep)
         # Structural sparsity of the stiffness: two dofs couple only if they move the same kinematic
-        # tree (a strut and, for base struts, its slider) or trees that share a tendon (no contacts). A greedy distance-2 colouring of the
+        # tree (a strut and, for base struts, its slider), trees that share a tendon, or trees whose geoms can collide. A greedy distance-2 colouring of the
         # columns lets one forward-mode pass per colour recover the whole Jacobian (40 passes, not 92).
         body = m.body_rootid[m.dof_bodyid[self.keep]]
         coupled = np.eye(m.nbody, dtype=bool)
@@ -118,10 +120,21 @@ class _Layout:
             for a in bodies:
                 for b in bodies:
                     coupled[a, b] = True
+        for g1, g2 in _contact_pairs(m):  # a contact couples the trees of two geoms that can collide
+            a, b = m.body_rootid[m.geom_bodyid[g1]], m.body_rootid[m.geom_bodyid[g2]]
+            coupled[a, b] = coupled[b, a] = True
         self.pattern = coupled[np.ix_(body, body)]
         self.color = _colour_columns(self.pattern)
         self.ncolor = int(self.color.max()) + 1
         self.seeds = (self.color[:, None] == np.arange(self.ncolor)[None]).astype(np.float32)  # [nk, ncolor]
+
+
+def _contact_pairs(m: mujoco.MjModel) -> np.ndarray:
+    """Geom pairs [C, 2] that MJX's collision checks (its own filter: contype/conaffinity, welds,
+    parents, excludes); none when contact is disabled."""
+    if not assets.has_contact(m):
+        return np.zeros((0, 2), int)
+    return np.array([(g1, g2) for g1, g2, _ in _collision_driver.geom_pairs(m)], int).reshape(-1, 2)
 
 
 def _colour_columns(pattern: np.ndarray) -> np.ndarray:
@@ -239,7 +252,10 @@ class MjxSettler:
 
     Args:
       xml: MJCF text (default: the committed asset).
-      tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2).
+      tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2). Default 1e-2, 3e-2 for a
+        model with contact: at C MuJoCo's float64 equilibria with struts touching, MJX's float32
+        residual is 0.016-0.019 N (0.001 N without contact), the stiff contact rows magnifying the
+        round-off of positions; at 1e-2 such samples stall at that floor.
       max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
         Default 150, measured on CPU: random inputs need 21 chord iterations (median; max 50 of 2,048),
         but the one-sided bends that reach the periphery, where active learning acquires its points,
@@ -259,7 +275,9 @@ class MjxSettler:
         their old stiffness and wait their turn. A sample's iterates then depend on its batch-mates
         (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
         Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
-        99.98 % converged (BENCHMARKS.md).
+        99.98 % converged (BENCHMARKS.md). With contact 1.0: the touching bends change their active
+        contacts as they move and need fresh stiffness (CPU, 8 bends + 8 others: 71-103 iterations and all
+        converged at 1.0; 100-150 and one stalled at 0.375).
       broyden: False (default): a sample's stiffness inverse is kept until its next Jacobian slot
         (chord steps). True: every step also applies the "good" Broyden rank-1 update to it,
         H += (dx - H dr) (dx^T H) / (dx^T H dr) with the step dx and residual change dr, O(nk^2) per
@@ -285,10 +303,10 @@ class MjxSettler:
         where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
     """
 
-    def __init__(self, xml: str | None = None, tol: float = 1e-2, max_iter: int = 150,
+    def __init__(self, xml: str | None = None, tol: float | None = None, max_iter: int = 150,
                  max_step: float = 0.05, jacobian_mode: str = "chord", refresh_ratio: float = 0.5,
                  check_stability: bool = True, colored: bool = True, jac_chunk: int | None = None,
-                 relin_frac: float = 0.375, pool: int | None = None, devices=None, linalg: str = "auto",
+                 relin_frac: float | None = None, pool: int | None = None, devices=None, linalg: str = "auto",
                  broyden: bool = False, batch_sizes: tuple[int, ...] | None = None, stiffness: str = "closed_form"):
         if stiffness not in STIFFNESS_MODES:
             raise ValueError(f"stiffness must be one of {STIFFNESS_MODES}; got {stiffness!r}")
@@ -301,9 +319,8 @@ class MjxSettler:
         if jac_chunk is not None and (isinstance(jac_chunk, bool) or int(jac_chunk) != jac_chunk or jac_chunk < 1):
             raise ValueError(f"jac_chunk must be a positive integer or None; got {jac_chunk!r}")
         self.colored = bool(colored)
-        if not 0.0 < relin_frac <= 1.0:
+        if relin_frac is not None and not 0.0 < relin_frac <= 1.0:
             raise ValueError(f"relin_frac must be in (0, 1]; got {relin_frac}")
-        self.relin_frac = float(relin_frac)
         self.broyden = bool(broyden)
         if pool is not None and (int(pool) != pool or pool < 1):
             raise ValueError(f"pool must be a positive integer or None; got {pool!r}")
@@ -312,15 +329,16 @@ class MjxSettler:
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         m = self.model
         self.strut_radius = strut_radius_of(m)
-        if assets.has_contact(m):
-            raise ValueError("the MJX settle has no contact term; strut contact (assets.with_strut_contact) "
-                             "is C MuJoCo only (backend='mujoco')")
+        self.contact = assets.has_contact(m)
+        self.contact_pairs = _contact_pairs(m)
+        self.relin_frac = float(relin_frac if relin_frac is not None else 1.0 if self.contact else 0.375)
+        tol = tol if tol is not None else 3e-2 if self.contact else 1e-2
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
         self.layout = _Layout(m)
         self.stiffness = stiffness
+        self.mx = put_model(m)
         if stiffness == "closed_form":
             self.statics  # built now: a model the closed form does not describe is refused here
-        self.mx = put_model(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()
@@ -368,7 +386,8 @@ class MjxSettler:
     @functools.cached_property
     def statics(self) -> ClosedFormStatics:
         """The closed-form rest force of the model (built on first use with ``stiffness="mjx"``)."""
-        return ClosedFormStatics(self.model, self.integrate, self.layout.nk)
+        return ClosedFormStatics(self.model, self.integrate, self.layout.nk,
+                                 contact_pairs=self.contact_pairs)
 
     # ----------------------------------------------------------------------------- physics (pure)
     def integrate(self, qpos: jax.Array, dx: jax.Array) -> jax.Array:
@@ -396,6 +415,8 @@ class MjxSettler:
         d = _smooth.kinematics(mx, d)
         d = _smooth.com_pos(mx, d)
         d = _smooth.tendon(mx, d)
+        if self.contact:  # strut capsule pairs (all candidate pairs, fixed shape; separated ones inactive)
+            d = mjx.collision(mx, d)
         d = _constraint.make_constraint(mx, d)
         d = _smooth.transmission(mx, d)
         d = _passive.passive(mx, d)

@@ -12,7 +12,14 @@ model numbers MJX reads:
   ``gain * clip(ctrl)`` on its tendon, and the soft end-stop of a limited tendon as MuJoCo's
   inverse dynamics gives it at v = 0, qacc = 0: ``efc_force = -k_ref imp^2 / ((1 - imp) w0) dist``
   for ``dist < 0`` (``solref``/``solimp``, ``tendon_invweight0`` as ``efc_diagApprox``);
-* gravity on every body's centre of mass.
+* gravity on every body's centre of mass;
+* with contact (``contact_pairs``, the capsule pairs MJX collides): each pair's surface gap
+  ``dist = |closest points of the two axis segments| - r1 - r2`` carries MuJoCo's frictionless soft
+  contact force at rest, the end-stop formula with the geom's ``solref``/``solimp`` and
+  ``body_invweight0`` of both bodies as ``efc_diagApprox``. MuJoCo applies it at the midpoint of the
+  two closest points along their normal; the closest points and the midpoint lie on one line along the
+  normal, so the moments equal those of ``-F d(dist)/dx``, and the pair enters like a tendon of
+  length ``dist``.
 
 The rest force is then ``r = d/dx [sum_b m_b (-g) . com_b(q + x) - sum_t F_t l_t(q + x)]`` at x = 0
 (F held at its value at q), the derivative taken in the settle's reduced tangent space (``integrate``),
@@ -27,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from .common import segment_distance
 
 
 def _quat_rotate(q: jax.Array, v: jax.Array) -> jax.Array:
@@ -43,6 +52,23 @@ def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
                       aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
 
 
+def _np_rotate(quat, v) -> np.ndarray:
+    """v [3] rotated by the unit quaternion quat [4] (MuJoCo's convention), float64 numpy."""
+    out = np.zeros(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, float), np.asarray(quat, float))
+    return out
+
+
+def _soft_rest_force(dist, kref, solimp, invweight):
+    """Force [N] of active soft-constraint rows at v = 0, qacc = 0 as MuJoCo's inverse dynamics gives it:
+    ``-kref imp^2 / ((1 - imp) invweight) dist`` where dist < 0 (violation), else 0; positive pushes apart."""
+    d0, dmax, width, mid, power = (solimp[..., i] for i in range(5))
+    x = jnp.clip(jnp.abs(dist) / width, 0.0, 1.0)
+    y = jnp.where(x <= mid, x ** power / mid ** (power - 1), 1 - (1 - x) ** power / (1 - mid) ** (power - 1))
+    imp = jnp.clip(d0 + y * (dmax - d0), 1e-4, 0.9999)
+    return jnp.where(dist < 0, -kref * imp * imp / ((1 - imp) * invweight) * dist, 0.0)
+
+
 class ClosedFormStatics:
     """Rest force of a strut-and-tendon MjModel in closed form. Static numpy tables, pure methods.
 
@@ -51,12 +77,13 @@ class ClosedFormStatics:
       integrate: ``(qpos [nq], x [nk]) -> qpos``, the settle's tangent map; nk: its dimension.
     """
 
-    def __init__(self, m: mujoco.MjModel, integrate, nk: int):
+    def __init__(self, m: mujoco.MjModel, integrate, nk: int, contact_pairs: np.ndarray | None = None):
         self.integrate, self.nk = integrate, int(nk)
         J = mujoco.mjtJoint
         dis = mujoco.mjtDisableBit
-        if not m.opt.disableflags & dis.mjDSBL_CONTACT:
-            raise ValueError("closed-form statics: contact must be disabled")
+        contact_on = not m.opt.disableflags & dis.mjDSBL_CONTACT and bool(((m.geom_contype != 0) | (m.geom_conaffinity != 0)).any())
+        if contact_on and contact_pairs is None:
+            raise ValueError("closed-form statics: a model with contact needs its contact_pairs")
         if m.opt.disableflags & (dis.mjDSBL_GRAVITY | dis.mjDSBL_SPRING | dis.mjDSBL_LIMIT | dis.mjDSBL_ACTUATION
                                  | dis.mjDSBL_CONSTRAINT | dis.mjDSBL_CLAMPCTRL | dis.mjDSBL_REFSAFE):
             raise ValueError("closed-form statics: gravity, springs, limits, actuation, constraints, ctrl "
@@ -153,6 +180,37 @@ class ClosedFormStatics:
         self.ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
         self.ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
         self.ctrl_limited = jnp.asarray(m.actuator_ctrllimited.astype(bool))
+        self._contacts(m, np.zeros((0, 2), int) if not contact_on else np.asarray(contact_pairs, int), body_to_strut)
+
+    def _contacts(self, m: mujoco.MjModel, pairs: np.ndarray, body_to_strut: dict):
+        """Tables of the frictionless capsule-capsule contacts of geom pairs [C, 2]."""
+        if pairs.size and (np.any(m.geom_type[pairs] != mujoco.mjtGeom.mjGEOM_CAPSULE)
+                           or np.any(m.geom_condim[pairs] != 1)):
+            raise ValueError("closed-form statics: contacts must be frictionless (condim 1) capsule pairs")
+        if pairs.size and (np.any(m.geom_margin[pairs]) or np.any(m.geom_gap[pairs])
+                           or np.any(m.geom_priority[pairs[:, 0]] != m.geom_priority[pairs[:, 1]])
+                           or np.any(m.geom_solref[pairs[:, 0]] != m.geom_solref[pairs[:, 1]])
+                           or np.any(m.geom_solimp[pairs[:, 0]] != m.geom_solimp[pairs[:, 1]])):
+            raise ValueError("closed-form statics: contact margins, gaps and mixed solver parameters are not modelled")
+        try:
+            self.geom_strut = np.array([[body_to_strut[int(m.geom_bodyid[g])] for g in p] for p in pairs], int).reshape(-1, 2)
+        except KeyError as e:
+            raise ValueError(f"closed-form statics: contact geom on body {e}, which is not a strut") from None
+        g = pairs.reshape(-1)
+        axis = np.array([_np_rotate(m.geom_quat[k], (0.0, 0.0, m.geom_size[k, 1]))
+                         for k in g]).reshape(-1, 2, 3)
+        centre = m.geom_pos[g].reshape(-1, 2, 3)
+        self.cap_a = jnp.asarray(centre - axis, jnp.float32)  # [C, 2, 3] segment ends in the strut frames
+        self.cap_b = jnp.asarray(centre + axis, jnp.float32)
+        self.cap_r = jnp.asarray(m.geom_size[g, 0].reshape(-1, 2).sum(1), jnp.float32)  # [C] r1 + r2
+        sr, si = m.geom_solref[pairs[:, 0]].reshape(-1, 2), m.geom_solimp[pairs[:, 0]].reshape(-1, 5)
+        if np.any(sr[:, 0] <= 0):
+            raise ValueError("closed-form statics: direct (negative) solref is not modelled")
+        tc = np.maximum(sr[:, 0], 2 * m.opt.timestep)
+        self.c_kref = jnp.asarray(1.0 / (si[:, 1] ** 2 * tc ** 2 * sr[:, 1] ** 2), jnp.float32)
+        self.c_solimp = jnp.asarray(si, jnp.float32)
+        bodies = m.geom_bodyid[pairs].reshape(-1, 2)
+        self.c_invweight = jnp.asarray(m.body_invweight0[bodies, 0].sum(1), jnp.float32)
 
     # ------------------------------------------------------------------ pure functions
     def frames(self, qpos: jax.Array):
@@ -186,16 +244,21 @@ class ClosedFormStatics:
         F = -self.k * (l - jnp.clip(l, self.spring[:, 0], self.spring[:, 1]))
         uc = jnp.where(self.ctrl_limited, jnp.clip(u, self.ctrl_lo, self.ctrl_hi), u)
         F = F.at[self.act_tendon].add(self.gain * uc)
-        d0, dmax, width, mid, power = (self.solimp[:, i] for i in range(5))
 
-        def stop(dist):  # MuJoCo's impedance and the inverse-dynamics force of an active limit row
-            x = jnp.clip(jnp.abs(dist) / width, 0.0, 1.0)
-            y = jnp.where(x <= mid, x ** power / mid ** (power - 1), 1 - (1 - x) ** power / (1 - mid) ** (power - 1))
-            imp = jnp.clip(d0 + y * (dmax - d0), 1e-4, 0.9999)
-            f = -self.kref * imp * imp / ((1 - imp) * self.invweight) * dist
-            return jnp.where(self.limited & (dist < 0), f, 0.0)
+        def stop(dist):  # an end stop's row, active below its range
+            return jnp.where(self.limited, _soft_rest_force(dist, self.kref, self.solimp, self.invweight), 0.0)
 
         return F + stop(l - self.range[:, 0]) - stop(self.range[:, 1] - l)
+
+    def gaps(self, pos: jax.Array, quat: jax.Array) -> jax.Array:
+        """Surface gaps [C] m of the contact pairs (negative: interpenetrating) at strut frames pos, quat."""
+        end = lambda e: pos[self.geom_strut] + _quat_rotate(quat[self.geom_strut], e)  # noqa: E731 [C, 2, 3]
+        a, b = end(self.cap_a), end(self.cap_b)
+        return segment_distance(a[:, 0], b[:, 0], a[:, 1], b[:, 1], xp=jnp) - self.cap_r
+
+    def contact_force(self, gap: jax.Array) -> jax.Array:
+        """Frictionless contact force [C] N (positive pushes the pair apart) at surface gaps [C] m."""
+        return _soft_rest_force(gap, self.c_kref, self.c_solimp, self.c_invweight)
 
     def residual(self, qpos: jax.Array, u: jax.Array) -> jax.Array:
         """Reduced rest force [nk] (N, N m) at qpos [nq] under ctrl u [nu] (MPa for the tower).
@@ -208,7 +271,7 @@ class ClosedFormStatics:
             pos, quat, car = self.frames(q)
             com = pos + _quat_rotate(quat, self.strut_ipos)
             pot = -(jnp.sum(self.strut_mass * (com @ self.gravity)) + jnp.sum(self.car_mass * (car @ self.gravity)))
-            return pot, self._lengths(self._sites(pos, quat))
+            return pot, self._lengths(self._sites(pos, quat)), self.gaps(pos, quat)
 
-        (pot, l), pull = jax.vjp(pot_len, jnp.zeros(self.nk, qpos.dtype))
-        return pull((jnp.ones_like(pot), -self.tendon_force(l, u)))[0]
+        (pot, l, gap), pull = jax.vjp(pot_len, jnp.zeros(self.nk, qpos.dtype))
+        return pull((jnp.ones_like(pot), -self.tendon_force(l, u), -self.contact_force(gap)))[0]
