@@ -336,9 +336,9 @@ class MjxSettler:
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
         self.layout = _Layout(m)
         self.stiffness = stiffness
-        self.mx = put_model(m)
         if stiffness == "closed_form":
             self.statics  # built now: a model the closed form does not describe is refused here
+        self.mx = put_model(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from .. import assets
 from .common import segment_distance
 
 
@@ -81,7 +82,7 @@ class ClosedFormStatics:
         self.integrate, self.nk = integrate, int(nk)
         J = mujoco.mjtJoint
         dis = mujoco.mjtDisableBit
-        contact_on = not m.opt.disableflags & dis.mjDSBL_CONTACT and bool(((m.geom_contype != 0) | (m.geom_conaffinity != 0)).any())
+        contact_on = assets.has_contact(m)
         if contact_on and contact_pairs is None:
             raise ValueError("closed-form statics: a model with contact needs its contact_pairs")
         if m.opt.disableflags & (dis.mjDSBL_GRAVITY | dis.mjDSBL_SPRING | dis.mjDSBL_LIMIT | dis.mjDSBL_ACTUATION
