@@ -296,7 +296,11 @@ class MjxSettler:
         check) are forward-mode derivatives of :class:`~tensegrax.sim.statics.ClosedFormStatics`'
         rest force, equal to MJX's within float32 round-off (tested) and 9-15x cheaper per sample on
         CPU; a settle of 256 random inputs ran 5.3x faster at the same iteration count (BENCHMARKS).
-        "mjx": the same derivatives through MJX's pipeline. Residuals are MJX's either way.
+        "mjx": the same derivatives through MJX's pipeline. Residuals are MJX's either way. Keep
+        "mjx" for checks: in float32 through MJX's pipeline the two softest (sway) eigenvalues lose
+        their sign (at the reference pose under mid pressures -0.14 N/m, where C MuJoCo's float64
+        finite differences give +0.34 and the closed form +0.30 / +0.33), so its stability check
+        flags the standing tower as unstable.
       devices: devices to shard the batch over (default: all local devices of the default backend).
       linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
         inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
