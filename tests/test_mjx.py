@@ -228,8 +228,7 @@ def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settl
     u = np.concatenate([coordinated, agree_inputs[:56]])
     eq, ec = mjx_settler.settle(u), settler.settle(coordinated)
     assert eq.converged.all() and eq.iterations[:8].min() > 40
-    assert np.linalg.norm(eq.tip[:8] - ec.tip, axis=-1).max() < 1e-3
-    assert np.linalg.norm(eq.nodes[:8] - ec.nodes, axis=-1).max() < 2e-3
+    assert_agrees_with_c(jax.tree.map(lambda a: a[:8], eq), ec)
 
 
 def test_compiles_once_per_batch_shape(mjx_settler, mjx_batch):

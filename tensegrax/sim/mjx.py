@@ -91,7 +91,7 @@ class _Const:
 class _Layout:
     """Index maps between qpos, dofs and the reduced (spin-free) tangent space. Static numpy."""
 
-    def __init__(self, m: mujoco.MjModel):
+    def __init__(self, m: mujoco.MjModel, contact_pairs: np.ndarray):
         slide_q, slide_v, ball_q, ball_v, spin = [], [], [], [], []
         for j in range(m.njnt):
             qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
@@ -120,7 +120,7 @@ class _Layout:
             for a in bodies:
                 for b in bodies:
                     coupled[a, b] = True
-        for g1, g2 in _contact_pairs(m):  # a contact couples the trees of two geoms that can collide
+        for g1, g2 in contact_pairs:  # a contact couples the trees of two geoms that can collide
             a, b = m.body_rootid[m.geom_bodyid[g1]], m.body_rootid[m.geom_bodyid[g2]]
             coupled[a, b] = coupled[b, a] = True
         self.pattern = coupled[np.ix_(body, body)]
@@ -338,7 +338,7 @@ class MjxSettler:
         self.relin_frac = float(relin_frac if relin_frac is not None else 1.0 if self.contact else 0.375)
         tol = tol if tol is not None else 3e-2 if self.contact else 1e-2
         self.tol, self.max_iter, self.max_step = float(tol), int(max_iter), float(max_step)
-        self.layout = _Layout(m)
+        self.layout = _Layout(m, self.contact_pairs)
         self.stiffness = stiffness
         if stiffness == "closed_form":
             self.statics  # built now: a model the closed form does not describe is refused here
