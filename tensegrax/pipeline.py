@@ -418,7 +418,10 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     targets, _, periph = evaluate.ik_targets(ref)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
+    import mujoco
+
     res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
+           "strut_contact": assets.has_contact(mujoco.MjModel.from_xml_string(xml)),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": cached}
     sweeps = {}
@@ -524,7 +527,7 @@ def _report(r: dict) -> str:
               "All numbers: `results.json`.", "",
               ("The struts collide (--strut-contact): a negative clearance is the small overlap of MuJoCo's soft "
                "contact where two struts press on each other (README, \"Strut clearance\")."
-               if "strut-contact" in str(r.get("robot", "")) else
+               if r.get("strut_contact", "strut-contact" in str(r.get("robot", ""))) else  # older results: by name
                "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
                "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
                "other (README, \"Strut clearance\")."), ""]

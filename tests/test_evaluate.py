@@ -110,10 +110,12 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert res["models"][m]["data_interference"]["sampled"] == 128  # the small preset's re-settled rows
     assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
     assert res["cached"] == {"random": False, "active": False, "reference": False}  # a fresh folder
+    assert res["strut_contact"] is False  # read from the compiled model: the default asset has no contact
     assert (out / "eval" / "reference.npz").exists() and (out / "eval" / "active_model.metrics.npz").exists()
     report = (out / "report.md").read_text()
     assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
     assert "| training tips with struts interpenetrating (of 128 re-settled) |" in report
+    assert "the model has no strut contact" in report
     assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
     for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png", "fig_rounds.png"):
         assert (out / f).stat().st_size > 10_000
