@@ -418,10 +418,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     targets, _, periph = evaluate.ik_targets(ref)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
-    import mujoco
-
     res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
-           "strut_contact": assets.has_contact(mujoco.MjModel.from_xml_string(xml)),
+           "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": cached}
     sweeps = {}

@@ -132,6 +132,7 @@ def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, 
     from tensegrax.sim.mujoco_c import MujocoSettler
 
     sc = MujocoSettler(xml=assets.with_strut_contact(assets.model_xml()), nthread=2)
+    assert sc.contact and not settler.contact  # what reproduce's results.json records
     lo, hi = robot.paper_bounds()
     u = np.concatenate([((lo + hi) / 2)[None], coordinated[:3]])
     free, touch = settler.settle(u), sc.settle(u)

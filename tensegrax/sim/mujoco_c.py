@@ -43,6 +43,7 @@ class MujocoSettler:
         self.tol, self.max_iter, self.max_step = tol, max_iter, max_step
         m = self.model
         self.strut_radius = strut_radius_of(m)
+        self.contact = assets.has_contact(m)  # strut-strut collisions on (assets.with_strut_contact)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         d = mujoco.MjData(m)
