@@ -10,6 +10,7 @@ import dataclasses
 import numpy as np
 
 VOXEL = 0.03  # m; default voxel edge for coverage
+SUPPORT_RADIUS = 0.05  # m; default neighbourhood of an IK target for target_support
 
 
 def _keys(y: np.ndarray, voxel: float) -> np.ndarray:
@@ -55,6 +56,22 @@ def coverage(y, ref_y, voxel: float = VOXEL, ref_mask=None) -> float:
     both = np.intersect1d(rk.view([("", np.int64)] * 3), yk.view([("", np.int64)] * 3))
     return float(len(both) / len(rk))
 
+
+
+def target_support(y, targets, radius: float = SUPPORT_RADIUS) -> np.ndarray:
+    """Number [K] of finite tips of y [N, 3] m within ``radius`` [m] of each target [K, 3] m: how densely a
+    dataset samples the workspace around each IK target (a model is least constrained where this is small)."""
+    y = np.asarray(y, float)
+    y = y[np.all(np.isfinite(y), axis=1)]
+    t = np.asarray(targets, float)
+    if t.ndim != 2 or t.shape[1] != 3 or y.ndim != 2 or y.shape[1] != 3:
+        raise ValueError(f"expected y [N, 3] and targets [K, 3], got {y.shape} and {t.shape}")
+    if not radius > 0:
+        raise ValueError(f"radius must be > 0 m, got {radius}")
+    out = np.zeros(len(t), np.int64)
+    for i in range(0, len(t), 16):  # [16, N] distances at a time: bounded memory for large datasets
+        out[i:i + 16] = (np.linalg.norm(y[None] - t[i:i + 16, None], axis=-1) <= radius).sum(1)
+    return out
 
 # ------------------------------------------------------------------------------ reference reachable set
 def cylinder_azimuths(nodes, cylinders) -> np.ndarray:

@@ -433,6 +433,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         sw = evaluate.null_space_sweep(cfg, params, targets[0], settler, bounds, unit, mid_nodes=mid_nodes)
         sweeps[name] = sw
         e = ik["error_xyz_mm"]
+        support = evaluate.target_support(y, targets)
         res["models"][name] = {
             "n_train": int(len(u)),
             "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
@@ -442,6 +443,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             "centre_error_mm": float(np.nanmean(ik["error_mm"][~periph])),
             "centre_z_error_mm": float(np.nanmean(np.abs(e[~periph, 2]))),
             "sample_error_mm": float(np.nanmean(ik["sample_error_mm"])),
+            "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
+            "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
             "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
             "ik_interference_fraction": float(np.mean(ik["interference_fraction"])),
             "data_interference": evaluate.strut_interference(settler, u, np.random.default_rng(seed + 13),
@@ -493,6 +496,8 @@ def _report(r: dict) -> str:
         ("periphery error norm [mm]", None, None, a["periphery_error_mm"], b["periphery_error_mm"]),
         ("centre error norm [mm]", None, None, a["centre_error_mm"], b["centre_error_mm"]),
         ("mean per-sample error [mm]", None, None, a["sample_error_mm"], b["sample_error_mm"]),
+        *[(f"training tips within {a['support_radius_m'] * 100:.0f} cm of a {w} target (mean)", None, None,
+           a[f"{w}_support"], b[f"{w}_support"]) for w in ("centre", "periphery")],
         ("active units (KL > 0.1 nats)", *PAPER["active_units"], a["active_units"], b["active_units"]),
         ("coverage of reference voxels", None, None, a["coverage"], b["coverage"]),
         ("coverage of outer-shell voxels", None, None, a["coverage_shell"], b["coverage_shell"]),

@@ -25,6 +25,23 @@ def test_coverage_of_half_the_reference_set_is_one_half():
         ev.coverage(half, ref[:0])
 
 
+
+def test_target_support_counts_tips_within_the_radius():
+    rng = np.random.default_rng(1)
+    targets = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 0.9], [0.0, -0.5, 0.9]])
+    d = rng.normal(size=(3, 40, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    dist = np.linspace(0.001, 0.099, 40)  # 20 of 40 within 0.05 m of each target
+    y = (targets[:, None] + d * dist[None, :, None]).reshape(-1, 3)
+    y = np.concatenate([y, [[np.nan, 0.0, 1.0]], targets[:1] + [0.0, 0.0, 0.2]])  # NaN and far tips count 0
+    np.testing.assert_array_equal(ev.target_support(y, targets, 0.05), [20, 20, 20])
+    np.testing.assert_array_equal(ev.target_support(y, targets, 0.1), [40, 40, 40])
+    np.testing.assert_array_equal(ev.target_support(y[:0], targets), [0, 0, 0])
+    with pytest.raises(ValueError, match="radius"):
+        ev.target_support(y, targets, 0.0)
+    with pytest.raises(ValueError, match=r"\[K, 3\]"):
+        ev.target_support(y, targets[:, :2])
+
 def test_shell_is_the_periphery_in_every_azimuth():
     rng = np.random.default_rng(0)
     phi, r = rng.uniform(-np.pi, np.pi, 4000), np.sqrt(rng.uniform(0, 1, 4000)) * 0.5
@@ -109,6 +126,11 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert len(res["models"][m]["error_mm"]) == 16
         assert res["models"][m]["data_interference"]["sampled"] == 128  # the small preset's re-settled rows
     assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
+    d0, dt = np.load(out / "active" / "initial.npz"), np.load(out / "active" / "final.npz")
+    for m, y in (("random", d0["y"][d0["settled"]]), ("active", dt["y"])):  # support counted on each model's data
+        sup = ev.target_support(y, res["targets"])
+        assert res["models"][m]["target_support"] == sup.tolist()
+        assert res["models"][m]["centre_support"] == pytest.approx(sup[~np.array(res["periphery"])].mean())
     assert res["cached"] == {"random": False, "active": False, "reference": False}  # a fresh folder
     assert res["strut_contact"] is False  # read from the compiled model: the default asset has no contact
     assert (out / "eval" / "reference.npz").exists() and (out / "eval" / "active_model.metrics.npz").exists()
@@ -116,6 +138,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
     assert "| training tips with struts interpenetrating (of 128 re-settled) |" in report
     assert "the model has no strut contact" in report
+    assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
     for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png", "fig_rounds.png"):
         assert (out / f).stat().st_size > 10_000
