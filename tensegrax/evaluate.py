@@ -57,7 +57,6 @@ def coverage(y, ref_y, voxel: float = VOXEL, ref_mask=None) -> float:
     return float(len(both) / len(rk))
 
 
-
 def target_support(y, targets, radius: float = SUPPORT_RADIUS) -> np.ndarray:
     """Number [K] of finite tips of y [N, 3] m within ``radius`` [m] of each target [K, 3] m: how densely a
     dataset samples the workspace around each IK target (a model is least constrained where this is small)."""
@@ -69,9 +68,10 @@ def target_support(y, targets, radius: float = SUPPORT_RADIUS) -> np.ndarray:
     if not radius > 0:
         raise ValueError(f"radius must be > 0 m, got {radius}")
     out = np.zeros(len(t), np.int64)
-    for i in range(0, len(t), 16):  # [16, N] distances at a time: bounded memory for large datasets
+    for i in range(0, len(t), 16):  # [16, N, 3] offsets at a time: bounded memory for large datasets
         out[i:i + 16] = (np.linalg.norm(y[None] - t[i:i + 16, None], axis=-1) <= radius).sum(1)
     return out
+
 
 # ------------------------------------------------------------------------------ reference reachable set
 def cylinder_azimuths(nodes, cylinders) -> np.ndarray:

@@ -25,7 +25,6 @@ def test_coverage_of_half_the_reference_set_is_one_half():
         ev.coverage(half, ref[:0])
 
 
-
 def test_target_support_counts_tips_within_the_radius():
     rng = np.random.default_rng(1)
     targets = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 0.9], [0.0, -0.5, 0.9]])
@@ -41,6 +40,7 @@ def test_target_support_counts_tips_within_the_radius():
         ev.target_support(y, targets, 0.0)
     with pytest.raises(ValueError, match=r"\[K, 3\]"):
         ev.target_support(y, targets[:, :2])
+
 
 def test_shell_is_the_periphery_in_every_azimuth():
     rng = np.random.default_rng(0)
