@@ -67,10 +67,9 @@ def target_support(y, targets, radius: float = SUPPORT_RADIUS) -> np.ndarray:
         raise ValueError(f"expected y [N, 3] and targets [K, 3], got {y.shape} and {t.shape}")
     if not radius > 0:
         raise ValueError(f"radius must be > 0 m, got {radius}")
-    out = np.zeros(len(t), np.int64)
-    for i in range(0, len(t), 16):  # [16, N, 3] offsets at a time: bounded memory for large datasets
-        out[i:i + 16] = (np.linalg.norm(y[None] - t[i:i + 16, None], axis=-1) <= radius).sum(1)
-    return out
+    from scipy.spatial import cKDTree
+
+    return np.asarray(cKDTree(y).query_ball_point(t, radius, return_length=True), np.int64).reshape(len(t))
 
 
 # ------------------------------------------------------------------------------ reference reachable set
