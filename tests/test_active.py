@@ -136,11 +136,18 @@ def test_training_overlaps_measurement(state0):
     t_train = time.perf_counter() - t
     n = int(np.asarray(host.propose(s.params, s.data, active.split_round_key(s.key)[2]).mask).sum())
     assert n > 0
-    delay = t_train / n  # measuring takes as long as training
+    # Measuring takes twice as long as training, as on the robot (minutes of moves against seconds of
+    # training): the round should then cost about the measurement, with training hidden inside it, even
+    # when another process on the cores slows the training that runs inside the round.
+    delay = 2.0 * t_train / n
     s2, _, timing = host(s, ToyRobot(delay=delay))
     t_meas = timing["measure_s"]
-    assert t_meas >= 0.9 * t_train
-    assert timing["round_s"] < 0.8 * (t_train + t_meas + timing["propose_s"]), (t_train, timing)
+    assert t_meas >= 1.8 * t_train
+    # Training is waited for neither before the measurement (propose_s) nor after it (finish_s): it ran
+    # inside it, so the round costs about max(train, measure), not their sum.
+    assert timing["propose_s"] < 0.5 * t_train, (t_train, timing)
+    assert timing["finish_s"] < 0.5 * t_train, (t_train, timing)
+    assert timing["round_s"] < t_meas + 0.5 * t_train, (t_train, timing)
 
 
 _TOY_RUN = r"""
