@@ -233,10 +233,13 @@ def _active_learn(a) -> int:
 def _reproduce(a) -> int:
     from . import pipeline
 
+    if a.model_seeds < 1:  # before any measurement or training
+        raise SystemExit(f"--model-seeds must be >= 1, got {a.model_seeds}")
     preset = _preset(a)
     rob, name = _robot(a)
     res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
-                             time_budget_s=_budget(a), traced=_traced(a), command=a.command)
+                             time_budget_s=_budget(a), traced=_traced(a), command=a.command,
+                             model_seeds=a.model_seeds)
     print((pathlib.Path(a.out) / "report.md").read_text())
     print(json.dumps({"out": a.out, "seconds": res["seconds"]}))
     return 0
@@ -281,6 +284,8 @@ def main(argv=None) -> int:
     _add_experiment_args(r, "runs/reproduce")
     r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
     r.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
+    r.add_argument("--model-seeds", type=int, default=1,
+                   help="train each evaluated model with this many seeds and report the IK errors over them")
     r.set_defaults(robot="sim")
     r.set_defaults(func=_reproduce)
     em = sub.add_parser("emulate", help="serve the simulated tower behind the hardware's DDS topics (until SIGINT)")

@@ -355,16 +355,38 @@ def _fmt(v, nd=1):
     return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
 
+def _ik_errors(ik: dict, periph: np.ndarray) -> dict:
+    """The report's IK numbers [mm] from :func:`evaluate.feedforward_ik`'s result; periph: [K] bool."""
+    e = ik["error_xyz_mm"]
+    return {"periphery_z_error_mm": float(np.nanmean(np.abs(e[periph, 2]))),
+            "periphery_error_mm": float(np.nanmean(ik["error_mm"][periph])),
+            "centre_error_mm": float(np.nanmean(ik["error_mm"][~periph])),
+            "centre_z_error_mm": float(np.nanmean(np.abs(e[~periph, 2]))),
+            "sample_error_mm": float(np.nanmean(ik["sample_error_mm"]))}
+
+
+# the rows of the report's seed-spread table: results.json key, label
+_SEED_ROWS = (("periphery_z_error_mm", "periphery z error of mean tip [mm]"),
+              ("periphery_error_mm", "periphery error norm [mm]"), ("centre_error_mm", "centre error norm [mm]"),
+              ("sample_error_mm", "mean per-sample error [mm]"), ("active_units", "active units (KL > 0.1 nats)"))
+
+
 def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
-              time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None) -> dict:
+              time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None,
+              model_seeds: int = 1) -> dict:
     """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
     trained from scratch alike, both evaluated (coverage, feedforward IK, null space); figures,
     ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``);
     ``traced`` and ``time_budget_s`` go to :func:`run_active_learning`; ``command`` (the command line
-    that ran it) goes into the report."""
+    that ran it) goes into the report. ``model_seeds`` > 1 trains each model that many times (training
+    seeds 0..N-1 on the same data) and reports the IK errors and active units over them: the figures
+    and the main table are training seed 0's."""
     from . import assets, plots
     from . import geometry as geo
 
+    if isinstance(model_seeds, bool) or not isinstance(model_seeds, (int, np.integer)) or model_seeds < 1:
+        raise ValueError(f"model_seeds must be an integer >= 1, got {model_seeds!r}")
+    model_seeds = int(model_seeds)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     from .benchmeta import run_meta
@@ -387,19 +409,27 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     cfg, tc = preset.vae, preset.train
     bounds = tuple(np.asarray(b, float) for b in robot.bounds)
     settler = robot.settler
-    models, cached = {}, {}
-    for name, (u, y) in sets.items():  # same seed, same epochs: only the data differ
+    cached = {}
+
+    def model(name, k=0):
+        """The ``name`` model of training seed k, trained from scratch or read back from eval/."""
+        u, y = sets[name]
+        tag = name if k == 0 else f"{name}_seed{k}"  # seed 0 keeps the key and folder it always had
         key = digest(u, y, *bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc),
-                     epochs=preset.initial_epochs, seed=seed)
-        hit = load_model(out / "eval" / f"{name}_model", key, cfg)
-        cached[name] = hit is not None
+                     epochs=preset.initial_epochs, seed=seed, **({"model_seed": k} if k else {}))
+        hit = load_model(out / "eval" / f"{tag}_model", key, cfg)
+        cached[tag] = hit is not None
         if hit:
-            say(f"the {name} model: read back from eval/ (same data, configuration and seed)")
+            say(f"the {tag} model: read back from eval/ (same data, configuration and seed)")
         else:
-            say(f"training the {name} model from scratch on {len(u)} points")
-            hit = train.fit_from_scratch(cfg, tc, bounds, u, y, jax.random.PRNGKey(seed + 101), preset.initial_epochs)
-            save_model(out / "eval" / f"{name}_model", key, *hit)
-        models[name] = hit
+            say(f"training the {tag} model from scratch on {len(u)} points")
+            rng = jax.random.PRNGKey(seed + 101)
+            hit = train.fit_from_scratch(cfg, tc, bounds, u, y, rng if k == 0 else jax.random.fold_in(rng, k),
+                                         preset.initial_epochs)
+            save_model(out / "eval" / f"{tag}_model", key, *hit)
+        return hit
+
+    models = {name: model(name) for name in sets}  # same seed, same epochs: only the data differ
 
     mid = settler.settle(0.5 * (bounds[0] + bounds[1])[None])
     az = evaluate.cylinder_azimuths(np.asarray(mid.nodes[0]), geo.build_topology().cylinders)
@@ -419,7 +449,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
     res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
-           "strut_contact": bool(settler.contact),
+           "model_seeds": model_seeds, "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": cached}
     sweeps = {}
@@ -427,7 +457,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         say(f"evaluating the {name} model")
         u, y = sets[name]
         inv = evaluate.vae_inverse_fn(cfg, params, u, n_samples=preset.ik_samples)
-        ik = evaluate.feedforward_ik(inv, targets, settler, bounds, jax.random.PRNGKey(seed + 11))
+        ik_key = jax.random.PRNGKey(seed + 11)  # the same z* draws for every model
+        ik = evaluate.feedforward_ik(inv, targets, settler, bounds, ik_key)
         kl = np.asarray(m["kl_units"])
         unit = int(np.argmax(kl[-1]))
         sw = evaluate.null_space_sweep(cfg, params, targets[0], settler, bounds, unit, mid_nodes=mid_nodes)
@@ -438,11 +469,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             "n_train": int(len(u)),
             "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
             "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
-            "periphery_z_error_mm": float(np.nanmean(np.abs(e[periph, 2]))),
-            "periphery_error_mm": float(np.nanmean(ik["error_mm"][periph])),
-            "centre_error_mm": float(np.nanmean(ik["error_mm"][~periph])),
-            "centre_z_error_mm": float(np.nanmean(np.abs(e[~periph, 2]))),
-            "sample_error_mm": float(np.nanmean(ik["sample_error_mm"])),
+            **_ik_errors(ik, periph),
             "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
             "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
             "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
@@ -457,6 +484,17 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
                       "target_error_mm": sw["target_error_mm"].round(2).tolist()},
         }
         res["models"][name]["_ik"] = ik
+        if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
+            per = [{**_ik_errors(ik, periph), "active_units": res["models"][name]["active_units"]}]
+            for k in range(1, model_seeds):
+                params_k, m_k = model(name, k)
+                say(f"IK of the {name} model, training seed {k}")
+                inv = evaluate.vae_inverse_fn(cfg, params_k, u, n_samples=preset.ik_samples)
+                ik_k = evaluate.feedforward_ik(inv, targets, settler, bounds, ik_key)
+                per.append({**_ik_errors(ik_k, periph),
+                            "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
+            res["models"][name]["over_seeds"] = {"n": model_seeds,
+                                                 **{k: [p[k] for p in per] for k in per[0]}}
 
     say("figures")
     plots.tip_clouds(sets["random"][1], sets["active"][1], ref.y, out / "fig4_tip_clouds.png")
@@ -534,4 +572,13 @@ def _report(r: dict) -> str:
                "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
                "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
                "other (README, \"Strut clearance\")."), ""]
+    if "over_seeds" in a and "over_seeds" in b:
+        n = a["over_seeds"]["n"]
+        lines += [f"Over {n} training seeds (the same data, IK targets and z* draws; seed 0 is the table above): "
+                  "mean, with the lowest and highest in parentheses.", "",
+                  "| metric | ours, random (D0) | ours, active (DT) |", "|---|---:|---:|"]
+        for k, label in _SEED_ROWS:
+            cells = [f"{np.mean(v):.1f} ({_fmt(min(v))} to {_fmt(max(v))})" for v in (a["over_seeds"][k], b["over_seeds"][k])]
+            lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
+        lines.append("")
     return "\n".join(lines)

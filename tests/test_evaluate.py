@@ -107,12 +107,21 @@ def test_active_units_threshold():
     assert ev.active_units([0.0, 0.05, 0.2, 3.0], threshold=0.01) == 3
 
 
+def _saved_params(directory):
+    """The params of a model reproduce saved in eval/, under the key stored beside it."""
+    from tensegrax import pipeline
+
+    key = str(np.load(directory.parent / (directory.name + ".metrics.npz"))["key"])
+    return pipeline.load_model(directory, key, pipeline.get_preset("small").vae)[0]
+
+
 @pytest.mark.slow
 def test_reproduce_small_preset_end_to_end(tmp_path):
-    """The README's main job, smaller (300 points, 3 rounds): coverage rises above the equal-size random D0."""
+    """The README's main job, smaller (300 points, 3 rounds), with two training seeds per model: coverage
+    rises above the equal-size random D0."""
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--n-initial", "300", "--backend", "mujoco",
-                     "--quiet", "--out", str(out)]) == 0
+                     "--model-seeds", "2", "--quiet", "--out", str(out)]) == 0
     rows = [json.loads(x) for x in (out / "active" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3]
     vox = [r["voxels"] for r in rows]
@@ -131,7 +140,19 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         sup = ev.target_support(y, res["targets"])
         assert res["models"][m]["target_support"] == sup.tolist()
         assert res["models"][m]["centre_support"] == pytest.approx(sup[~np.array(res["periphery"])].mean())
-    assert res["cached"] == {"random": False, "active": False, "reference": False}  # a fresh folder
+    assert res["cached"] == {"random": False, "active": False, "reference": False,  # a fresh folder
+                             "random_seed1": False, "active_seed1": False}
+    assert res["model_seeds"] == 2
+    for m in ("random", "active"):  # seed 0 is the main table's model; seed 1 another model on the same data
+        over = res["models"][m]["over_seeds"]
+        assert over["n"] == 2 and all(len(over[k]) == 2 for k in over if k != "n")
+        for k in ("periphery_z_error_mm", "periphery_error_mm", "centre_error_mm", "sample_error_mm", "active_units"):
+            assert over[k][0] == res["models"][m][k]
+        assert all(np.isfinite(over[k][1]) for k in over if k != "n")
+        assert over["sample_error_mm"][1] != over["sample_error_mm"][0]
+        p0, p1 = (jax.tree_util.tree_leaves(_saved_params(out / "eval" / f"{tag}_model"))
+                  for tag in (m, f"{m}_seed1"))
+        assert len(p0) == len(p1) and any(not np.array_equal(a, b) for a, b in zip(p0, p1))
     assert res["strut_contact"] is False  # read from the compiled model: the default asset has no contact
     assert (out / "eval" / "reference.npz").exists() and (out / "eval" / "active_model.metrics.npz").exists()
     report = (out / "report.md").read_text()
@@ -139,7 +160,11 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert "| training tips with struts interpenetrating (of 128 re-settled) |" in report
     assert "the model has no strut contact" in report
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
-    assert f"Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --quiet --out {out}`" in report
+    assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "
+            f"--quiet --out {out}`") in report
+    over = res["models"]["random"]["over_seeds"]["periphery_error_mm"]
+    assert "Over 2 training seeds" in report
+    assert f"| periphery error norm [mm] | {np.mean(over):.1f} ({min(over):.1f} to {max(over):.1f}) |" in report
     for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png", "fig_rounds.png"):
         assert (out / f).stat().st_size > 10_000
 
