@@ -453,12 +453,16 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": cached}
     sweeps = {}
+
+    def ik_of(params, u):
+        """Feedforward IK of a model trained on u: the same targets and z* draws for every model."""
+        inv = evaluate.vae_inverse_fn(cfg, params, u, n_samples=preset.ik_samples)
+        return evaluate.feedforward_ik(inv, targets, settler, bounds, jax.random.PRNGKey(seed + 11))
+
     for name, (params, m) in models.items():
         say(f"evaluating the {name} model")
         u, y = sets[name]
-        inv = evaluate.vae_inverse_fn(cfg, params, u, n_samples=preset.ik_samples)
-        ik_key = jax.random.PRNGKey(seed + 11)  # the same z* draws for every model
-        ik = evaluate.feedforward_ik(inv, targets, settler, bounds, ik_key)
+        ik = ik_of(params, u)
         kl = np.asarray(m["kl_units"])
         unit = int(np.argmax(kl[-1]))
         sw = evaluate.null_space_sweep(cfg, params, targets[0], settler, bounds, unit, mid_nodes=mid_nodes)
@@ -489,9 +493,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             for k in range(1, model_seeds):
                 params_k, m_k = model(name, k)
                 say(f"IK of the {name} model, training seed {k}")
-                inv = evaluate.vae_inverse_fn(cfg, params_k, u, n_samples=preset.ik_samples)
-                ik_k = evaluate.feedforward_ik(inv, targets, settler, bounds, ik_key)
-                per.append({**_ik_errors(ik_k, periph),
+                per.append({**_ik_errors(ik_of(params_k, u), periph),
                             "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
             res["models"][name]["over_seeds"] = {"n": model_seeds,
                                                  **{k: [p[k] for p in per] for k in per[0]}}
