@@ -355,6 +355,19 @@ def _fmt(v, nd=1):
     return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
 
+def _seed_cell(v) -> str:
+    """One cell of the seed-spread table: the mean over seeds with the lowest and highest, over the
+    seeds whose value is finite (NaN where a model's IK settled nothing), saying how many were not."""
+    as_int = all(isinstance(x, (int, np.integer)) for x in v)  # active-unit counts print as counts
+    v = np.asarray(v, dtype=float)
+    ok = v[np.isfinite(v)]
+    if ok.size == 0:
+        return f"- (no seed of {v.size} gave a value)"
+    lo, hi = (_fmt(int(x) if as_int else float(x)) for x in (ok.min(), ok.max()))
+    miss = f"; {v.size - ok.size} of {v.size} seeds gave none" if ok.size < v.size else ""
+    return f"{ok.mean():.1f} ({lo} to {hi}{miss})"
+
+
 def _ik_errors(ik: dict, periph: np.ndarray) -> dict:
     """The report's IK numbers [mm] from :func:`evaluate.feedforward_ik`'s result; periph: [K] bool."""
     e = ik["error_xyz_mm"]
@@ -580,7 +593,7 @@ def _report(r: dict) -> str:
                   "mean, with the lowest and highest in parentheses.", "",
                   "| metric | ours, random (D0) | ours, active (DT) |", "|---|---:|---:|"]
         for k, label in _SEED_ROWS:
-            cells = [f"{np.mean(v):.1f} ({_fmt(min(v))} to {_fmt(max(v))})" for v in (a["over_seeds"][k], b["over_seeds"][k])]
+            cells = [_seed_cell(v) for v in (a["over_seeds"][k], b["over_seeds"][k])]
             lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
         lines.append("")
     return "\n".join(lines)

@@ -107,6 +107,18 @@ def test_active_units_threshold():
     assert ev.active_units([0.0, 0.05, 0.2, 3.0], threshold=0.01) == 3
 
 
+def test_seed_cell_spread_skips_seeds_without_a_value():
+    """The report's seed-spread cell: mean (lowest to highest) over finite values, saying how many
+    seeds gave none (NaN: that model's IK settled nothing); counts stay counts."""
+    from tensegrax.pipeline import _seed_cell
+
+    assert _seed_cell([12.0, 20.0, 16.0]) == "16.0 (12.0 to 20.0)"
+    assert _seed_cell([float("nan"), 20.0, 10.0]) == "15.0 (10.0 to 20.0; 1 of 3 seeds gave none)"
+    assert _seed_cell([10.0, float("nan")]) == _seed_cell([float("nan"), 10.0]) == "10.0 (10.0 to 10.0; 1 of 2 seeds gave none)"
+    assert _seed_cell([float("nan")] * 2) == "- (no seed of 2 gave a value)"
+    assert _seed_cell([0, 2, 1]) == "1.0 (0 to 2)"
+
+
 def _saved_params(directory):
     """The params of a model reproduce saved in eval/, under the key stored beside it."""
     from tensegrax import pipeline
