@@ -103,20 +103,25 @@ class ReferenceSet:
         return shell_points(self.y)
 
 
-def reference_set(settler, bounds, az, rng, n_random: int = 2000, n_azimuth: int = 32, n_amp: int = 8,
-                  sharp=(1.0, 3.0)) -> ReferenceSet:
-    """Dense random paper-range samples plus coordinated bends (every azimuth, amplitudes up to the
-    box edge, two pattern sharpnesses) that reach the periphery random samples rarely reach.
-    Only converged equilibria are kept. ``settler.settle(u) -> Equilibrium``.
-    """
+def reference_inputs(bounds, az, rng, n_random: int = 2000, n_azimuth: int = 32, n_amp: int = 8,
+                     sharp=(1.0, 3.0)):
+    """The reference set's pressures: ``n_random`` dense random paper-range samples, then coordinated
+    bends (every azimuth, amplitudes up to the box edge, two pattern sharpnesses) that reach the
+    periphery random samples rarely reach. Returns (u [N, 40] MPa, kind [N]: 0 random, 1 coordinated)."""
     lo, hi = (np.asarray(b, float) for b in bounds)
     u_r = rng.uniform(lo, hi, size=(n_random, lo.shape[0]))
     phi, amp = np.meshgrid(np.linspace(-np.pi, np.pi, n_azimuth, endpoint=False), np.linspace(1.0 / n_amp, 1.0, n_amp))
     u_c = np.concatenate([coordinated_pressures(phi.ravel(), amp.ravel(), (lo, hi), az, s) for s in sharp])
-    u = np.concatenate([u_r, u_c])
+    return np.concatenate([u_r, u_c]), np.r_[np.zeros(len(u_r), int), np.ones(len(u_c), int)]
+
+
+def reference_set(settler, bounds, az, rng, n_random: int = 2000, n_azimuth: int = 32, n_amp: int = 8,
+                  sharp=(1.0, 3.0)) -> ReferenceSet:
+    """:func:`reference_inputs` settled in one call; only converged equilibria are kept.
+    ``settler.settle(u) -> Equilibrium``."""
+    u, kind = reference_inputs(bounds, az, rng, n_random, n_azimuth, n_amp, sharp)
     eq = settler.settle(u)
     ok = np.asarray(eq.converged)
-    kind = np.r_[np.zeros(len(u_r), int), np.ones(len(u_c), int)]
     return ReferenceSet(y=np.asarray(eq.tip)[ok], u=u[ok], kind=kind[ok])
 
 

@@ -95,7 +95,7 @@ def get_preset(name: str, **overrides) -> Preset:
 
 
 # ------------------------------------------------------------------------------ initial data
-def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True) -> dict:
+def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0") -> dict:
     """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
 
     Every chunk is appended to ``<path>.partial.npz`` as it arrives; a rerun with the same u picks up
@@ -115,7 +115,7 @@ def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True) 
         d = dict(np.load(partial))
         if np.array_equal(d["u"], u[: len(d["u"])]):
             ys, ok, done = [d["y"]], [d["settled"]], len(d["u"])
-    with tqdm(total=len(u), initial=done, unit="pt", desc="collect D0", disable=not progress) as bar:
+    with tqdm(total=len(u), initial=done, unit="pt", desc=desc, disable=not progress) as bar:
         while done < len(u):
             sl = slice(done, min(done + chunk, len(u)))
             m = robot.measure(u[sl])
@@ -327,6 +327,28 @@ def save_reference(path, key: str, ref: evaluate.ReferenceSet) -> None:
     save_npz_atomic(path, y=ref.y, u=ref.u, kind=ref.kind, key=np.array(key))
 
 
+def build_reference(robot, preset: Preset, az, seed: int, folder, key: str, progress: bool = True):
+    """The reference reachable set (:func:`evaluate.reference_set`'s inputs, seeded ``seed + 7``), measured
+    through ``robot`` in resumable chunks of ``preset.chunk`` like D_0, then saved to
+    ``folder/reference.npz`` under ``key``. A kill keeps the chunks done (the paper preset's 22,048
+    settles take ~30 min on 2 CPU cores); they are stored under ``key``, so a rerun resumes only what
+    the same robot and asset settled. az: the cylinders' azimuths [40] rad."""
+    folder = pathlib.Path(folder)
+    bounds = tuple(np.asarray(b, float) for b in robot.bounds)
+    u, kind = evaluate.reference_inputs(bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
+                                        preset.ref_azimuths, preset.ref_amplitudes)
+    settles = folder / f"reference_settles_{key}.npz"
+    for old in folder.glob("reference_settles_*"):  # another key's chunks: never resumed
+        if not old.name.startswith(settles.stem):
+            old.unlink()
+    d = collect(robot, u, settles, chunk=preset.chunk, progress=progress, desc="reference set")
+    ok = d["settled"]
+    ref = evaluate.ReferenceSet(y=d["y"][ok], u=u[ok], kind=kind[ok])
+    save_reference(folder / "reference.npz", key, ref)
+    settles.unlink()
+    return ref
+
+
 def load_model(directory, key: str, cfg: vae.VAEConfig) -> tuple[dict, dict] | None:
     """(params, per-epoch metrics) stored in ``directory`` if trained under ``key``, else None."""
     directory = pathlib.Path(directory)
@@ -455,9 +477,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         say("reference reachable set: read back from eval/")
     else:
         say("reference reachable set")
-        ref = evaluate.reference_set(settler, bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
-                                     preset.ref_azimuths, preset.ref_amplitudes)
-        save_reference(out / "eval" / "reference.npz", ref_key, ref)
+        ref = build_reference(robot, preset, az, seed, out / "eval", ref_key, progress)
     targets, _, periph = evaluate.ik_targets(ref)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]

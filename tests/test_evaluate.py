@@ -72,6 +72,41 @@ def test_reference_set_reaches_beyond_random_samples(small_ref):
     assert r[ref.kind == 1].max() > 1.5 * r[ref.kind == 0].max()
 
 
+def test_reference_in_chunks_resumes_after_a_kill_and_equals_one_settle(small_ref, settler, tmp_path):
+    """reproduce's reference set (pipeline.build_reference) is measured in resumable chunks: a kill after
+    two chunks keeps them, the rerun measures only the rest, and the result is evaluate.reference_set's."""
+    from tensegrax import pipeline
+
+    class Counting(robot.SimRobot):  # the simulated robot, counting its calls; raises on call ``fail_at``
+        def __init__(self, fail_at=None):
+            self.settler, self.bounds, self.calls, self.fail_at = settler, robot.paper_bounds(), [], fail_at
+
+        def measure(self, u):
+            if len(self.calls) == self.fail_at:
+                raise RuntimeError("killed")
+            self.calls.append(len(u))
+            return super().measure(u)
+
+    _, az = small_ref
+    preset = pipeline.get_preset("small", ref_random=48, ref_azimuths=8, ref_amplitudes=2, chunk=32)
+    folder = tmp_path / "eval"
+    first = Counting(fail_at=2)
+    with pytest.raises(RuntimeError, match="killed"):
+        pipeline.build_reference(first, preset, az, 3, folder, "key1", progress=False)
+    assert first.calls == [32, 32] and not (folder / "reference.npz").exists()
+    stale = folder / "reference_settles_key0.partial.npz"  # another key's chunks
+    stale.write_bytes(b"")
+    again = Counting()
+    ref = pipeline.build_reference(again, preset, az, 3, folder, "key1", progress=False)
+    assert again.calls == [16]  # 80 inputs: only the last chunk is measured again
+    assert sorted(f.name for f in folder.iterdir()) == ["reference.npz"]  # chunks and the stale file gone
+    one = ev.reference_set(settler, robot.paper_bounds(), az, np.random.default_rng(3 + 7), 48, 8, 2)
+    for a, b in ((ref.y, one.y), (ref.u, one.u), (ref.kind, one.kind)):
+        np.testing.assert_array_equal(a, b)
+    back = pipeline.load_reference(folder / "reference.npz", "key1")
+    np.testing.assert_array_equal(back.y, one.y)
+
+
 def test_perfect_inverse_model_has_no_ik_error(small_ref, settler):
     """An 'inverse model' that returns the pressures that reached each target, from the simulator itself."""
     ref, _ = small_ref
