@@ -165,6 +165,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     after it (predicted from the slowest round so far, leaving out this call's first round, which
     compiles, once there are others). The summary's ``stopped`` says which limit
     ended the rounds: "rounds", "adopted" or "time". A later call resumes where this one stopped.
+    ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
+    this call's rounds ran, None if it ran none (a resume after the last round).
 
     robot: a :class:`~tensegrax.robot.Robot` (``bounds``, ``measure``); if it offers ``traceable``
     (the MJX simulator) and ``traced`` is not False, rounds run as one compiled ``al_step`` with
@@ -295,7 +297,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     save_npz_atomic(out / "final.npz", u=u[mask], y=y[mask])
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),
             "seconds": round(time.time() - t_start, 2), "initial_settled": int(ok0.sum()),
-            "mode": "traced" if fn is not None else "host", "stopped": stopped,
+            "rounds_run": len(took), "mode": ("traced" if fn is not None else "host") if took else None,
+            "stopped": stopped,
             "acq_scales": [ac.scale_y, ac.scale_z, ac.scale_u],
             **{k: round(v, 2) for k, v in phases.items()}}
 

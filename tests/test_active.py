@@ -243,15 +243,17 @@ def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
         pipeline.run_active_learning(tmp_path / "bad", p, ToyRobot(), progress=False, time_budget_s=-1.0)
     assert not (tmp_path / "bad").exists()  # refused before anything was measured or written
     s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False, time_budget_s=0.0)
-    assert s["stopped"] == "time" and s["rounds"] == 0
+    assert s["stopped"] == "time" and s["rounds"] == 0 and s["rounds_run"] == 0 and s["mode"] is None
     # the first round starts (nothing predicts it); it compiles, so it alone outlasts 0.5 s
     s = pipeline.run_active_learning(tmp_path, p, ToyRobot(delay=0.01), progress=False, time_budget_s=0.5)
-    assert s["stopped"] == "time" and s["rounds"] == 1
+    assert s["stopped"] == "time" and s["rounds"] == 1 and s["rounds_run"] == 1 and s["mode"] == "host"
     s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)
-    assert s["stopped"] == "rounds" and s["rounds"] == 4
+    assert s["stopped"] == "rounds" and s["rounds"] == 4 and s["rounds_run"] == 3 and s["mode"] == "host"
     assert len((tmp_path / "rounds.jsonl").read_text().splitlines()) == 4
     # each call appended its phase marks as they ended (a killed call keeps those it reached)
     marks = [json.loads(x) for x in (tmp_path / "phases.jsonl").read_text().splitlines()]
     assert [m["phase"] for m in marks] == ["collect_s", "initial_train_s", "calibrate_s",
                                            "collect_s", "first_round_s", "collect_s", "first_round_s"]
     assert all(m["s"] >= 0 and m["since_start_s"] >= m["s"] - 0.01 for m in marks)
+    done = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)  # nothing left to run
+    assert done["stopped"] == "rounds" and done["rounds"] == 4 and done["rounds_run"] == 0 and done["mode"] is None
