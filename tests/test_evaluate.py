@@ -152,6 +152,8 @@ def test_seed_cell_spread_skips_seeds_without_a_value():
     assert _seed_cell([10.0, float("nan")]) == _seed_cell([float("nan"), 10.0]) == "10.0 (10.0 to 10.0; 1 of 2 seeds gave none)"
     assert _seed_cell([float("nan")] * 2) == "- (no seed of 2 gave a value)"
     assert _seed_cell([0, 2, 1]) == "1.0 (0 to 2)"
+    assert _seed_cell([3, 3, 3]) == "3 (every seed)"
+    assert _seed_cell([0, 0]) == "0 (every seed)"
 
 
 def _saved_params(directory):
