@@ -132,12 +132,16 @@ def _train(a) -> int:
 
 
 def _robot(a):
-    """The robot named by --robot (sim: C MuJoCo or MJX by --backend)."""
+    """The robot named by --robot (sim: C MuJoCo or MJX by --backend) and its name for the run's
+    metadata, which a resume must match. ``--backend auto`` is named by the backend it resolved to
+    here, so a run begun on a GPU (MJX) is not resumed on a CPU (C MuJoCo) without notice."""
     from . import robot
+    from .sim import resolve_backend
 
     if a.robot == "sim":
-        rob = robot.SimRobot(backend=a.backend, xml=_sim_xml(a))
-        return rob, f"sim:{a.backend}" + ("+strut-contact" if a.strut_contact else "")
+        backend = resolve_backend(a.backend)
+        rob = robot.SimRobot(backend=backend, xml=_sim_xml(a))
+        return rob, f"sim:{backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
         try:
             from .hw import config as hwc

@@ -257,3 +257,6 @@ def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
     assert all(m["s"] >= 0 and m["since_start_s"] >= m["s"] - 0.01 for m in marks)
     done = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)  # nothing left to run
     assert done["stopped"] == "rounds" and done["rounds"] == 4 and done["rounds_run"] == 0 and done["mode"] is None
+    # a resume with another robot (e.g. begun with MJX, resumed with C MuJoCo) is refused before it measures
+    with pytest.raises(ValueError, match="another configuration"):
+        pipeline.run_active_learning(tmp_path, p, ToyRobot(), robot_name="sim:mujoco", progress=False)

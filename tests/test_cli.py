@@ -55,6 +55,18 @@ def test_collect_with_strut_contact(tmp_path):
     assert name == "sim:mjx+strut-contact" and rob.settler.contact and len(rob.settler.contact_pairs) == 190
 
 
+def test_auto_backend_is_named_by_what_it_resolved_to():
+    """The robot name in a run's metadata, which a resume must match, names the backend ``auto`` chose
+    on this machine (C MuJoCo on a CPU), so a run begun with MJX on a GPU is refused on a CPU, not
+    continued in other physics (the refusal: test_time_budget_stops_rounds_and_a_rerun_resumes)."""
+    import argparse
+
+    from tensegrax.sim import mujoco_c
+
+    rob, name = cli._robot(argparse.Namespace(robot="sim", backend="auto", strut_contact=False))
+    assert name == "sim:mujoco" and isinstance(rob.settler, mujoco_c.MujocoSettler)
+
+
 def test_load_rejects_foreign_files(tmp_path):
     p = tmp_path / "x.npz"
     np.savez(p, a=np.zeros(3))
