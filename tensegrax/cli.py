@@ -47,15 +47,16 @@ def _collect(a) -> int:
     from tqdm import tqdm
 
     from . import assets, data, robot
-    from .sim import make_settler
+    from .sim import make_settler, resolve_backend
 
     if a.n <= 0:
         raise SystemExit(f"--n must be positive, got {a.n}")
     xml = _sim_xml(a)
-    settler = make_settler(a.backend, nthread=a.threads, xml=xml)
+    backend = resolve_backend(a.backend)  # the dataset records the physics it was settled with, not "auto"
+    settler = make_settler(backend, nthread=a.threads, xml=xml)
     rng = np.random.default_rng(a.seed)
     u = robot.sample_uniform(rng, a.n)
-    config = {"command": "collect", "n": a.n, "seed": a.seed, "backend": a.backend, "strut_contact": a.strut_contact,
+    config = {"command": "collect", "n": a.n, "seed": a.seed, "backend": backend, "strut_contact": a.strut_contact,
               "sampling": "uniform, paper layer ranges", "chunk": a.chunk}
     mh = assets.model_hash(xml)
     partial = a.out + ".partial.npz"

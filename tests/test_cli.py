@@ -43,6 +43,7 @@ def test_collect_resumes_from_partial(tmp_path, monkeypatch):
     a, b = data.load_dataset(out), data.load_dataset(full)
     for k in data.FIELDS:
         np.testing.assert_array_equal(a[k], b[k])
+    assert a["config"]["backend"] == "mujoco"  # --backend auto on a CPU, recorded as what it resolved to
 
 
 def test_collect_with_strut_contact(tmp_path):
