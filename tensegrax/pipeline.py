@@ -2,6 +2,8 @@
 
 ``run_active_learning(out, preset, robot)`` writes into ``out``:
 
+* ``run.json``: the run's configuration (preset, seed, robot), written before anything is measured; a
+  rerun with another configuration is refused, even while D_0 is still being collected;
 * ``initial.npz``: D_0 (u, y, settled), collected through ``robot.measure`` in chunks, each chunk
   saved as it arrives (``initial.partial.npz``) so an interrupted collection resumes;
 * ``ckpt/<t>``: orbax checkpoint of the whole active-learning state after round t (t = 0: after the
@@ -183,10 +185,17 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     meta = {"preset": P.to_json(), "seed": int(seed), "robot": robot_name}
     ck = out / "ckpt"
     step = train.latest_step(ck)
-    if step is not None:
-        _, old = train.restore_meta(ck, step)
-        if old != json.loads(json.dumps(meta)):
-            raise ValueError(f"{out} holds a run with another configuration ({old}); use a fresh --out")
+    # The configuration is checked before anything is measured: run.json (written at a run's start, so
+    # a D_0 cut short is never finished by another robot), else the newest checkpoint's (older runs).
+    run_json = out / "run.json"
+    old = (json.loads(run_json.read_text()) if run_json.exists()
+           else train.restore_meta(ck, step)[1] if step is not None else None)
+    if old is not None and old != json.loads(json.dumps(meta)):
+        raise ValueError(f"{out} holds a run with another configuration ({old}); use a fresh --out")
+    if not run_json.exists():
+        tmp = run_json.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(meta, indent=1))
+        tmp.replace(run_json)
 
     rng = np.random.default_rng(seed)
     lo, hi = (np.asarray(b, float) for b in robot.bounds)

@@ -234,6 +234,32 @@ def test_al_step_with_the_mjx_settle_traced_in(settler):
     assert step._cache_size() == 1
 
 
+def test_a_d0_cut_short_is_not_finished_by_another_robot(tmp_path):
+    """The configuration check comes before any measurement: a run killed while collecting D_0 (no
+    checkpoint yet) refuses a rerun with another robot instead of finishing D_0 with it."""
+    from tensegrax import pipeline
+
+    class Cut(ToyRobot):
+        calls = 0
+
+        def measure(self, u):
+            Cut.calls += 1
+            if Cut.calls == 2:
+                raise KeyboardInterrupt
+            return super().measure(u)
+
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=1, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_active_learning(tmp_path, p, Cut(), robot_name="hardware", progress=False)
+    partial = tmp_path / "initial.partial.npz"
+    assert len(np.load(partial)["u"]) == 100 and not (tmp_path / "ckpt").exists()
+    with pytest.raises(ValueError, match="another configuration"):
+        pipeline.run_active_learning(tmp_path, p, ToyRobot(), robot_name="sim:mujoco", progress=False)
+    assert len(np.load(partial)["u"]) == 100  # nothing measured by the refused call
+    assert json.loads((tmp_path / "run.json").read_text())["robot"] == "hardware"
+
+
 def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
     from tensegrax import pipeline
 
