@@ -286,3 +286,11 @@ def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
     # a resume with another robot (e.g. begun with MJX, resumed with C MuJoCo) is refused before it measures
     with pytest.raises(ValueError, match="another configuration"):
         pipeline.run_active_learning(tmp_path, p, ToyRobot(), robot_name="sim:mujoco", progress=False)
+    # a folder from before run.json (e.g. an older state pack): the newest checkpoint's configuration
+    (tmp_path / "run.json").unlink()
+    with pytest.raises(ValueError, match="another configuration"):
+        pipeline.run_active_learning(tmp_path, p, ToyRobot(), robot_name="sim:mujoco", progress=False)
+    assert not (tmp_path / "run.json").exists()
+    done = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)  # its own robot: resumes
+    assert done["rounds"] == 4 and done["rounds_run"] == 0
+    assert json.loads((tmp_path / "run.json").read_text())["robot"] == "sim"
