@@ -399,8 +399,8 @@ def _seed_cell(v) -> str:
         return f"- (no seed of {v.size} gave a value)"
     lo, hi = (_fmt(int(x) if as_int else float(x)) for x in (ok.min(), ok.max()))
     miss = f"; {v.size - ok.size} of {v.size} seeds gave none" if ok.size < v.size else ""
-    if as_int and lo == hi:  # a count every seed agrees on: the count, not "3.0 (3 to 3)"
-        return f"{lo} (every seed{miss})"
+    if as_int and lo == hi:  # a count every seed agrees on (counts are never NaN): not "3.0 (3 to 3)"
+        return f"{lo} (every seed)"
     return f"{ok.mean():.1f} ({lo} to {hi}{miss})"
 
 
