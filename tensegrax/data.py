@@ -26,14 +26,14 @@ import numpy as np
 FIELDS = ("u", "y", "nodes", "converged", "residual")
 
 
-def save_npz_atomic(path: str | os.PathLike, **arrays) -> pathlib.Path:
-    """Write ``arrays`` to ``path`` through a temporary file in the same folder and a rename."""
+def _write_atomic(path, write) -> pathlib.Path:
+    """``write(f)`` to a temporary file in ``path``'s folder, synced, then renamed onto ``path``."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -42,6 +42,16 @@ def save_npz_atomic(path: str | os.PathLike, **arrays) -> pathlib.Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def save_npz_atomic(path: str | os.PathLike, **arrays) -> pathlib.Path:
+    """Write ``arrays`` to ``path`` through a temporary file in the same folder and a rename."""
+    return _write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
+def save_json_atomic(path: str | os.PathLike, obj, indent: int | None = None) -> pathlib.Path:
+    """Write ``obj`` as JSON to ``path`` the same way: a kill leaves the old file or the new, never half."""
+    return _write_atomic(path, lambda f: f.write(json.dumps(obj, indent=indent).encode()))
 
 
 def save_dataset(path, u, y, nodes, converged, residual, config: dict, model_hash: str) -> pathlib.Path:

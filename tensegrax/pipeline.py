@@ -32,7 +32,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, evaluate, train, vae
-from .data import save_npz_atomic
+from .data import save_json_atomic, save_npz_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,9 +193,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     if old is not None and old != json.loads(json.dumps(meta)):
         raise ValueError(f"{out} holds a run with another configuration ({old}); use a fresh --out")
     if not run_json.exists():
-        tmp = run_json.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(meta, indent=1))
-        tmp.replace(run_json)
+        save_json_atomic(run_json, meta, indent=1)
 
     rng = np.random.default_rng(seed)
     lo, hi = (np.asarray(b, float) for b in robot.bounds)
@@ -255,9 +253,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     else:  # round 0 (or an interrupted round 0): state holds model 0 and D_0
         t_cal = time.time()
         ac = acq.calibrate(cfg, state.params, state.data.u, state.data.mask, ac)
-        tmp = scales_path.with_suffix(".json.tmp")  # atomic: a kill here leaves no half-written file
-        tmp.write_text(json.dumps({k: getattr(ac, k) for k in ("scale_y", "scale_z", "scale_u")}))
-        tmp.replace(scales_path)
+        save_json_atomic(scales_path, {k: getattr(ac, k) for k in ("scale_y", "scale_z", "scale_u")})
         mark("calibrate_s", t_cal)
 
     fn = getattr(robot, "traceable", None) if traced is not False else None

@@ -1,3 +1,4 @@
+import json
 import os
 
 import numpy as np
@@ -66,6 +67,21 @@ def test_auto_backend_is_named_by_what_it_resolved_to():
 
     rob, name = cli._robot(argparse.Namespace(robot="sim", backend="auto", strut_contact=False))
     assert name == "sim:mujoco" and isinstance(rob.settler, mujoco_c.MujocoSettler)
+
+
+def test_atomic_writes_leave_the_old_file_when_a_write_fails(tmp_path, monkeypatch):
+    """run.json and acq_scales.json go through data.save_json_atomic: a write that fails after its bytes
+    went out (here: the sync) leaves the previous file whole and no temporary file behind."""
+    path = tmp_path / "run.json"
+    data.save_json_atomic(path, {"seed": 0}, indent=1)
+
+    def fail(fd):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(os, "fsync", fail)
+    with pytest.raises(OSError, match="disk gone"):
+        data.save_json_atomic(path, {"seed": 1})
+    assert json.loads(path.read_text()) == {"seed": 0} and [f.name for f in tmp_path.iterdir()] == ["run.json"]
 
 
 def test_load_rejects_foreign_files(tmp_path):
