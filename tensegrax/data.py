@@ -49,9 +49,14 @@ def save_npz_atomic(path: str | os.PathLike, **arrays) -> pathlib.Path:
     return _write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
+def save_text_atomic(path: str | os.PathLike, text: str) -> pathlib.Path:
+    """Write ``text`` (UTF-8) to ``path`` the same way: a kill leaves the old file or the new, never half."""
+    return _write_atomic(path, lambda f: f.write(text.encode()))
+
+
 def save_json_atomic(path: str | os.PathLike, obj, indent: int | None = None) -> pathlib.Path:
-    """Write ``obj`` as JSON to ``path`` the same way: a kill leaves the old file or the new, never half."""
-    return _write_atomic(path, lambda f: f.write(json.dumps(obj, indent=indent).encode()))
+    """Write ``obj`` as JSON to ``path`` atomically (:func:`save_text_atomic`)."""
+    return save_text_atomic(path, json.dumps(obj, indent=indent))
 
 
 def save_dataset(path, u, y, nodes, converged, residual, config: dict, model_hash: str) -> pathlib.Path:

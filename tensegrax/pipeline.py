@@ -32,7 +32,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, evaluate, train, vae
-from .data import save_json_atomic, save_npz_atomic
+from .data import save_json_atomic, save_npz_atomic, save_text_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,6 +158,27 @@ def round_log(state: active.ALState, metrics: dict, timing: dict, y0: np.ndarray
 
 
 # ------------------------------------------------------------------------------ the driver
+def _log_lines_through(log_path: pathlib.Path, step: int) -> list[str]:
+    """The lines of ``rounds.jsonl`` for rounds 1..``step`` (the checkpoint's), for a resume to keep.
+
+    A round's line is written before its checkpoint, so lines past ``step`` belong to rounds that the
+    resume redoes. A kill in the middle of that write leaves a torn last line: it is dropped. A line
+    that does not parse anywhere else means the file was damaged otherwise, and is an error."""
+    lines = [ln for ln in (log_path.read_text().splitlines() if log_path.exists() else []) if ln.strip()]
+    keep = []
+    for i, ln in enumerate(lines):
+        try:
+            row = json.loads(ln)
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:
+                break
+            raise ValueError(f"{log_path}: line {i + 1} of {len(lines)} is not JSON ({e}); "
+                             "only the last line can be torn by a kill") from e
+        if row["round"] <= step:
+            keep.append(ln)
+    return keep
+
+
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
                         traced: bool | None = None, progress: bool = True,
                         time_budget_s: float | None = None) -> dict:
@@ -236,12 +257,10 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
         mark("initial_train_s", t_phase)
         state = active.init_state(params, opt_state, data0, kal)
         train.save_tree(ck, 0, _to_tree(state), meta)
-        log_path.write_text("")
+        save_text_atomic(log_path, "")
     else:
         state = _from_tree(train.restore_tree(ck, _to_tree(template), step))
-        lines = log_path.read_text().splitlines() if log_path.exists() else []
-        keep = [ln for ln in lines if ln.strip() and json.loads(ln)["round"] <= step]
-        log_path.write_text("".join(ln + "\n" for ln in keep))
+        save_text_atomic(log_path, "".join(ln + "\n" for ln in _log_lines_through(log_path, step)))
         if progress:
             print(f"resuming {out} after round {step}")
 
@@ -562,8 +581,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     res["timing"] = timing
     res["seconds"] = round(time.time() - t0, 1)
     res["meta"] = meta
-    (out / "results.json").write_text(json.dumps(res, indent=1))
-    (out / "report.md").write_text(_report(res))
+    save_json_atomic(out / "results.json", res, indent=1)
+    save_text_atomic(out / "report.md", _report(res))
     return res
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tensegrax import acquisition as acq
-from tensegrax import active, snapshot, toy, train, vae
+from tensegrax import active, pipeline, snapshot, toy, train, vae
 from tensegrax.robot import Measurement
 
 CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=1, hidden=(64, 32))
@@ -195,6 +195,9 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     # resumed on "another machine": from what tensegrax.snapshot packs (device_bench.sh's state pack)
     snapshot.pack(tmp_path / "b", tmp_path / "parts" / "state", part_mib=0.5)
     moved = snapshot.unpack(tmp_path / "parts" / "state.json", tmp_path / "moved")
+    # and as if the kill had torn the next round's line half-way: the resume drops it and redoes the round
+    with (moved / "rounds.jsonl").open("a") as f:
+        f.write('{"round": 9, "added": 1')
     _run_toy(moved, cache=tmp_path / "xla_cache")
     a, b = np.load(tmp_path / "a" / "final.npz"), np.load(moved / "final.npz")
     np.testing.assert_array_equal(a["u"], b["u"])
@@ -203,6 +206,18 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     rb = [json.loads(x) for x in (moved / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rb] == [1, 2, 3, 4, 5]
     assert [r["added"] for r in ra] == [r["added"] for r in rb]
+
+
+def test_a_resume_keeps_the_checkpointed_rounds_lines(tmp_path):
+    log = tmp_path / "rounds.jsonl"
+    rows = [json.dumps({"round": r, "added": r}) for r in (1, 2, 3)]
+    log.write_text("\n".join(rows) + "\n\n" + '{"round": 4, "ad')
+    assert pipeline._log_lines_through(log, 2) == rows[:2]  # round 3 is redone, the torn round 4 dropped
+    assert pipeline._log_lines_through(log, 3) == rows
+    assert pipeline._log_lines_through(tmp_path / "none.jsonl", 0) == []
+    log.write_text(rows[0] + "\n" + '{"round": 2, "ad' + "\n" + rows[2] + "\n")
+    with pytest.raises(ValueError, match="line 2 of 3 is not JSON"):
+        pipeline._log_lines_through(log, 3)
 
 
 @pytest.mark.slow

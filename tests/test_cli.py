@@ -70,8 +70,9 @@ def test_auto_backend_is_named_by_what_it_resolved_to():
 
 
 def test_atomic_writes_leave_the_old_file_when_a_write_fails(tmp_path, monkeypatch):
-    """run.json and acq_scales.json go through data.save_json_atomic: a write that fails after its bytes
-    went out (here: the sync) leaves the previous file whole and no temporary file behind."""
+    """run.json, acq_scales.json, rounds.jsonl's resume rewrite, results.json and report.md go through
+    data.save_json_atomic / save_text_atomic: a write that fails after its bytes went out (here: the
+    sync) leaves the previous file whole and no temporary file behind."""
     path = tmp_path / "run.json"
     data.save_json_atomic(path, {"seed": 0}, indent=1)
 
@@ -81,6 +82,9 @@ def test_atomic_writes_leave_the_old_file_when_a_write_fails(tmp_path, monkeypat
     monkeypatch.setattr(os, "fsync", fail)
     with pytest.raises(OSError, match="disk gone"):
         data.save_json_atomic(path, {"seed": 1})
+    assert json.loads(path.read_text()) == {"seed": 0} and [f.name for f in tmp_path.iterdir()] == ["run.json"]
+    with pytest.raises(OSError, match="disk gone"):
+        data.save_text_atomic(path, "# report\n")
     assert json.loads(path.read_text()) == {"seed": 0} and [f.name for f in tmp_path.iterdir()] == ["run.json"]
 
 
