@@ -9,7 +9,8 @@
 * ``ckpt/<t>``: orbax checkpoint of the whole active-learning state after round t (t = 0: after the
   initial training), plus the run's configuration; a rerun with the same arguments resumes from the
   newest complete round and reproduces the uninterrupted run (same keys, same data);
-* ``rounds.jsonl``: one line a round (acceptance, F statistics, training loss terms, coverage, timing);
+* ``rounds.jsonl``: one line a round (acceptance, F statistics, training loss terms, coverage, timing),
+  written before the round's checkpoint; a resume keeps the lines of the checkpointed rounds;
 * ``final.npz``: the final dataset D_T (u, y).
 
 ``reproduce(out, ...)`` adds ``eval/``: the reference reachable set (``reference.npz``) and the two
