@@ -59,6 +59,23 @@ def save_json_atomic(path: str | os.PathLike, obj, indent: int | None = None) ->
     return save_text_atomic(path, json.dumps(obj, indent=indent))
 
 
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The rows of a JSON-lines log (none if it is missing), up to its last newline: each row is written
+    with its newline, so text after the last one is a write cut short by a kill, and is left out (as
+    ``snapshot.pack`` leaves it out). A complete line that is not JSON is a ValueError naming it."""
+    path = pathlib.Path(path)
+    text = path.read_text() if path.exists() else ""
+    lines = [ln for ln in text[: text.rfind("\n") + 1].splitlines() if ln.strip()]
+    rows = []
+    for i, ln in enumerate(lines):
+        try:
+            rows.append(json.loads(ln))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: line {i + 1} of {len(lines)} is not JSON ({e}); "
+                             "only a last line without its newline can be cut by a kill") from e
+    return rows
+
+
 def save_dataset(path, u, y, nodes, converged, residual, config: dict, model_hash: str) -> pathlib.Path:
     n = len(u)
     for name, a in (("y", y), ("nodes", nodes), ("converged", converged), ("residual", residual)):

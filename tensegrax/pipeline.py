@@ -33,7 +33,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, evaluate, train, vae
-from .data import save_json_atomic, save_npz_atomic, save_text_atomic
+from .data import read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,21 +163,8 @@ def _log_lines_through(log_path: pathlib.Path, step: int) -> list[str]:
     """The lines of ``rounds.jsonl`` for rounds 1..``step`` (the checkpoint's), for a resume to keep.
 
     A round's line is written before its checkpoint, so lines past ``step`` belong to rounds that the
-    resume redoes. A kill in the middle of that write leaves a torn last line: it is dropped. A line
-    that does not parse anywhere else means the file was damaged otherwise, and is an error."""
-    lines = [ln for ln in (log_path.read_text().splitlines() if log_path.exists() else []) if ln.strip()]
-    keep = []
-    for i, ln in enumerate(lines):
-        try:
-            row = json.loads(ln)
-        except json.JSONDecodeError as e:
-            if i == len(lines) - 1:
-                break
-            raise ValueError(f"{log_path}: line {i + 1} of {len(lines)} is not JSON ({e}); "
-                             "only the last line can be torn by a kill") from e
-        if row["round"] <= step:
-            keep.append(ln)
-    return keep
+    resume redoes, and a line cut short by a kill is left out (:func:`data.read_jsonl`)."""
+    return [json.dumps(r) for r in read_jsonl(log_path) if r["round"] <= step]
 
 
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
@@ -573,8 +560,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
                               [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
     res["figures"] = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
                       "fig7": "fig7_kl.png", "fig6_renderer": renderer}
-    log = out / "active" / "rounds.jsonl"
-    rows = [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
+    rows = read_jsonl(out / "active" / "rounds.jsonl")
     if rows:  # none when the preset ran no rounds
         plots.rounds(rows, out / "fig_rounds.png")
         res["figures"]["rounds"] = "fig_rounds.png"
