@@ -187,9 +187,12 @@ def _preset(a):
     from . import pipeline
 
     overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
-    preset = pipeline.get_preset(a.preset, **overrides)
-    if a.new_per_round is not None:
-        preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
+    try:  # a bad override is refused before the robot is built or anything measured
+        preset = pipeline.get_preset(a.preset, **overrides)
+        if a.new_per_round is not None:
+            preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
+    except ValueError as e:
+        raise SystemExit(f"--rounds / --n-initial / --new-per-round: {e}") from e
     return preset
 
 

@@ -36,6 +36,11 @@ from . import active, evaluate, train, vae
 from .data import read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
 
 
+def _int_at_least(v, lo: int) -> bool:
+    """v is an integer (not a bool) >= lo: the check of every count a preset or a caller gives."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
     """A complete experiment configuration.
@@ -60,6 +65,17 @@ class Preset:
     ref_amplitudes: int = 8
     ik_samples: int = 100  # z* samples per IK target (paper: 100)
     interference_samples: int = 512  # training rows re-settled per model for the strut-clearance row
+
+    # the integer fields and their least values: |D_0| >= 2 (y's statistics need two rows), no rounds or
+    # no adoption allowed (a run of model 0 alone)
+    _LEAST = {"n_initial": 2, "initial_epochs": 1, "max_rounds": 0, "adopt_total": 0, "chunk": 1, "ref_random": 1,
+              "ref_azimuths": 1, "ref_amplitudes": 1, "ik_samples": 1, "interference_samples": 1}
+
+    def __post_init__(self):
+        bad = [f"{k}={getattr(self, k)!r} (needs an integer >= {lo})" for k, lo in self._LEAST.items()
+               if not _int_at_least(getattr(self, k), lo)]
+        if bad:  # before any measurement: a bad override is refused here, not rounds later
+            raise ValueError(f"preset {self.name!r}: " + ", ".join(bad))
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -436,7 +452,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     from . import assets, plots
     from . import geometry as geo
 
-    if isinstance(model_seeds, bool) or not isinstance(model_seeds, (int, np.integer)) or model_seeds < 1:
+    if not _int_at_least(model_seeds, 1):
         raise ValueError(f"model_seeds must be an integer >= 1, got {model_seeds!r}")
     model_seeds = int(model_seeds)
     out = pathlib.Path(out)

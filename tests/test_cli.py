@@ -113,6 +113,25 @@ def test_reproduce_rejects_bad_model_seeds_before_any_work(tmp_path, bad):
     assert not (tmp_path / "r").exists()  # nothing measured, trained or written
 
 
+@pytest.mark.parametrize("field,bad", [("n_initial", 1), ("n_initial", 2.5), ("max_rounds", -1), ("initial_epochs", 0),
+                                       ("adopt_total", True), ("chunk", 0), ("ik_samples", "16")])
+def test_a_preset_refuses_bad_sizes(field, bad):
+    from tensegrax import pipeline
+
+    with pytest.raises(ValueError, match=f"preset 'small': {field}={bad!r}"):
+        pipeline.get_preset("small", **{field: bad})
+    assert pipeline.get_preset("small", max_rounds=0, adopt_total=0).max_rounds == 0  # model 0 alone is a run
+
+
+@pytest.mark.parametrize("args,match", [(["--n-initial", "1"], "n_initial=1"), (["--rounds", "-2"], "max_rounds=-2"),
+                                        (["--new-per-round", "0"], "invalid active-learning config")])
+def test_cli_refuses_bad_overrides_before_any_work(tmp_path, args, match):
+    for cmd in ("active-learn", "reproduce"):
+        with pytest.raises(SystemExit, match=match):
+            cli.main([cmd, "--preset", "small", "--out", str(tmp_path / cmd), *args])
+    assert not any(tmp_path.iterdir())  # nothing measured, trained or written
+
+
 def test_train_command_writes_metrics_and_checkpoint(tmp_path):
     import json
 
