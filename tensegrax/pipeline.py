@@ -180,7 +180,12 @@ def _log_lines_through(log_path: pathlib.Path, step: int) -> list[str]:
 
     A round's line is written before its checkpoint, so lines past ``step`` belong to rounds that the
     resume redoes, and a line cut short by a kill is left out (:func:`data.read_jsonl`)."""
-    return [json.dumps(r) for r in read_jsonl(log_path) if r["round"] <= step]
+    rows = read_jsonl(log_path)
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict) or not _int_at_least(r.get("round"), 1):
+            raise ValueError(f"{log_path}: line {i + 1} of {len(rows)} has no integer \"round\" >= 1; "
+                             "it is not a line of this run's round log")
+    return [json.dumps(r) for r in rows if r["round"] <= step]
 
 
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",

@@ -218,6 +218,10 @@ def test_a_resume_keeps_the_checkpointed_rounds_lines(tmp_path):
     log.write_text(rows[0] + "\n" + '{"round": 2, "ad' + "\n" + rows[2] + "\n")
     with pytest.raises(ValueError, match="line 2 of 3 is not JSON"):
         pipeline._log_lines_through(log, 3)
+    for bad in ('{"added": 2}', '{"round": "2"}', "[2]"):  # a complete JSON line that is no round's
+        log.write_text(rows[0] + "\n" + bad + "\n")
+        with pytest.raises(ValueError, match='line 2 of 2 has no integer "round" >= 1'):
+            pipeline._log_lines_through(log, 3)
 
 
 @pytest.mark.slow
