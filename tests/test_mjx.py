@@ -465,11 +465,14 @@ np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip
 
 def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, settler, tmp_path):
     eq, _ = mjx_batch
-    e1 = MjxSettler(relin_frac=1.0).settle(agree_inputs)
     np.save(tmp_path / "u.npy", agree_inputs)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    subprocess.run([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz")],
-                   env=env, check=True, timeout=1200)
+    proc = subprocess.Popen([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz")], env=env)
+    try:  # the one-device reference compiles here while the sharded run compiles there (compiles use a core each)
+        e1 = MjxSettler(relin_frac=1.0).settle(agree_inputs)
+        assert proc.wait(timeout=1200) == 0
+    finally:
+        proc.kill()
     o = np.load(tmp_path / "o.npz")
     assert str(o["linalg"]) == "jax"  # LAPACK hangs inside shard_map on forced host devices
     # The same per-sample algorithm (every sample re-linearised when it asks): equal up to float32
