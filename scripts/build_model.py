@@ -14,9 +14,10 @@ def main(argv=None) -> int:
     xml = assets.generate_xml()
     path = pathlib.Path(a.out)
     if a.check:
-        same = path.exists() and path.read_text() == xml
-        print("asset up to date" if same else f"{path} differs from the generated model")
-        return 0 if same else 1
+        diff = assets.xml_differences(xml, path.read_text()) if path.exists() else [f"{path} is missing"]
+        print("asset up to date (to rounding)" if not diff else
+              f"{path} differs from the generated model ({len(diff)}): " + "; ".join(diff[:5]))
+        return 1 if diff else 0
     path.write_text(xml)
     print(f"wrote {path} ({len(xml)} bytes)")
     return 0

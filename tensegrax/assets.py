@@ -22,6 +22,30 @@ def model_xml(path: str | pathlib.Path | None = None) -> str:
     return path.read_text()
 
 
+# a number standing alone (not the digits of a name like "strut00" or of a hash)
+_NUMBER = re.compile(r"(?<![\w.-])-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?![\w.])")
+
+
+def xml_differences(a: str, b: str, rtol: float = 1e-6, atol: float = 1e-8) -> list[str]:
+    """Where MJCF text ``a`` differs from ``b``: [] if they are the same model.
+
+    The text between numbers must match exactly; each number must match to ``rtol`` (relative) or ``atol``
+    (absolute: 10 nm for lengths in m). Form-finding's solution moves by ~1 nm with the CPU's BLAS kernels
+    (an AVX-512 EPYC against the committed file: positions <= 1.2e-9 m, stiffnesses <= 7e-8 relative), which
+    the 10 printed digits show; a change of any parameter moves numbers by far more."""
+    import numpy as np
+
+    ta, tb = _NUMBER.split(a), _NUMBER.split(b)
+    if ta != tb:
+        i = next((k for k, (x, y) in enumerate(zip(ta, tb)) if x != y), min(len(ta), len(tb)))
+        return [f"the text differs after {i} numbers: {ta[i][:60]!r} vs {tb[i][:60]!r}"
+                if i < min(len(ta), len(tb)) else f"{len(ta) - 1} numbers vs {len(tb) - 1}"]
+    na = np.array([float(x) for x in _NUMBER.findall(a)])
+    nb = np.array([float(x) for x in _NUMBER.findall(b)])
+    bad = np.flatnonzero(~np.isclose(na, nb, rtol=rtol, atol=atol))
+    return [f"number {i}: {na[i]!r} vs {nb[i]!r}" for i in bad]
+
+
 def model_hash(xml: str) -> str:
     return hashlib.sha256(xml.encode()).hexdigest()[:16]
 

@@ -5,7 +5,16 @@ from tensegrax import assets
 
 
 def test_asset_is_regenerated_identically():
-    assert assets.generate_xml() == assets.model_xml(), "run `python scripts/build_model.py` and commit the asset"
+    """The committed asset is what the generator makes here, up to the BLAS kernels' rounding (assets.xml_differences)."""
+    gen, committed = assets.generate_xml(), assets.model_xml()
+    assert assets.xml_differences(gen, committed) == [], "run `python scripts/build_model.py` and commit the asset"
+    # the tolerance still sees a real change: 1 um on one position, 1e-5 on one stiffness, a renamed body
+    assert assets.xml_differences(committed.replace('pos="0 0.0948319', 'pos="0 0.0948329', 1), committed)
+    i = committed.index('stiffness="') + len('stiffness="')
+    j = committed.index('"', i)
+    assert assets.xml_differences(committed[:i] + repr(float(committed[i:j]) * (1 + 1e-5)) + committed[j:], committed)
+    assert assets.xml_differences(committed.replace('name="strut00"', 'name="strut0"'), committed)
+    assert len(assets.xml_differences(committed, committed + "<x/>")) == 1
 
 
 def test_model_facts(settler):
