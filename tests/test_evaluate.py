@@ -183,8 +183,19 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert res["models"][m]["n_train"] == 300
         assert len(res["models"][m]["error_mm"]) == 16
         assert res["models"][m]["data_interference"]["sampled"] == 128  # the small preset's re-settled rows
-    assert res["models"]["active"]["coverage_shell"] > res["models"]["random"]["coverage_shell"]
     d0, dt = np.load(out / "active" / "initial.npz"), np.load(out / "active" / "final.npz")
+    # The active data reach the outer shell, the random data do not. At this size (3 rounds) the active data
+    # occupy at most a voxel or two of the shell's 73 (3 cm), a count that the CPU's rounding flips: earlier
+    # boxes passed "active > random", an AVX-512 EPYC gave 0 and 0. So the reach is measured by distance: shell
+    # tips with a training tip within 5 cm, and the median distance from a shell tip to the nearest training
+    # tip (on that EPYC: 0 -> 8 %, 0.39 -> 0.25 m).
+    ref_y = np.load(out / "eval" / "reference.npz")["y"]
+    shell = ref_y[ev.shell_points(ref_y)]
+    near = {m: np.linalg.norm(shell[:, None] - y[None], axis=-1).min(1)
+            for m, y in (("random", d0["y"][d0["settled"]]), ("active", dt["y"]))}
+    assert (near["active"] < 0.05).mean() > (near["random"] < 0.05).mean()
+    assert np.median(near["active"]) < np.median(near["random"]) - 0.05
+    assert res["models"]["active"]["coverage_shell"] >= res["models"]["random"]["coverage_shell"]
     for m, y in (("random", d0["y"][d0["settled"]]), ("active", dt["y"])):  # support counted on each model's data
         sup = ev.target_support(y, res["targets"])
         assert res["models"][m]["target_support"] == sup.tolist()
