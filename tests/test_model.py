@@ -1,3 +1,5 @@
+import re
+
 import mujoco
 import numpy as np
 
@@ -8,11 +10,13 @@ def test_asset_is_regenerated_identically():
     """The committed asset is what the generator makes here, up to the BLAS kernels' rounding (assets.xml_differences)."""
     gen, committed = assets.generate_xml(), assets.model_xml()
     assert assets.xml_differences(gen, committed) == [], "run `python scripts/build_model.py` and commit the asset"
-    # the tolerance still sees a real change: 1 um on one position, 1e-5 on one stiffness, a renamed body
-    assert assets.xml_differences(committed.replace('pos="0 0.0948319', 'pos="0 0.0948329', 1), committed)
-    i = committed.index('stiffness="') + len('stiffness="')
-    j = committed.index('"', i)
-    assert assets.xml_differences(committed[:i] + repr(float(committed[i:j]) * (1 + 1e-5)) + committed[j:], committed)
+    # the tolerance still sees a real change: 1 um on a strut's position, 1e-5 on a stiffness, a renamed body
+    def bump(attr, change):
+        m = re.search(attr + r'="(-?\d+\.\d+)', committed)  # its first number
+        return committed[:m.start(1)] + repr(change(float(m.group(1)))) + committed[m.end(1):]
+
+    assert assets.xml_differences(bump(r'<body name="strut\d\d" pos', lambda x: x + 1e-6), committed)
+    assert assets.xml_differences(bump("stiffness", lambda x: x * (1 + 1e-5)), committed)
     assert assets.xml_differences(committed.replace('name="strut00"', 'name="strut0"'), committed)
     assert len(assets.xml_differences(committed, committed + "<x/>")) == 1
 
