@@ -216,6 +216,16 @@ def _exp_quat(w: jax.Array) -> jax.Array:
     return jnp.concatenate([c, s * w], axis=-1)
 
 
+def integrate(layout: "_Layout", qpos: jax.Array, dx: jax.Array) -> jax.Array:
+    """qpos [nq] moved by a reduced tangent vector dx [nk] (m for slides, rad for balls): slides
+    additively, balls by a right-multiplied exponential map (``mj_integratePos``'s body-frame convention)."""
+    L = layout
+    v = jnp.zeros(L.nv, dx.dtype).at[L.keep].set(dx)
+    q = qpos.at[L.slide_q].add(v[L.slide_v])
+    quat = _quat_mul(qpos[L.ball_q], _exp_quat(v[L.ball_v]))
+    return q.at[L.ball_q].set(quat)
+
+
 def broyden_inverse_update(H: jax.Array, dx: jax.Array, dr: jax.Array, mask: jax.Array) -> jax.Array:
     """"Good" Broyden update of inverse Jacobians H [B, n, n] from steps dx [B, n] and residual changes
     dr [B, n]: H + (dx - H dr)(dx^T H) / (dx^T H dr), so that the new H maps dr to dx (the secant
@@ -396,11 +406,7 @@ class MjxSettler:
     # ----------------------------------------------------------------------------- physics (pure)
     def integrate(self, qpos: jax.Array, dx: jax.Array) -> jax.Array:
         """qpos [nq] moved by a reduced tangent vector dx [nk] (m for slides, rad for balls)."""
-        L = self.layout
-        v = jnp.zeros(L.nv, dx.dtype).at[L.keep].set(dx)
-        q = qpos.at[L.slide_q].add(v[L.slide_v])
-        quat = _quat_mul(qpos[L.ball_q], _exp_quat(v[L.ball_v]))
-        return q.at[L.ball_q].set(quat)
+        return integrate(self.layout, qpos, dx)
 
     def _data(self, qpos, u):
         d = self._d0

@@ -78,8 +78,10 @@ class ClosedFormStatics:
       integrate: ``(qpos [nq], x [nk]) -> qpos``, the settle's tangent map; nk: its dimension.
     """
 
-    def __init__(self, m: mujoco.MjModel, integrate, nk: int, contact_pairs: np.ndarray | None = None):
+    def __init__(self, m: mujoco.MjModel, integrate, nk: int, contact_pairs: np.ndarray | None = None,
+                 dtype=jnp.float32):
         self.integrate, self.nk = integrate, int(nk)
+        self.dtype = dtype  # float64 tables need jax.enable_x64 while they are built and used
         J = mujoco.mjtJoint
         dis = mujoco.mjtDisableBit
         contact_on = assets.has_contact(m)
@@ -128,17 +130,17 @@ class ClosedFormStatics:
         if sum(m.body_jntnum[1:] > 0) != S + len(car_idx) or np.any(m.body_mass[[b for b in range(1, m.nbody)
                                                                              if m.body_jntnum[b] == 0]]):
             raise ValueError("closed-form statics: every moving body must be a strut or its slider")
-        self.P, self.Q, self.C, self.Cq = (jnp.asarray(a, jnp.float32) for a in (P, Q, C, Cq))
-        self.axes = jnp.asarray(axes, jnp.float32)
+        self.P, self.Q, self.C, self.Cq = (jnp.asarray(a, self.dtype) for a in (P, Q, C, Cq))
+        self.axes = jnp.asarray(axes, self.dtype)
         self.sq = np.where(sq < 0, 0, sq)
-        self.smask = jnp.asarray(sq >= 0, jnp.float32)
+        self.smask = jnp.asarray(sq >= 0, self.dtype)
         self.ball = ball
-        self.strut_mass = jnp.asarray(m.body_mass[struts], jnp.float32)
-        self.strut_ipos = jnp.asarray(m.body_ipos[struts], jnp.float32)
+        self.strut_mass = jnp.asarray(m.body_mass[struts], self.dtype)
+        self.strut_ipos = jnp.asarray(m.body_ipos[struts], self.dtype)
         self.car_idx = np.array(car_idx, int)
-        self.car_mass = jnp.asarray(np.array(car_mass, float), jnp.float32)
-        self.car_ipos = jnp.asarray(np.array(car_ipos, float).reshape(-1, 3), jnp.float32)
-        self.gravity = jnp.asarray(m.opt.gravity, jnp.float32)
+        self.car_mass = jnp.asarray(np.array(car_mass, float), self.dtype)
+        self.car_ipos = jnp.asarray(np.array(car_ipos, float).reshape(-1, 3), self.dtype)
+        self.gravity = jnp.asarray(m.opt.gravity, self.dtype)
         # tendons: two sites each, on struts
         body_to_strut = {b: i for i, b in enumerate(struts)}
         ends = []
@@ -154,10 +156,10 @@ class ClosedFormStatics:
             raise ValueError(f"closed-form statics: site on body {e}, which is not a strut") from None
         if np.any(self.site_strut[ends[:, 0]] == self.site_strut[ends[:, 1]]):
             raise ValueError("closed-form statics: a tendon must join two different struts")
-        self.site_pos = jnp.asarray(m.site_pos, jnp.float32)
+        self.site_pos = jnp.asarray(m.site_pos, self.dtype)
         self.ends = ends
-        self.k = jnp.asarray(m.tendon_stiffness, jnp.float32)
-        self.spring = jnp.asarray(m.tendon_lengthspring, jnp.float32)  # [T, 2] (lo, hi)
+        self.k = jnp.asarray(m.tendon_stiffness, self.dtype)
+        self.spring = jnp.asarray(m.tendon_lengthspring, self.dtype)  # [T, 2] (lo, hi)
         # end stops (MuJoCo's soft-constraint parameters, refsafe timeconst >= 2 dt)
         lim = m.tendon_limited.astype(bool)
         if np.any(m.tendon_margin[lim]):
@@ -167,20 +169,21 @@ class ClosedFormStatics:
             raise ValueError("closed-form statics: direct (negative) solref is not modelled")
         dmax = si[:, 1]
         tc = np.maximum(sr[:, 0], 2 * m.opt.timestep)
-        self.kref = jnp.asarray(1.0 / (dmax ** 2 * tc ** 2 * sr[:, 1] ** 2), jnp.float32)
-        self.solimp = jnp.asarray(si, jnp.float32)  # [T, 5] d0, dmax, width, mid, power
-        self.range = jnp.asarray(m.tendon_range, jnp.float32)
+        self.kref = jnp.asarray(1.0 / (dmax ** 2 * tc ** 2 * sr[:, 1] ** 2), self.dtype)
+        self.solimp = jnp.asarray(si, self.dtype)  # [T, 5] d0, dmax, width, mid, power
+        self.range = jnp.asarray(m.tendon_range, self.dtype)
         self.limited = jnp.asarray(lim)
-        self.invweight = jnp.asarray(m.tendon_invweight0, jnp.float32)
+        self.invweight = jnp.asarray(m.tendon_invweight0, self.dtype)
         # actuators on tendons: force = gain * clip(ctrl)
         if np.any(m.actuator_trntype != mujoco.mjtTrn.mjTRN_TENDON) or np.any(m.actuator_dyntype) \
                 or np.any(m.actuator_gaintype) or np.any(m.actuator_biastype) or np.any(m.actuator_forcelimited):
             raise ValueError("closed-form statics: actuators must be plain gains on tendons")
         self.act_tendon = m.actuator_trnid[:, 0].copy()
-        self.gain = jnp.asarray(m.actuator_gainprm[:, 0] * m.actuator_gear[:, 0], jnp.float32)
-        self.ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
-        self.ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
+        self.gain = jnp.asarray(m.actuator_gainprm[:, 0] * m.actuator_gear[:, 0], self.dtype)
+        self.ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], self.dtype)
+        self.ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], self.dtype)
         self.ctrl_limited = jnp.asarray(m.actuator_ctrllimited.astype(bool))
+        self.ctrl_mid = 0.5 * (self.ctrl_lo + self.ctrl_hi)
         self._contacts(m, np.zeros((0, 2), int) if not contact_on else np.asarray(contact_pairs, int), body_to_strut)
 
     def _contacts(self, m: mujoco.MjModel, pairs: np.ndarray, body_to_strut: dict):
@@ -201,17 +204,17 @@ class ClosedFormStatics:
         axis = np.array([_np_rotate(m.geom_quat[k], (0.0, 0.0, m.geom_size[k, 1]))
                          for k in g]).reshape(-1, 2, 3)
         centre = m.geom_pos[g].reshape(-1, 2, 3)
-        self.cap_a = jnp.asarray(centre - axis, jnp.float32)  # [C, 2, 3] segment ends in the strut frames
-        self.cap_b = jnp.asarray(centre + axis, jnp.float32)
-        self.cap_r = jnp.asarray(m.geom_size[g, 0].reshape(-1, 2).sum(1), jnp.float32)  # [C] r1 + r2
+        self.cap_a = jnp.asarray(centre - axis, self.dtype)  # [C, 2, 3] segment ends in the strut frames
+        self.cap_b = jnp.asarray(centre + axis, self.dtype)
+        self.cap_r = jnp.asarray(m.geom_size[g, 0].reshape(-1, 2).sum(1), self.dtype)  # [C] r1 + r2
         sr, si = m.geom_solref[pairs[:, 0]].reshape(-1, 2), m.geom_solimp[pairs[:, 0]].reshape(-1, 5)
         if np.any(sr[:, 0] <= 0):
             raise ValueError("closed-form statics: direct (negative) solref is not modelled")
         tc = np.maximum(sr[:, 0], 2 * m.opt.timestep)
-        self.c_kref = jnp.asarray(1.0 / (si[:, 1] ** 2 * tc ** 2 * sr[:, 1] ** 2), jnp.float32)
-        self.c_solimp = jnp.asarray(si, jnp.float32)
+        self.c_kref = jnp.asarray(1.0 / (si[:, 1] ** 2 * tc ** 2 * sr[:, 1] ** 2), self.dtype)
+        self.c_solimp = jnp.asarray(si, self.dtype)
         bodies = m.geom_bodyid[pairs].reshape(-1, 2)
-        self.c_invweight = jnp.asarray(m.body_invweight0[bodies, 0].sum(1), jnp.float32)
+        self.c_invweight = jnp.asarray(m.body_invweight0[bodies, 0].sum(1), self.dtype)
 
     # ------------------------------------------------------------------ pure functions
     def frames(self, qpos: jax.Array):

@@ -1,0 +1,156 @@
+"""Derivatives of the static equilibrium by the implicit function theorem: the settle made differentiable.
+
+At an equilibrium q*(u) the reduced rest force vanishes, r(q*(u), u) = 0, so along any change of the
+pressures ``K dx + (dr/du) du = 0``: the equilibrium moves by ``dx = -K^-1 (dr/du) du`` in the settle's
+tangent space (slides in m, ball joints as body-frame rotation vectors, strut spins left out), and qpos by
+the tangent map of :func:`tensegrax.sim.mjx.integrate` applied to it. K is the tangent stiffness the Newton
+settle works with, here the forward-mode Jacobian of the closed-form rest force
+(:class:`~tensegrax.sim.statics.ClosedFormStatics`, which covers the cable springs, the cylinders, gravity,
+the cylinders' soft end stops and, in a model with contact, the frictionless strut contacts).
+
+Why float64: the tower's sway modes are ~10^5 times softer than its cables, and in float32 the closed form's
+softest eigenvalue comes out 10 % off (README, docs/settle.md), which is where the tip's sensitivity lives.
+So K and dr/du are built and solved in float64 (``jax.enable_x64`` around the trace, on CPU and GPU alike);
+the settle itself and everything around it stay float32.
+
+:class:`ImplicitEquilibrium` wraps either settle backend in a ``jax.custom_jvp``: ``settle(u)`` returns the
+equilibrium qpos and its convergence flags, and ``jax.jvp``, ``jax.grad``, ``jax.jacfwd`` / ``jacrev``, ``jit``
+and ``vmap`` of any function of it (the nodes, the tip) work. The MJX settle is traced in; the C settle is
+called through ``jax.pure_callback``. A sample that did not converge carries NaN derivatives (its flag says
+so), never zeros.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from .. import geometry as geo
+from .common import TOP_NODES
+from .mjx import _contact_pairs, _Layout, integrate
+from .statics import ClosedFormStatics
+
+_TOP = np.array(TOP_NODES, np.int32)
+
+
+class ImplicitEquilibrium:
+    """Differentiable static equilibria of a settler (:class:`~tensegrax.sim.mjx.MjxSettler` or
+    :class:`~tensegrax.sim.mujoco_c.MujocoSettler`).
+
+    ``settle(u [B, 40] MPa) -> (qpos [B, nq], converged [B])`` is a JAX function with IFT derivatives;
+    ``nodes(qpos)`` / ``tip(qpos)`` map qpos to node positions [B, 40, 3] m and the task point [B, 3] m
+    (differentiable); ``tip_jacobian(qpos, u)`` gives dy/du [B, 3, 40] m/MPa directly (one stiffness solve a
+    sample, the same numbers as ``jax.jacfwd`` of ``tip(settle(u))``).
+    """
+
+    def __init__(self, settler):
+        self.settler = settler
+        m = settler.model
+        pairs = _contact_pairs(m)
+        self.layout = _Layout(m, pairs)
+        self._integrate = functools.partial(integrate, self.layout)
+        with jax.enable_x64(True):
+            self.statics64 = ClosedFormStatics(m, self._integrate, self.layout.nk, contact_pairs=pairs,
+                                               dtype=jnp.float64)
+        self.statics32 = ClosedFormStatics(m, self._integrate, self.layout.nk, contact_pairs=pairs)
+        self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}")
+                                  for i in range(geo.N_NODES)], np.int32)
+        self.nq = m.nq
+        self.settle = self._make_settle()
+        self._tip_jac = jax.jit(jax.vmap(self._tip_jacobian_one))
+
+    # ------------------------------------------------------------------ pure pieces (float64 inside)
+    def _nodes_one(self, statics, q):
+        return statics.sites(q)[self.site_ids]
+
+    def move(self, q: jax.Array, u: jax.Array) -> jax.Array:
+        """dx/du [nk, 40] at the equilibrium qpos q [nq] under u [40]: -K^-1 dr/du, in float64."""
+        with jax.enable_x64(True):
+            q, u = q.astype(jnp.float64), u.astype(jnp.float64)
+            res = self.statics64.residual
+            x0 = jnp.zeros(self.layout.nk, jnp.float64)
+            K = jax.jacfwd(lambda x: res(self._integrate(q, x), u))(x0)
+            # r is affine in the clamped pressures, so dr/du is the slope inside the control range: taken at
+            # its middle, a channel on a bound gets the slope into the box (the clamp's own derivative is
+            # 1/2 there, jnp.clip's convention at a tie), and the box is the caller's to keep
+            R = jax.jacfwd(lambda v: res(q, v))(self.statics64.ctrl_mid)
+            return -jnp.linalg.solve(K, R)
+
+    def _qpos_jacobian_one(self, q, u):
+        """dqpos/du [nq, 40] of the equilibrium q [nq] under u [40]: float64 solve, float32 out."""
+        with jax.enable_x64(True):
+            q64 = q.astype(jnp.float64)
+            x0 = jnp.zeros(self.layout.nk, jnp.float64)
+            return (jax.jacfwd(lambda x: self._integrate(q64, x))(x0) @ self.move(q, u)).astype(jnp.float32)
+
+    def _tip_jacobian_one(self, q, u):
+        with jax.enable_x64(True):
+            q64 = q.astype(jnp.float64)
+            x0 = jnp.zeros(self.layout.nk, jnp.float64)
+            tip = lambda x: self._nodes_one(self.statics64, self._integrate(q64, x))[_TOP].mean(0)  # noqa: E731
+            return (jax.jacfwd(tip)(x0) @ self.move(q, u)).astype(jnp.float32)
+
+    # ------------------------------------------------------------------ public functions
+    def nodes(self, qpos: jax.Array) -> jax.Array:
+        """Node positions [..., 40, 3] m of qpos [..., nq] (closed-form kinematics, float32, differentiable)."""
+        f = functools.partial(self._nodes_one, self.statics32)
+        for _ in range(qpos.ndim - 1):
+            f = jax.vmap(f)
+        return f(qpos)
+
+    def tip(self, qpos: jax.Array) -> jax.Array:
+        """Task point y [..., 3] m of qpos [..., nq] (differentiable)."""
+        return self.nodes(qpos)[..., _TOP, :].mean(-2)
+
+    def tip_jacobian(self, qpos, u) -> np.ndarray:
+        """dy/du [B, 3, 40] m/MPa at equilibria qpos [B, nq] under u [B, 40] MPa (compiled, batched)."""
+        return np.asarray(self._tip_jac(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32)))
+
+    def _primal(self):
+        """(u [B, 40] float32) -> (qpos [B, nq] float32, converged [B]): the settler's own solve, traced
+        (MJX) or called back on the host (C MuJoCo)."""
+        s = self.settler
+        if hasattr(s, "solve_batch"):  # MJX: the pure batched settle, traced into the caller's program
+            def mjx_primal(u):
+                eq, q, _ = s.solve_batch(s.const, u)
+                return q, eq.converged
+            return mjx_primal
+
+        def host(u):  # any leading batch shape (vmap adds axes)
+            u = np.asarray(u, float)
+            eq, q = s.settle(u.reshape(-1, u.shape[-1]), clip=True, return_qpos=True)
+            return (q.astype(np.float32).reshape(u.shape[:-1] + (self.nq,)),
+                    np.asarray(eq.converged).reshape(u.shape[:-1]))
+
+        def f(u):
+            shapes = (jax.ShapeDtypeStruct(u.shape[:-1] + (self.nq,), jnp.float32),
+                      jax.ShapeDtypeStruct(u.shape[:-1], jnp.bool_))
+            return jax.pure_callback(host, shapes, u, vmap_method="expand_dims")
+        return f
+
+    def _make_settle(self):
+        primal = self._primal()
+        qpos_jacobian = jax.jit(jax.vmap(self._qpos_jacobian_one))  # compiled once a shape, eager callers too
+
+        @jax.custom_jvp
+        def settle(u):
+            return primal(jnp.asarray(u, jnp.float32))
+
+        @settle.defjvp
+        def _jvp(primals, tangents):
+            (u,), (du,) = primals, tangents
+            u = jnp.asarray(u, jnp.float32)
+            q, conv = primal(u)
+            # the float64 work depends on the primals only; the tangent is a float32 product, linear in
+            # du, so reverse mode transposes it outside the float64 block
+            with jax.enable_x64(True):  # traced whole in float64 mode (vmap/jacfwd retrace it)
+                M = qpos_jacobian(q, u)
+            M = jnp.where(conv[:, None, None], M, jnp.nan)
+            dq = jnp.einsum("bqc,bc->bq", M, jnp.asarray(du, jnp.float32))
+            return (q, conv), (dq, np.zeros(conv.shape, jax.dtypes.float0))
+
+        return settle
+

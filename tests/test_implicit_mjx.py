@@ -1,0 +1,25 @@
+"""The differentiable equilibrium with the MJX settle traced in (compiles the settle: slow on CPU)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tensegrax import robot
+from tensegrax.sim.implicit import ImplicitEquilibrium
+from tensegrax.sim.mjx import MjxSettler
+from tensegrax.sim.mujoco_c import MujocoSettler
+
+LO, HI = robot.paper_bounds()
+
+
+@pytest.mark.slow
+def test_mjx_traced_settle_has_the_c_settles_derivatives():
+    u = np.vstack([robot.sample_uniform(np.random.default_rng(4), 3), np.where(np.arange(40) % 2 == 0, HI, LO)])
+    ie = ImplicitEquilibrium(MjxSettler())
+    tip = lambda v: ie.tip(ie.settle(v)[0])  # noqa: E731
+    J = np.asarray(jax.jit(jax.jacrev(tip))(jnp.asarray(u, jnp.float32)))[np.arange(4), :, np.arange(4)]
+    c = MujocoSettler(nthread=2, tol=1e-10)
+    _, q = c.settle(u, return_qpos=True)
+    Jc = ImplicitEquilibrium(c).tip_jacobian(q, u)
+    rel = np.linalg.norm(J - Jc, axis=(1, 2)) / np.linalg.norm(Jc, axis=(1, 2))
+    assert np.all(rel <= 1e-3), rel  # MJX's float32 equilibrium, float64 stiffness solve (measured <= 7e-4)
