@@ -253,6 +253,62 @@ def _reproduce(a) -> int:
     return 0
 
 
+def _read_targets(a) -> np.ndarray:
+    """--target X Y Z, or --targets FILE: rows of three numbers [m] (.npy, or text: comma/space separated, #
+    comments)."""
+    if (a.target is None) == (a.targets is None):
+        raise SystemExit("give one of --target X Y Z or --targets FILE")
+    if a.target is not None:
+        t = np.array(a.target, float)[None]
+    else:
+        path = pathlib.Path(a.targets)
+        if not path.is_file():
+            raise SystemExit(f"--targets: no such file: {path}")
+        try:
+            t = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None if path.suffix != ".csv" else ",",
+                                                                      ndmin=2)
+        except (ValueError, OSError) as e:
+            raise SystemExit(f"--targets: {path} is not a table of numbers: {str(e).splitlines()[0]}")
+        t = np.asarray(t, float)
+    if t.ndim != 2 or t.shape[1] != 3 or not len(t):
+        raise SystemExit(f"targets must be rows of three coordinates x y z [m]; got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise SystemExit("targets must be finite numbers (m)")
+    return t
+
+
+def _ik(a) -> int:
+    from . import ik
+
+    targets = _read_targets(a)
+    if a.postures < 1:
+        raise SystemExit(f"--postures must be >= 1, got {a.postures}")
+    try:
+        rc = ik.RefineConfig(iterations=a.iterations, spread=a.spread) if a.refine else None
+        ik.load_model(a.model, a.which)  # a missing or foreign folder is refused before any settle
+    except ValueError as e:
+        raise SystemExit(f"tensegrax ik: {e}")
+    from .sim import make_settler
+
+    settler = make_settler(a.backend, xml=_sim_xml(a))
+    res = ik.solve(a.model, targets, a.postures, rc, settler=settler, which=a.which, seed=a.seed)
+    out = []
+    for t in range(len(targets)):
+        sols = [{"u": [round(float(x), 6) for x in res["u"][t, k]], "tip": [round(float(x), 6) for x in res["tip"][t, k]],
+                 "error_mm": None if not np.isfinite(res["error_mm"][t, k]) else round(float(res["error_mm"][t, k]), 4)}
+                for k in range(a.postures)]
+        out.append({"target": targets[t].tolist(), "solutions": sols})
+    if a.json:
+        print(json.dumps(out[0] if len(out) == 1 else out))
+    else:
+        for o, e in zip(out, res["error_mm"]):
+            best = o["solutions"][0]
+            print(f"target {o['target']}: best tip error {best['error_mm']} mm "
+                  f"({int(np.sum(e < 1.0))} of {a.postures} postures within 1 mm); u [MPa] = "
+                  + " ".join(f"{x:.3f}" for x in best["u"]))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="tensegrax", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -302,6 +358,24 @@ def main(argv=None) -> int:
     em.add_argument("--log", default=None, help="JSONL event log (vents, watchdog, bad commands)")
     em.add_argument("--seed", type=int, default=0)
     em.set_defaults(func=_emulate)
+    k = sub.add_parser("ik", help="pressures for a tip target from a run's trained model (feedforward, or "
+                       "refined through the differentiable equilibrium with --refine)")
+    k.add_argument("--model", required=True, help="a reproduce or active-learn folder")
+    k.add_argument("--which", default="active", choices=["active", "random"],
+                   help="reproduce folders: the model trained on D_T (active) or on D_0 (random)")
+    k.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="tip target [m]")
+    k.add_argument("--targets", help="file of targets, one x y z [m] a row (.npy, .csv or whitespace text)")
+    k.add_argument("--postures", type=int, default=8, help="z* draws, so postures, per target")
+    k.add_argument("--refine", action="store_true", help="Gauss-Newton on the simulator's dy/du from the "
+                   "VAE's postures (millimetres instead of centimetres)")
+    k.add_argument("--iterations", type=int, default=30, help="--refine: Gauss-Newton iterations at most")
+    k.add_argument("--spread", type=float, default=0.0,
+                   help="--refine: null-space step [MPa] that pushes the postures' mid-bodies apart")
+    k.add_argument("--backend", default="mujoco", choices=["auto", "mjx", "mujoco"])
+    k.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
+    k.add_argument("--seed", type=int, default=0, help="z* draws")
+    k.add_argument("--json", action="store_true", help="one JSON object on stdout (a list for several targets)")
+    k.set_defaults(func=_ik)
     sn = sub.add_parser("snapshot", help="pack a run folder into checked parts for another machine, or unpack one")
     snapshot.add_args(sn)
     sn.set_defaults(func=snapshot.run)

@@ -42,8 +42,8 @@ class ImplicitEquilibrium:
 
     ``settle(u [B, 40] MPa) -> (qpos [B, nq], converged [B])`` is a JAX function with IFT derivatives;
     ``nodes(qpos)`` / ``tip(qpos)`` map qpos to node positions [B, 40, 3] m and the task point [B, 3] m
-    (differentiable); ``tip_jacobian(qpos, u)`` gives dy/du [B, 3, 40] m/MPa directly (one stiffness solve a
-    sample, the same numbers as ``jax.jacfwd`` of ``tip(settle(u))``).
+    (differentiable); ``tip_jacobian(qpos, u)`` / ``node_jacobian(qpos, u)`` give dy/du [B, 3, 40] and dnodes/du [B, 40, 3, 40]
+    directly (one stiffness solve a sample, the same numbers as ``jax.jacfwd`` of ``tip(settle(u))``).
     """
 
     def __init__(self, settler):
@@ -60,7 +60,7 @@ class ImplicitEquilibrium:
                                   for i in range(geo.N_NODES)], np.int32)
         self.nq = m.nq
         self.settle = self._make_settle()
-        self._tip_jac = jax.jit(jax.vmap(self._tip_jacobian_one))
+        self._node_jac = jax.jit(jax.vmap(self._node_jacobian_one))
 
     # ------------------------------------------------------------------ pure pieces (float64 inside)
     def _nodes_one(self, statics, q):
@@ -86,12 +86,13 @@ class ImplicitEquilibrium:
             x0 = jnp.zeros(self.layout.nk, jnp.float64)
             return (jax.jacfwd(lambda x: self._integrate(q64, x))(x0) @ self.move(q, u)).astype(jnp.float32)
 
-    def _tip_jacobian_one(self, q, u):
+    def _node_jacobian_one(self, q, u):
+        """dnodes/du [40, 3, 40] m/MPa at the equilibrium q [nq] under u [40] (float64 inside)."""
         with jax.enable_x64(True):
             q64 = q.astype(jnp.float64)
             x0 = jnp.zeros(self.layout.nk, jnp.float64)
-            tip = lambda x: self._nodes_one(self.statics64, self._integrate(q64, x))[_TOP].mean(0)  # noqa: E731
-            return (jax.jacfwd(tip)(x0) @ self.move(q, u)).astype(jnp.float32)
+            nodes = lambda x: self._nodes_one(self.statics64, self._integrate(q64, x))  # noqa: E731
+            return jnp.einsum("nik,kc->nic", jax.jacfwd(nodes)(x0), self.move(q, u)).astype(jnp.float32)
 
     # ------------------------------------------------------------------ public functions
     def nodes(self, qpos: jax.Array) -> jax.Array:
@@ -105,9 +106,14 @@ class ImplicitEquilibrium:
         """Task point y [..., 3] m of qpos [..., nq] (differentiable)."""
         return self.nodes(qpos)[..., _TOP, :].mean(-2)
 
+    def node_jacobian(self, qpos, u) -> np.ndarray:
+        """dnodes/du [B, 40, 3, 40] m/MPa at equilibria qpos [B, nq] under u [B, 40] MPa (compiled, batched)."""
+        with jax.enable_x64(True):
+            return np.asarray(self._node_jac(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32)))
+
     def tip_jacobian(self, qpos, u) -> np.ndarray:
-        """dy/du [B, 3, 40] m/MPa at equilibria qpos [B, nq] under u [B, 40] MPa (compiled, batched)."""
-        return np.asarray(self._tip_jac(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32)))
+        """dy/du [B, 3, 40] m/MPa (the mean of the top nodes' rows of :meth:`node_jacobian`)."""
+        return self.node_jacobian(qpos, u)[:, _TOP].mean(1)
 
     def _primal(self):
         """(u [B, 40] float32) -> (qpos [B, nq] float32, converged [B]): the settler's own solve, traced

@@ -35,6 +35,9 @@ class MujocoSettler:
       max_iter: Newton iteration budget per sample.
     """
 
+    #: ``settle`` takes a start (``qpos0``), one a sample: refinement warm-starts from the last equilibrium
+    warm_starts = True
+
     def __init__(self, xml: str | None = None, nthread: int | None = None, tol: float = 1e-6,
                  max_iter: int = 60, max_step: float = 0.05):
         self.xml = xml or assets.model_xml()
@@ -168,15 +171,23 @@ class MujocoSettler:
         return bool(np.linalg.eigvalsh(self.tangent_stiffness(d, K))[0] > 0.0)
 
     def settle(self, u, clip: bool = False, qpos0: np.ndarray | None = None, return_qpos: bool = False):
-        """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium`."""
+        """Settle pressures u: [B, 40] MPa. Returns :class:`Equilibrium`.
+
+        qpos0: the start, [nq] for every sample or [B, nq] one a sample (a warm start from a nearby
+        equilibrium); default the reference pose.
+        """
         u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
-        q0 = self.qpos_ref if qpos0 is None else np.asarray(qpos0, float)
         B = u.shape[0]
+        q0 = self.qpos_ref if qpos0 is None else np.asarray(qpos0, float)
+        if q0.shape not in ((self.model.nq,), (B, self.model.nq)) or not np.all(np.isfinite(q0)):
+            raise ValueError(f"qpos0 must be finite, of shape [{self.model.nq}] or [{B}, {self.model.nq}]; "
+                             f"got shape {q0.shape}")
+        q0 = np.broadcast_to(q0, (B, self.model.nq))
         if self.nthread == 1 or B == 1:
-            outs = [self._solve_one(u[i], q0) for i in range(B)]
+            outs = [self._solve_one(u[i], q0[i]) for i in range(B)]
         else:
             with cf.ThreadPoolExecutor(self.nthread) as ex:
-                outs = list(ex.map(lambda i: self._solve_one(u[i], q0), range(B)))
+                outs = list(ex.map(lambda i: self._solve_one(u[i], q0[i]), range(B)))
         nodes = np.stack([o[0] for o in outs])
         eq = Equilibrium(
             tip=tip_of(nodes),

@@ -1,0 +1,263 @@
+"""Inverse kinematics refined through the differentiable equilibrium.
+
+The VAE's inverse (section V-B) gives K postures for a target, one for each z* drawn; each lands within a
+few centimetres of it, as accurate as the learned model. Refinement then closes the gap on the simulator
+itself: projected Gauss-Newton on |y(u) - y*|^2 inside the valve box, with the 3 x 40 tip Jacobian
+dy/du from the implicit function theorem (:class:`~tensegrax.sim.implicit.ImplicitEquilibrium`). The
+system is redundant (40 pressures, 3 task coordinates), so each step is the least-norm change of the
+pressures that removes the tip error to first order: a posture moves no more than the target asks and
+the K postures stay as different as the model made them. ``posture`` > 0 adds a pull towards the
+decoded pressures inside the Jacobian's null space (the tip does not feel it to first order).
+
+Each iteration settles every unfinished sample once (warm-started at its last equilibrium on the C
+backend), takes the Jacobians in fixed chunks (one compile) and accepts a step only where the tip error
+falls, halving it elsewhere. Pressures never leave the box: channels on a bound whose step points out are
+held, and the result is projected.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .sim.common import TOP_NODES
+from .sim.implicit import ImplicitEquilibrium
+
+_TOP = np.array(TOP_NODES)
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """iterations: Gauss-Newton iterations at most (0: the starts settled, unrefined); tol_mm: a sample is done below this tip error;
+    max_step: largest change of one pressure in one step [MPa]; damping: Levenberg term [m^2] of the 3 x 3
+    solve; halvings: step halvings tried where a step does not lower the error; posture: weight of the
+    null-space pull towards the starting pressures; spread: a null-space step [MPa] a sample that pushes the
+    mid-body nodes of a target's K postures apart (their repulsion, mapped to pressures by the node
+    Jacobian dnodes/du); both act only on samples already within tol_mm of their target and are accepted
+    only while the tip stays there, and either one makes every iteration run (0, 0: least-norm steps only,
+    a sample stops at tol_mm); chunk: samples per Jacobian call (one compiled shape)."""
+
+    iterations: int = 30
+    tol_mm: float = 0.05
+    max_step: float = 0.1
+    damping: float = 1e-10
+    halvings: int = 4
+    posture: float = 0.0
+    spread: float = 0.0
+    chunk: int = 64
+
+    def __post_init__(self):
+        for k, least in (("iterations", 0), ("halvings", 0), ("chunk", 1)):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+                raise ValueError(f"RefineConfig.{k} must be an integer >= {least}, got {v!r}")
+        for k in ("tol_mm", "max_step", "damping", "posture", "spread"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0) or (k == "max_step" and v == 0):
+                raise ValueError(f"RefineConfig.{k} must be a finite number >= 0 (max_step > 0), got {v!r}")
+
+
+@jax.jit
+def gn_step(J, e, u, lo, hi, pull, max_step, damping):
+    """Bounded least-norm Gauss-Newton step, batched: the new pressures [N, 40] MPa.
+
+    J: dy/du [N, 3, 40] m/MPa; e: y* - y [N, 3] m; u: current [N, 40]; lo, hi: box [40]; pull: a change of
+    posture [N, 40] MPa wanted on top, of which the step takes the part in the null space of J (the tip does
+    not feel it to first order). Channels on a bound whose step points out of the box are held (two
+    active-set passes); the step is capped to ``max_step`` per channel and projected on the box.
+    """
+    eye = jnp.eye(3, dtype=J.dtype)
+    free = jnp.ones_like(u)
+    for _ in range(2):
+        Jf = J * free[:, None, :]
+        A = jnp.einsum("nic,njc->nij", Jf, Jf) + damping * eye
+        d = jnp.einsum("nic,ni->nc", Jf, jnp.linalg.solve(A, e[..., None])[..., 0])
+        p = pull * free
+        d = d + p - jnp.einsum("nic,ni->nc", Jf, jnp.linalg.solve(A, jnp.einsum("nic,nc->ni", Jf, p)[..., None])[..., 0])
+        out = ((u <= lo + 1e-9) & (d < 0)) | ((u >= hi - 1e-9) & (d > 0))
+        free = free * (1.0 - out)
+    d = d * free
+    d = d * jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(d), axis=-1, keepdims=True), 1e-30))
+    return jnp.clip(u + d, lo, hi)
+
+
+def _settle(settler, u, q0=None):
+    """(tip [N, 3], converged [N], qpos [N, nq], nodes [N, 40, 3]); warm-started at q0 where the backend
+    takes a start (C MuJoCo)."""
+    if q0 is not None and getattr(settler, "warm_starts", False):
+        eq, q = settler.settle(u, return_qpos=True, qpos0=q0)
+    else:
+        eq, q = settler.settle(u, return_qpos=True)
+    return (np.asarray(eq.tip, float), np.asarray(eq.converged, bool), np.asarray(q, float),
+            np.asarray(eq.nodes, float))
+
+
+def _mid_body(nodes) -> np.ndarray:
+    """Indices of the nodes between 35 % and 65 % of the tower's height (mean over nodes [N, 40, 3])."""
+    z = np.asarray(nodes)[..., 2].reshape(-1, np.shape(nodes)[-2]).mean(0)
+    return np.flatnonzero((z > 0.35 * z.max()) & (z < 0.65 * z.max()))
+
+
+def _repulsion(nodes, mid, Jn, act, K: int) -> np.ndarray:
+    """Pressure directions [len(act), 40] (largest entry 1) that push each active posture's mid-body nodes
+    away from its target's other postures: sum over the others of the unit vectors between them, pulled
+    back through dnodes/du Jn [len(act), 40, 3, 40]."""
+    t, k = np.divmod(act, K)
+    x = nodes[:, :, mid].reshape(nodes.shape[0], K, -1)  # [T, K, 3M]
+    diff = x[t, k][:, None] - x[t]  # [A, K, 3M]
+    n = np.linalg.norm(diff, axis=-1, keepdims=True)
+    push = np.where(n > 0, diff / np.maximum(n, 1e-12), 0.0).sum(1)  # [A, 3M]
+    g = np.einsum("am,amc->ac", push, Jn[:, mid].reshape(len(act), -1, Jn.shape[-1]))
+    return g / np.maximum(np.abs(g).max(-1, keepdims=True), 1e-12)
+
+
+def _jacobians(ie: ImplicitEquilibrium, q, u, chunk: int) -> np.ndarray:
+    """dnodes/du [N, 40, 3, 40] in fixed chunks (the last padded), so the Jacobian compiles for one shape."""
+    n = len(u)
+    pad = -n % chunk
+    qp = np.concatenate([q, np.repeat(q[:1], pad, 0)])
+    up = np.concatenate([u, np.repeat(u[:1], pad, 0)])
+    return np.concatenate([ie.node_jacobian(qp[i:i + chunk], up[i:i + chunk]) for i in range(0, n + pad, chunk)])[:n]
+
+
+def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = RefineConfig(), progress=None,
+           mid=None) -> dict:
+    """Refine starting pressures u0 [T, K, 40] MPa towards targets [T, 3] m on ``ie``'s settler.
+
+    Returns u [T, K, 40], tip [T, K, 3], error_mm [T, K] (NaN where the posture does not settle), nodes
+    [T, K, 40, 3], settled [T, K], iterations [T, K] and the start's error_mm_start [T, K].
+    ``progress(it, n_done, n)`` is called after every iteration; ``mid``: the node indices whose spread
+    ``cfg.spread`` grows (default :func:`_mid_body` of the starts).
+    """
+    targets = np.asarray(targets, float)
+    u0 = np.asarray(u0, float)
+    T, K, n_u = u0.shape
+    if targets.shape != (T, 3) or not np.all(np.isfinite(targets)):
+        raise ValueError(f"targets must be finite, of shape [{T}, 3] (m); got {targets.shape}")
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    settler = ie.settler
+    u = np.clip(u0.reshape(T * K, n_u), lo, hi)
+    y_star = np.repeat(targets, K, axis=0)
+    tip, ok, q, nodes = _settle(settler, u)
+    err = np.where(ok, np.linalg.norm(tip - y_star, axis=1), np.inf)
+    err_start = err.copy()
+    its = np.zeros(T * K, int)
+    box = (jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
+    u_ref = u.copy()
+    mid = _mid_body(nodes) if mid is None else np.asarray(mid)
+    stuck = np.zeros(T * K, bool)  # no step lowered its error: left where it is
+    tol = 1e-3 * cfg.tol_mm
+    for it in range(cfg.iterations):
+        act = np.flatnonzero(ok & ~stuck & ((err >= tol) | (cfg.posture > 0) | (cfg.spread > 0)))
+        if progress is not None:
+            progress(it, T * K - len(act), T * K)
+        if not len(act):
+            break
+        Jn = _jacobians(ie, q[act], u[act], cfg.chunk)
+        pull = cfg.posture * (u_ref[act] - u[act])
+        if cfg.spread > 0:
+            pull = pull + cfg.spread * _repulsion(nodes.reshape(T, K, -1, 3), mid, Jn, act, K)
+        pull = np.where((err[act] < tol)[:, None], pull, 0.0)  # reaching the target comes first
+        full = np.asarray(gn_step(jnp.asarray(Jn[:, _TOP].mean(1)), jnp.asarray(y_star[act] - tip[act], jnp.float32),
+                                  jnp.asarray(u[act], jnp.float32), *box, jnp.asarray(pull, jnp.float32),
+                                  cfg.max_step, cfg.damping), float)
+        full = np.clip(full, lo, hi)
+        pending, frac = act, 1.0
+        for _ in range(cfg.halvings + 1):  # accept where the error falls; halve the rest
+            sel = np.searchsorted(act, pending)
+            trial = u[pending] + frac * (full[sel] - u[pending])
+            t_tip, t_ok, t_q, t_nodes = _settle(settler, trial, q[pending])
+            t_err = np.where(t_ok, np.linalg.norm(t_tip - y_star[pending], axis=1), np.inf)
+            good = t_err < np.maximum(err[pending], tol)  # the error falls, or stays within the tolerance
+            g = pending[good]
+            u[g], tip[g], q[g], nodes[g], err[g] = trial[good], t_tip[good], t_q[good], t_nodes[good], t_err[good]
+            its[g] += 1
+            pending, frac = pending[~good], 0.5 * frac
+            if not len(pending):
+                break
+        stuck[pending] = True
+    err_mm = np.where(np.isfinite(err), 1e3 * err, np.nan)
+    return {"u": u.reshape(T, K, n_u), "tip": tip.reshape(T, K, 3), "error_mm": err_mm.reshape(T, K),
+            "nodes": nodes.reshape(T, K, -1, 3), "settled": ok.reshape(T, K), "iterations": its.reshape(T, K),
+            "error_mm_start": np.where(np.isfinite(err_start), 1e3 * err_start, np.nan).reshape(T, K)}
+
+
+def posture_spread(nodes, mid) -> np.ndarray:
+    """Largest distance [mm] between two of a target's postures, averaged over the mid-body nodes ``mid``:
+    nodes [T, K, 40, 3] m -> [T]."""
+    x = np.asarray(nodes)[:, :, mid]  # [T, K, M, 3]
+    d = np.linalg.norm(x[:, :, None] - x[:, None], axis=-1).mean(-1)  # [T, K, K]
+    return 1e3 * d.max(axis=(1, 2))
+
+
+def best_first(res: dict) -> np.ndarray:
+    """Per target, the postures' order by tip error (settled first, NaN last): [T, K] indices."""
+    e = np.where(np.isnan(res["error_mm"]), np.inf, res["error_mm"])
+    return np.argsort(e, axis=1, kind="stable")
+
+
+# ------------------------------------------------------------------------------ a trained model from a run folder
+def load_model(run, which: str = "active"):
+    """(VAEConfig, params, u_data [N, 40]) of a run folder, the z* prior's data u_data included.
+
+    ``run``: a ``tensegrax reproduce`` folder (``which`` = "active": the model trained from scratch on D_T
+    in ``eval/``, "random": the one trained on D_0) or a ``tensegrax active-learn`` folder (its newest
+    online model and training set; ``which`` must be "active"). Raises ValueError naming what is missing.
+    """
+    import json
+    import pathlib
+
+    import orbax.checkpoint as ocp
+
+    from . import train, vae
+
+    if which not in ("active", "random"):
+        raise ValueError(f"model must be 'active' or 'random', got {which!r}")
+    run = pathlib.Path(run)
+    al = run / "active" if (run / "active" / "run.json").exists() else run
+    if not (al / "run.json").exists():
+        raise ValueError(f"{run} is not an active-learn or reproduce folder (no run.json)")
+    meta = json.loads((al / "run.json").read_text())
+    cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["preset"]["vae"].items()})
+    ev = run / "eval" / f"{which}_model"
+    if al != run and train.latest_step(ev) is not None:
+        name = "final.npz" if which == "active" else "initial.npz"
+        with np.load(al / name) as d:
+            u = d["u"][d["settled"] & np.isfinite(d["y"]).all(1)] if "settled" in d.files else d["u"]
+        params = train.restore_tree(ev, {"params": train.params_template(cfg)}, train.latest_step(ev))["params"]
+        return cfg, params, u
+    if which != "active":
+        raise ValueError(f"{run} has no trained random model (eval/random_model): run `tensegrax reproduce`")
+    step = train.latest_step(al / "ckpt")
+    if step is None:
+        raise ValueError(f"{run} has no model checkpoint yet (ckpt/ is empty)")
+    with ocp.CheckpointManager((al / "ckpt").absolute()) as mgr:
+        st = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    d = st["data"]
+    return cfg, st["params"], np.asarray(d["u"])[np.asarray(d["mask"]) > 0]
+
+
+def solve(run, targets, postures: int = 8, refine_cfg: RefineConfig | None = None, settler=None,
+          which: str = "active", seed: int = 0, progress=None) -> dict:
+    """Feedforward IK of ``run``'s model for targets [T, 3] m (``postures`` z* draws each), settled, and
+    refined when ``refine_cfg`` is given. Returns :func:`refine`'s dict (postures best first per target)."""
+    from . import evaluate, robot
+    from .sim import make_settler
+
+    targets = np.asarray(targets, float).reshape(-1, 3)
+    if not np.all(np.isfinite(targets)):
+        raise ValueError("targets must be finite (m)")
+    cfg, params, u_data = load_model(run, which)
+    settler = settler or make_settler("mujoco")
+    bounds = robot.paper_bounds()
+    inv = evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=int(postures))
+    import jax
+
+    u0 = np.clip(np.asarray(inv(targets, jax.random.PRNGKey(seed)), float), *bounds)
+    ie = ImplicitEquilibrium(settler)
+    res = refine(ie, targets, u0, bounds, refine_cfg or RefineConfig(iterations=0), progress)
+    order = best_first(res)
+    return {k: np.take_along_axis(v, order.reshape(order.shape + (1,) * (v.ndim - 2)), axis=1)
+            for k, v in res.items()}
