@@ -31,18 +31,18 @@ _TOP = np.array(TOP_NODES)
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
     """iterations: Gauss-Newton iterations at most (0: the starts settled, unrefined); tol_mm: a sample is done below this tip error;
-    max_step: largest change of one pressure in one step [MPa]; damping: Levenberg term [m^2] of the 3 x 3
-    solve; halvings: step halvings tried where a step does not lower the error; posture: weight of the
+    max_step: largest change of one pressure in one step [MPa]; damping: Levenberg term of the 3 x 3
+    solve, relative to the mean eigenvalue of J J^T (it tames the direction the tip can hardly move in); halvings: step halvings tried where a step does not lower the error; posture: weight of the
     null-space pull towards the starting pressures; spread: a null-space step [MPa] a sample that pushes the
     mid-body nodes of a target's K postures apart (their repulsion, mapped to pressures by the node
     Jacobian dnodes/du); both act only on samples already within tol_mm of their target and are accepted
-    only while the tip stays there, and either one makes every iteration run (0, 0: least-norm steps only,
+    only while the tip stays within 10 x tol_mm of it, and either one makes every iteration run (0, 0: least-norm steps only,
     a sample stops at tol_mm); chunk: samples per Jacobian call (one compiled shape)."""
 
     iterations: int = 30
     tol_mm: float = 0.05
     max_step: float = 0.1
-    damping: float = 1e-10
+    damping: float = 1e-3
     halvings: int = 4
     posture: float = 0.0
     spread: float = 0.0
@@ -69,16 +69,21 @@ def gn_step(J, e, u, lo, hi, pull, max_step, damping):
     active-set passes); the step is capped to ``max_step`` per channel and projected on the box.
     """
     eye = jnp.eye(3, dtype=J.dtype)
-    free = jnp.ones_like(u)
-    for _ in range(2):
+    lo_hit, hi_hit = u <= lo + 1e-9, u >= hi - 1e-9
+
+    def solve(free):
         Jf = J * free[:, None, :]
-        A = jnp.einsum("nic,njc->nij", Jf, Jf) + damping * eye
-        d = jnp.einsum("nic,ni->nc", Jf, jnp.linalg.solve(A, e[..., None])[..., 0])
+        A = jnp.einsum("nic,njc->nij", Jf, Jf)
+        A = A + damping * jnp.trace(A, axis1=-2, axis2=-1)[:, None, None] / 3.0 * eye  # Levenberg, relative
+        back = lambda r: jnp.einsum("nic,ni->nc", Jf, jnp.linalg.solve(A, r[..., None])[..., 0])  # noqa: E731
         p = pull * free
-        d = d + p - jnp.einsum("nic,ni->nc", Jf, jnp.linalg.solve(A, jnp.einsum("nic,nc->ni", Jf, p)[..., None])[..., 0])
-        out = ((u <= lo + 1e-9) & (d < 0)) | ((u >= hi - 1e-9) & (d > 0))
-        free = free * (1.0 - out)
-    d = d * free
+        return back(e) + p - back(jnp.einsum("nic,nc->ni", Jf, p))
+
+    free = jnp.ones_like(u)
+    d = solve(free)
+    for _ in range(2):  # hold the channels on a bound that the step pushes out, and solve again without them
+        free = free * (1.0 - ((lo_hit & (d < 0)) | (hi_hit & (d > 0))))
+        d = solve(free)
     d = d * jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(d), axis=-1, keepdims=True), 1e-30))
     return jnp.clip(u + d, lo, hi)
 
@@ -170,7 +175,8 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
             trial = u[pending] + frac * (full[sel] - u[pending])
             t_tip, t_ok, t_q, t_nodes = _settle(settler, trial, q[pending])
             t_err = np.where(t_ok, np.linalg.norm(t_tip - y_star[pending], axis=1), np.inf)
-            good = t_err < np.maximum(err[pending], tol)  # the error falls, or stays within the tolerance
+            # the error falls, or a sample on its target (posture terms) stays within 10 x the tolerance
+            good = t_err < np.maximum(err[pending], np.where(err[pending] < tol, 10 * tol, 0.0))
             g = pending[good]
             u[g], tip[g], q[g], nodes[g], err[g] = trial[good], t_tip[good], t_q[good], t_nodes[good], t_err[good]
             its[g] += 1

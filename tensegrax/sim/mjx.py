@@ -43,7 +43,9 @@ with the cable stiffness) because the sway modes are ~10^5 times softer than the
 """
 from __future__ import annotations
 
+import contextlib
 import functools
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -62,7 +64,8 @@ try:  # jax >= 0.7
 except AttributeError:  # pragma: no cover - older jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
-from mujoco import mjx
+with contextlib.redirect_stdout(sys.stderr):  # mujoco-mjx prints "Failed to import warp" on stdout
+    from mujoco import mjx
 from mujoco.mjx._src import collision_driver as _collision_driver
 from mujoco.mjx._src import constraint as _constraint
 from mujoco.mjx._src import inverse as _inverse

@@ -1,0 +1,59 @@
+"""Refined IK time: T targets x K postures from a run's model, C MuJoCo settle (table + JSON).
+
+    python scripts/bench_ik.py --model runs/reproduce [--targets 100] [--postures 8] [--backend mujoco]
+"""
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from tensegrax import evaluate, ik, robot  # noqa: E402
+from tensegrax import geometry as geo  # noqa: E402
+from tensegrax.benchmeta import run_meta  # noqa: E402
+from tensegrax.sim import make_settler  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--targets", type=int, default=100)
+    ap.add_argument("--postures", type=int, default=8)
+    ap.add_argument("--backend", default="mujoco")
+    ap.add_argument("--out", default="results/bench/bench_ik.json")
+    a = ap.parse_args()
+    s = make_settler(a.backend)
+    lo, hi = robot.paper_bounds()
+    rng = np.random.default_rng(0)
+    mid = s.settle(0.5 * (lo + hi)[None])
+    az = evaluate.cylinder_azimuths(mid.nodes[0], geo.build_topology().cylinders)
+    n_b = a.targets // 3
+    u = np.vstack([robot.sample_uniform(rng, a.targets - n_b),
+                   evaluate.coordinated_pressures(rng.uniform(0, 2 * np.pi, n_b), rng.uniform(0.3, 1.0, n_b), (lo, hi), az)])
+    eq = s.settle(u)
+    targets = eq.tip[eq.converged]
+    rows = []
+    for refine in (False, True):  # the first call of each compiles; timed on a second call
+        rc = ik.RefineConfig() if refine else None
+        ik.solve(a.model, targets[:2], a.postures, rc, settler=s)
+        t0 = time.perf_counter()
+        res = ik.solve(a.model, targets, a.postures, rc, settler=s)
+        dt = time.perf_counter() - t0
+        e = res["error_mm"]
+        rows.append({"refine": refine, "targets": int(len(targets)), "postures": a.postures, "seconds": round(dt, 2),
+                     "best_error_mm_median": float(np.nanmedian(e[:, 0])), "best_error_mm_max": float(np.nanmax(e[:, 0])),
+                     "targets_within_1mm": float(np.mean(e[:, 0] < 1.0)), "postures_within_1mm": float(np.mean(e < 1.0))})
+    print(f"{'refine':>7} {'targets':>7} {'K':>3} {'s':>7} {'best med mm':>11} {'best max mm':>11} {'tgt<1mm':>8} {'post<1mm':>8}")
+    for r in rows:
+        print(f"{str(r['refine']):>7} {r['targets']:>7} {r['postures']:>3} {r['seconds']:>7.2f} {r['best_error_mm_median']:>11.3f} "
+              f"{r['best_error_mm_max']:>11.3f} {r['targets_within_1mm']:>8.3f} {r['postures_within_1mm']:>8.3f}")
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"bench": "ik", "model": a.model, "backend": a.backend, "rows": rows, "meta": run_meta()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

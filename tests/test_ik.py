@@ -1,0 +1,140 @@
+"""Refined inverse kinematics: from the small preset's model to the simulator's tips within a millimetre."""
+import json
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tensegrax import cli, evaluate, ik, robot
+from tensegrax import geometry as geo
+from tensegrax.sim.implicit import ImplicitEquilibrium
+from tensegrax.sim.mujoco_c import MujocoSettler
+
+LO, HI = robot.paper_bounds()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """The small preset's model 0 (600 random equilibria, 100 epochs): an active-learn folder of no rounds."""
+    out = tmp_path_factory.mktemp("ik") / "al"
+    assert cli.main(["active-learn", "--preset", "small", "--rounds", "0", "--backend", "mujoco", "--quiet",
+                     "--out", str(out)]) == 0
+    return out
+
+
+def _reachable(settler, n_random: int, n_bend: int, seed: int = 0):
+    """Tips of settled random inputs and of coordinated bends (evaluate's reference-set kinds)."""
+    rng = np.random.default_rng(seed)
+    mid = settler.settle(0.5 * (LO + HI)[None])
+    az = evaluate.cylinder_azimuths(mid.nodes[0], geo.build_topology().cylinders)
+    u = np.vstack([robot.sample_uniform(rng, n_random) if n_random else np.zeros((0, 40)),
+                   evaluate.coordinated_pressures(rng.uniform(0, 2 * np.pi, n_bend), rng.uniform(0.3, 1.0, n_bend),
+                                                  (LO, HI), az)])
+    eq = settler.settle(u)
+    return eq.tip[eq.converged]
+
+
+@pytest.mark.slow
+def test_refined_ik_reaches_reachable_targets_within_a_millimetre(run):
+    s = MujocoSettler(nthread=2)
+    targets = _reachable(s, 35, 15)
+    cfg, params, u_data = ik.load_model(run)
+    import jax
+
+    u0 = np.asarray(evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=4)(targets, jax.random.PRNGKey(0)))
+    res = ik.refine(ImplicitEquilibrium(s), targets, u0, (LO, HI))
+    assert np.nanmedian(res["error_mm_start"]) > 10  # the VAE alone is centimetres off
+    best = np.nanmin(res["error_mm"], axis=1)
+    assert np.mean(best < 1.0) >= 0.99, np.sort(best)[-5:]
+    assert np.all((res["u"] >= LO - 1e-9) & (res["u"] <= HI + 1e-9))  # inside the valve box
+    # the reported tips are the simulator's: re-settling the returned pressures gives them back
+    eq = s.settle(res["u"][:, 0])
+    np.testing.assert_allclose(eq.tip, res["tip"][:, 0], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_refined_postures_differ_at_the_same_tip(run):
+    """Fig. 6's claim made exact: several postures, mid-bodies >= 20 mm apart, tips within 1 mm."""
+    s = MujocoSettler(nthread=2)
+    targets = _reachable(s, 0, 3, seed=1)
+    cfg, params, u_data = ik.load_model(run)
+    import jax
+
+    u0 = np.asarray(evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=8)(targets, jax.random.PRNGKey(1)))
+    res = ik.refine(ImplicitEquilibrium(s), targets, u0, (LO, HI), ik.RefineConfig(spread=0.05, iterations=25))
+    mid = ik._mid_body(res["nodes"])
+    spreads = []
+    for t in range(len(targets)):
+        good = res["error_mm"][t] <= 1.0
+        assert good.sum() >= 2
+        spreads.append(ik.posture_spread(res["nodes"][t:t + 1, good], mid)[0])
+    assert sum(x >= 20.0 for x in spreads) >= 2, spreads  # measured 19, 62 and 48 mm (three bends)
+
+
+def test_gn_step_stays_in_the_box_and_lowers_the_linear_error():
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(64, 3, 40)) * 0.05
+    u = rng.uniform(LO, HI, size=(64, 40))
+    u[:8, :10] = LO[:10]  # some channels on a bound
+    e = rng.normal(size=(64, 3)) * 0.01
+    new = np.asarray(ik.gn_step(jnp.asarray(J, jnp.float32), jnp.asarray(e, jnp.float32), jnp.asarray(u, jnp.float32),
+                                jnp.asarray(LO, jnp.float32), jnp.asarray(HI, jnp.float32), jnp.zeros((64, 40)),
+                                0.1, 1e-3))
+    assert np.all((new >= LO - 1e-6) & (new <= HI + 1e-6))
+    lin = np.linalg.norm(e - np.einsum("nic,nc->ni", J, new - u), axis=1)
+    assert np.all(lin < np.linalg.norm(e, axis=1))
+
+
+@pytest.mark.parametrize("bad", [dict(iterations=-1), dict(chunk=0), dict(tol_mm=float("nan")), dict(max_step=0.0),
+                                 dict(spread=-1.0), dict(iterations=2.5), dict(halvings=True)])
+def test_refine_config_refuses_bad_values(bad):
+    with pytest.raises(ValueError, match="RefineConfig"):
+        ik.RefineConfig(**bad)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "tensegrax.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--model", "/nonexistent/run", "--target", "0", "0", "1"], "not an active-learn or reproduce folder"),
+    (["--model", ".", "--target", "0", "0", "nan"], "finite"),
+    (["--model", "."], "one of --target"),
+    (["--model", ".", "--targets", "/nonexistent.csv"], "no such file"),
+    (["--model", ".", "--target", "0", "0", "1", "--postures", "0"], "--postures"),
+])
+def test_ik_cli_refuses_bad_input_in_one_line(tmp_path, args, msg):
+    r = _cli("ik", *args)
+    assert r.returncode != 0
+    assert msg in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_ik_cli_refuses_a_file_of_the_wrong_shape(tmp_path):
+    f = tmp_path / "t.csv"
+    f.write_text("0.1,0.2\n0.3,0.4\n")
+    before = f.read_bytes()
+    r = _cli("ik", "--model", str(tmp_path), "--targets", str(f))
+    assert r.returncode != 0 and "three coordinates" in r.stderr and "Traceback" not in r.stderr
+    assert f.read_bytes() == before
+
+
+@pytest.mark.slow
+def test_ik_cli_json_gives_refined_solutions_best_first(run, tmp_path):
+    s = MujocoSettler(nthread=2)
+    targets = _reachable(s, 2, 0, seed=2)
+    f = tmp_path / "targets.txt"
+    np.savetxt(f, targets)
+    r = _cli("ik", "--model", str(run), "--targets", str(f), "--postures", "3", "--refine", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert len(out) == 2
+    for o, t in zip(out, targets):
+        np.testing.assert_allclose(o["target"], t)
+        errs = [x["error_mm"] for x in o["solutions"]]
+        assert len(errs) == 3 and errs == sorted(errs) and errs[0] < 1.0
+        best = o["solutions"][0]
+        assert len(best["u"]) == 40
+        assert np.linalg.norm(np.array(best["tip"]) - t) * 1e3 == pytest.approx(best["error_mm"], abs=1e-2)
