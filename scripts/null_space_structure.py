@@ -1,6 +1,6 @@
 """Active z units at gamma = 1 vs the shape of the null space, on a linear robot whose null space is known.
 
-Why the paper-preset models have 0 active units at gamma = 1 (README, "Null space and gamma"): for a
+Why the paper-preset models have 0 active units at gamma = 1 (docs/learning.md, "Null space and gamma"): for a
 Gaussian-decoder VAE near the linear regime, encoding a null direction of spread s against a residual
 noise floor n gains 0.5 log(s^2 / n^2) nats of reconstruction and costs gamma x a KL of the same size,
 so at gamma = 1 a unit pays only for directions that stand out above the others; an isotropic null

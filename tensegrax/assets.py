@@ -63,7 +63,7 @@ def with_strut_contact(xml: str, timeconst: float = 0.002) -> str:
     """The model with strut-strut contact: the 20 strut capsules collide with each other (not with the
     floor), frictionless (condim 1), as stiff soft contacts (solref ``timeconst`` s, critically damped).
 
-    The committed asset has no contact (README, "Strut clearance"); this variant measures what contact
+    The committed asset has no contact (docs/model.md, "Strut clearance"); this variant measures what contact
     changes. The C MuJoCo settle includes it through ``mj_inverse``, the MJX settle through MJX's collision
     and inverse constraint forces (and its closed-form Jacobian through the same contact law).
     """

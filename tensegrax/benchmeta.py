@@ -15,8 +15,11 @@ def run_meta() -> dict:
     commit = os.environ.get("TENSEGRAX_COMMIT", "")
     try:
         if not commit:
-            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-            if commit and subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+            # the project's own tree (the package's folder), not whatever checkout the process runs in
+            here = os.path.dirname(os.path.abspath(__file__))
+            commit = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True).stdout.strip()
+            if commit and subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
                                          capture_output=True, text=True).stdout.strip():
                 commit += "+dirty"
     except OSError:

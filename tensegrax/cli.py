@@ -158,7 +158,7 @@ def _add_robot_args(p):
     p.add_argument("--robot", default="sim", choices=["sim", "hardware"])
     p.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"], help="simulator backend")
     p.add_argument("--strut-contact", action="store_true",
-                   help="sim: struts collide with each other (README, 'Strut clearance')")
+                   help="sim: struts collide with each other (docs/model.md, 'Strut clearance')")
     p.add_argument("--hw-config", default=None, help="hardware TOML (default: the packaged default.toml)")
     p.add_argument("--arm", action="store_true", help="hardware: allow sending commands (nothing is sent without it)")
     p.add_argument("--domain", type=int, default=None, help="DDS domain (default: config, then ROS_DOMAIN_ID)")

@@ -61,7 +61,7 @@ class TowerParams:
     # Lumped axial stiffness of a cylinder about its reference length [N/m]: the sealed-chamber air
     # spring (n p A^2 / V ~ 1.9 kN/m for the 16 mm bore with 1.5 m of tubing) that the pressure
     # regulator only corrects slowly. Without it the tower's sway mode is unstable under gravity
-    # (see README, "Stability"); set 0 to recover pure constant-force cylinders.
+    # (see docs/model.md, "Stability"); set 0 to recover pure constant-force cylinders.
     cylinder_stiffness: float = 2000.0
     strut_radius: float = 0.006
     # Design target of the form-finding (regulariser only).

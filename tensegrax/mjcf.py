@@ -1,6 +1,6 @@
 """Geometry -> MJCF text. Deterministic: the same parameters give byte-identical XML.
 
-Model layout (see README "Model"):
+Model layout (see docs/model.md):
 * ``strut00..strut19`` bodies; sites ``n00..n39`` at the strut ends (site ``nXX`` is node ``XX``).
   Base struts 0..3 hang on a radial slide joint (carriage body ``slider0..3``) and a ball joint at
   their lower end; struts 4..19 move freely (three slide joints + a ball joint, so translation and

@@ -639,11 +639,11 @@ def _report(r: dict) -> str:
               + (", [coverage round by round](fig_rounds.png)" if "rounds" in r["figures"] else "") + ". "
               "All numbers: `results.json`.", "",
               ("The struts collide (--strut-contact): a negative clearance is the small overlap of MuJoCo's soft "
-               "contact where two struts press on each other (README, \"Strut clearance\")."
+               "contact where two struts press on each other (docs/model.md, \"Strut clearance\")."
                if r.get("strut_contact", "strut-contact" in str(r.get("robot", ""))) else  # older results: by name
                "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
                "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
-               "other (README, \"Strut clearance\")."), ""]
+               "other (docs/model.md, \"Strut clearance\")."), ""]
     if "over_seeds" in a and "over_seeds" in b:
         n = a["over_seeds"]["n"]
         lines += [f"Over {n} training seeds (the same data, IK targets and z* draws; seed 0 is the table above): "

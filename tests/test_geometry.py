@@ -44,7 +44,7 @@ def test_reference_is_prestress_stable(params, topo, formfound):
 
 
 def test_pure_constant_force_cylinders_would_sway(params, topo, formfound):
-    """Documents why the cylinders carry a lumped air stiffness (README, Stability)."""
+    """Documents why the cylinders carry a lumped air stiffness (docs/model.md, Stability)."""
     import dataclasses
 
     p0 = dataclasses.replace(params, cylinder_stiffness=0.0)

@@ -42,7 +42,7 @@ def test_segment_distance_is_exact():
 
 def test_struts_clear_each_other_at_mid_pressure(settler, random_batch):
     """The design pose keeps every non-adjacent strut pair apart; random inputs mostly do (the model has no
-    strut contact, so the clearance is reported, not enforced: README, "Strut clearance")."""
+    strut contact, so the clearance is reported, not enforced: docs/model.md, "Strut clearance")."""
     lo, hi = robot.paper_bounds()
     eq = settler.settle((lo + hi) / 2)
     nd = eq.nodes[0]

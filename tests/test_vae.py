@@ -196,7 +196,7 @@ def test_checkpoint_roundtrip(toy_model, tmp_path):
 
 
 def test_gamma_one_uses_z_only_for_null_directions_that_stand_out():
-    """The README's explanation of 0 active units on uniform random pressures, on a linear robot
+    """docs/learning.md's explanation of 0 active units on uniform random pressures, on a linear robot
     (toy.linear_robot): at gamma = 1 an isotropic null space leaves every z unit inactive, while
     `strong` directions above a floor shrunk by `weak` get exactly `strong` active units, each with a
     KL near |log weak| nats (encoding a direction gains 0.5 log of its variance ratio to the floor)."""

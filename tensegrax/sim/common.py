@@ -6,7 +6,7 @@ from flax import struct
 
 from .. import geometry as geo
 
-#: Node sites of the top ring; the task-space point y is their centroid (see README).
+#: Node sites of the top ring; the task-space point y is their centroid (see docs/model.md, "Task space").
 TOP_NODES = tuple(range(36, 40))
 
 

@@ -9,7 +9,7 @@ settle works with, here the forward-mode Jacobian of the closed-form rest force
 the cylinders' soft end stops and, in a model with contact, the frictionless strut contacts).
 
 Why float64: the tower's sway modes are ~10^5 times softer than its cables, and in float32 the closed form's
-softest eigenvalue comes out 10 % off (README, docs/settle.md), which is where the tip's sensitivity lives.
+softest eigenvalue comes out 10 % off (docs/model.md, "MJX settle"), which is where the tip's sensitivity lives.
 So K and dr/du are built and solved in float64 (``jax.enable_x64`` around the trace, on CPU and GPU alike);
 the settle itself and everything around it stay float32.
 
