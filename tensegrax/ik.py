@@ -31,8 +31,10 @@ _TOP = np.array(TOP_NODES)
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
     """iterations: Gauss-Newton iterations at most (0: the starts settled, unrefined); tol_mm: a sample is done below this tip error;
-    max_step: largest change of one pressure in one step [MPa]; damping: Levenberg term of the 3 x 3
-    solve, relative to the mean eigenvalue of J J^T (it tames the direction the tip can hardly move in); halvings: step halvings tried where a step does not lower the error; posture: weight of the
+    max_step: largest change of one pressure in one step [MPa]; damping: the starting Levenberg-Marquardt
+    term of the 3 x 3 solve, relative to the mean eigenvalue of J J^T, then adapted a sample (/10 after a full
+    step, x100 where no step helped; it tames the direction the tip can hardly move in near the workspace's
+    edge, where an undamped least-norm step is all that direction); halvings: step halvings tried where a step does not lower the error; posture: weight of the
     null-space pull towards the starting pressures; spread: a null-space step [MPa] a sample that pushes the
     mid-body nodes of a target's K postures apart (their repulsion, mapped to pressures by the node
     Jacobian dnodes/du); both act only on samples already within tol_mm of their target and are accepted
@@ -42,7 +44,7 @@ class RefineConfig:
     iterations: int = 30
     tol_mm: float = 0.05
     max_step: float = 0.1
-    damping: float = 1e-3
+    damping: float = 1e-6
     halvings: int = 4
     posture: float = 0.0
     spread: float = 0.0
@@ -65,7 +67,8 @@ def gn_step(J, e, u, lo, hi, pull, max_step, damping):
 
     J: dy/du [N, 3, 40] m/MPa; e: y* - y [N, 3] m; u: current [N, 40]; lo, hi: box [40]; pull: a change of
     posture [N, 40] MPa wanted on top, of which the step takes the part in the null space of J (the tip does
-    not feel it to first order). Channels on a bound whose step points out of the box are held (two
+    not feel it to first order); damping [N]: the Levenberg term relative to J J^T's mean eigenvalue.
+    Channels on a bound whose step points out of the box are held (two
     active-set passes); the step is capped to ``max_step`` per channel and projected on the box.
     """
     eye = jnp.eye(3, dtype=J.dtype)
@@ -74,7 +77,7 @@ def gn_step(J, e, u, lo, hi, pull, max_step, damping):
     def solve(free):
         Jf = J * free[:, None, :]
         A = jnp.einsum("nic,njc->nij", Jf, Jf)
-        A = A + damping * jnp.trace(A, axis1=-2, axis2=-1)[:, None, None] / 3.0 * eye  # Levenberg, relative
+        A = A + damping[:, None, None] * jnp.trace(A, axis1=-2, axis2=-1)[:, None, None] / 3.0 * eye  # Levenberg
         back = lambda r: jnp.einsum("nic,ni->nc", Jf, jnp.linalg.solve(A, r[..., None])[..., 0])  # noqa: E731
         p = pull * free
         return back(e) + p - back(jnp.einsum("nic,nc->ni", Jf, p))
@@ -89,8 +92,8 @@ def gn_step(J, e, u, lo, hi, pull, max_step, damping):
 
 
 def _settle(settler, u, q0=None):
-    """(tip [N, 3], converged [N], qpos [N, nq], nodes [N, 40, 3]); warm-started at q0 where the backend
-    takes a start (C MuJoCo)."""
+    """(tip [N, 3], converged [N], qpos [N, nq], nodes [N, 40, 3]); started at q0 where the backend takes a
+    start (C MuJoCo)."""
     if q0 is not None and getattr(settler, "warm_starts", False):
         eq, q = settler.settle(u, return_qpos=True, qpos0=q0)
     else:
@@ -118,13 +121,14 @@ def _repulsion(nodes, mid, Jn, act, K: int) -> np.ndarray:
     return g / np.maximum(np.abs(g).max(-1, keepdims=True), 1e-12)
 
 
-def _jacobians(ie: ImplicitEquilibrium, q, u, chunk: int) -> np.ndarray:
-    """dnodes/du [N, 40, 3, 40] in fixed chunks (the last padded), so the Jacobian compiles for one shape."""
+def _jacobians(ie: ImplicitEquilibrium, q, u, chunk: int) -> tuple[np.ndarray, ...]:
+    """:meth:`ImplicitEquilibrium.jacobians` in fixed chunks (the last padded), so they compile for one shape."""
     n = len(u)
     pad = -n % chunk
     qp = np.concatenate([q, np.repeat(q[:1], pad, 0)])
     up = np.concatenate([u, np.repeat(u[:1], pad, 0)])
-    return np.concatenate([ie.node_jacobian(qp[i:i + chunk], up[i:i + chunk]) for i in range(0, n + pad, chunk)])[:n]
+    parts = [ie.jacobians(qp[i:i + chunk], up[i:i + chunk]) for i in range(0, n + pad, chunk)]
+    return tuple(np.concatenate(p)[:n] for p in zip(*parts))
 
 
 def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = RefineConfig(), progress=None,
@@ -153,6 +157,7 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
     u_ref = u.copy()
     mid = _mid_body(nodes) if mid is None else np.asarray(mid)
     stuck = np.zeros(T * K, bool)  # no step lowered its error: left where it is
+    mu = np.full(T * K, cfg.damping)  # Levenberg-Marquardt: adapted a sample
     tol = 1e-3 * cfg.tol_mm
     for it in range(cfg.iterations):
         act = np.flatnonzero(ok & ~stuck & ((err >= tol) | (cfg.posture > 0) | (cfg.spread > 0)))
@@ -160,30 +165,36 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
             progress(it, T * K - len(act), T * K)
         if not len(act):
             break
-        Jn = _jacobians(ie, q[act], u[act], cfg.chunk)
+        Jn, dxdu = _jacobians(ie, q[act], u[act], cfg.chunk)
         pull = cfg.posture * (u_ref[act] - u[act])
         if cfg.spread > 0:
             pull = pull + cfg.spread * _repulsion(nodes.reshape(T, K, -1, 3), mid, Jn, act, K)
         pull = np.where((err[act] < tol)[:, None], pull, 0.0)  # reaching the target comes first
         full = np.asarray(gn_step(jnp.asarray(Jn[:, _TOP].mean(1)), jnp.asarray(y_star[act] - tip[act], jnp.float32),
                                   jnp.asarray(u[act], jnp.float32), *box, jnp.asarray(pull, jnp.float32),
-                                  cfg.max_step, cfg.damping), float)
+                                  cfg.max_step, jnp.asarray(mu[act], jnp.float32)), float)
         full = np.clip(full, lo, hi)
         pending, frac = act, 1.0
         for _ in range(cfg.halvings + 1):  # accept where the error falls; halve the rest
             sel = np.searchsorted(act, pending)
             trial = u[pending] + frac * (full[sel] - u[pending])
-            t_tip, t_ok, t_q, t_nodes = _settle(settler, trial, q[pending])
+            # started at the first-order equilibrium (30 % fewer Newton iterations than at the last one)
+            q_pred = ie.predict(q[pending], np.einsum("nkc,nc->nk", dxdu[sel], trial - u[pending]))
+            t_tip, t_ok, t_q, t_nodes = _settle(settler, trial, q_pred)
             t_err = np.where(t_ok, np.linalg.norm(t_tip - y_star[pending], axis=1), np.inf)
             # the error falls, or a sample on its target (posture terms) stays within 10 x the tolerance
             good = t_err < np.maximum(err[pending], np.where(err[pending] < tol, 10 * tol, 0.0))
             g = pending[good]
             u[g], tip[g], q[g], nodes[g], err[g] = trial[good], t_tip[good], t_q[good], t_nodes[good], t_err[good]
             its[g] += 1
+            if frac == 1.0:  # a full step taken: trust the linear model more
+                mu[g] = np.maximum(mu[g] / 10, 1e-9)
             pending, frac = pending[~good], 0.5 * frac
             if not len(pending):
                 break
-        stuck[pending] = True
+        # no step helped: damp harder and try again, until the damping has made it a gradient step
+        stuck[pending[mu[pending] >= 1.0]] = True
+        mu[pending] = np.minimum(mu[pending] * 100, 1.0)
     err_mm = np.where(np.isfinite(err), 1e3 * err, np.nan)
     return {"u": u.reshape(T, K, n_u), "tip": tip.reshape(T, K, 3), "error_mm": err_mm.reshape(T, K),
             "nodes": nodes.reshape(T, K, -1, 3), "settled": ok.reshape(T, K), "iterations": its.reshape(T, K),

@@ -81,7 +81,7 @@ def test_gn_step_stays_in_the_box_and_lowers_the_linear_error():
     e = rng.normal(size=(64, 3)) * 0.01
     new = np.asarray(ik.gn_step(jnp.asarray(J, jnp.float32), jnp.asarray(e, jnp.float32), jnp.asarray(u, jnp.float32),
                                 jnp.asarray(LO, jnp.float32), jnp.asarray(HI, jnp.float32), jnp.zeros((64, 40)),
-                                0.1, 1e-3))
+                                0.1, jnp.full(64, 1e-6)))
     assert np.all((new >= LO - 1e-6) & (new <= HI + 1e-6))
     lin = np.linalg.norm(e - np.einsum("nic,nc->ni", J, new - u), axis=1)
     assert np.all(lin < np.linalg.norm(e, axis=1))

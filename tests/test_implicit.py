@@ -98,6 +98,6 @@ def test_tip_jacobian_compiles_once():
     u = robot.sample_uniform(np.random.default_rng(5), 6)
     _, q = s.settle(u, return_qpos=True)
     ie.tip_jacobian(q[:3], u[:3])
-    n = ie._node_jac._cache_size()
+    n = ie._jac._cache_size()
     ie.tip_jacobian(q[3:], u[3:])
-    assert ie._node_jac._cache_size() == n == 1
+    assert ie._jac._cache_size() == n == 1

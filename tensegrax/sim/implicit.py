@@ -60,23 +60,34 @@ class ImplicitEquilibrium:
                                   for i in range(geo.N_NODES)], np.int32)
         self.nq = m.nq
         self.settle = self._make_settle()
-        self._node_jac = jax.jit(jax.vmap(self._node_jacobian_one))
+        self._jac = jax.jit(jax.vmap(self._jacobians_one))
+        self._move = jax.jit(jax.vmap(self._integrate))
 
     # ------------------------------------------------------------------ pure pieces (float64 inside)
     def _nodes_one(self, statics, q):
         return statics.sites(q)[self.site_ids]
 
+    def _stiffness(self, q, u):
+        """(K [nk, nk], dr/du [nk, 40]) at qpos q [nq] under u [40], float64 (call inside ``enable_x64``).
+
+        K by one forward-mode pass a colour of the structural sparsity (``_Layout``), then scattered."""
+        L = self.layout
+        q, u = q.astype(jnp.float64), u.astype(jnp.float64)
+        res = self.statics64.residual
+        f = lambda x: res(self._integrate(q, x), u)  # noqa: E731
+        x0 = jnp.zeros(L.nk, jnp.float64)
+        JS = jax.vmap(lambda v: jax.jvp(f, (x0,), (v,))[1])(jnp.asarray(L.seeds.T, jnp.float64))
+        K = jnp.where(L.pattern, JS[L.color].T, 0.0)
+        # r is affine in the clamped pressures, so dr/du is the slope inside the control range: taken at
+        # its middle, a channel on a bound gets the slope into the box (the clamp's own derivative is
+        # 1/2 there, jnp.clip's convention at a tie), and the box is the caller's to keep
+        R = jax.jacfwd(lambda v: res(q, v))(self.statics64.ctrl_mid)
+        return K, R
+
     def move(self, q: jax.Array, u: jax.Array) -> jax.Array:
         """dx/du [nk, 40] at the equilibrium qpos q [nq] under u [40]: -K^-1 dr/du, in float64."""
         with jax.enable_x64(True):
-            q, u = q.astype(jnp.float64), u.astype(jnp.float64)
-            res = self.statics64.residual
-            x0 = jnp.zeros(self.layout.nk, jnp.float64)
-            K = jax.jacfwd(lambda x: res(self._integrate(q, x), u))(x0)
-            # r is affine in the clamped pressures, so dr/du is the slope inside the control range: taken at
-            # its middle, a channel on a bound gets the slope into the box (the clamp's own derivative is
-            # 1/2 there, jnp.clip's convention at a tie), and the box is the caller's to keep
-            R = jax.jacfwd(lambda v: res(q, v))(self.statics64.ctrl_mid)
+            K, R = self._stiffness(q, u)
             return -jnp.linalg.solve(K, R)
 
     def _qpos_jacobian_one(self, q, u):
@@ -86,13 +97,17 @@ class ImplicitEquilibrium:
             x0 = jnp.zeros(self.layout.nk, jnp.float64)
             return (jax.jacfwd(lambda x: self._integrate(q64, x))(x0) @ self.move(q, u)).astype(jnp.float32)
 
-    def _node_jacobian_one(self, q, u):
-        """dnodes/du [40, 3, 40] m/MPa at the equilibrium q [nq] under u [40] (float64 inside)."""
+    def _jacobians_one(self, q, u):
+        """(dnodes/du [40, 3, 40] m/MPa, dx/du [nk, 40]) at the equilibrium q [nq] under u [40] (float64
+        inside, float32 out)."""
         with jax.enable_x64(True):
             q64 = q.astype(jnp.float64)
             x0 = jnp.zeros(self.layout.nk, jnp.float64)
+            K, R = self._stiffness(q, u)
+            dxdu = -jnp.linalg.solve(K, R)
             nodes = lambda x: self._nodes_one(self.statics64, self._integrate(q64, x))  # noqa: E731
-            return jnp.einsum("nik,kc->nic", jax.jacfwd(nodes)(x0), self.move(q, u)).astype(jnp.float32)
+            dn = jnp.einsum("nik,kc->nic", jax.jacfwd(nodes)(x0), dxdu)
+            return dn.astype(jnp.float32), dxdu.astype(jnp.float32)
 
     # ------------------------------------------------------------------ public functions
     def nodes(self, qpos: jax.Array) -> jax.Array:
@@ -106,10 +121,21 @@ class ImplicitEquilibrium:
         """Task point y [..., 3] m of qpos [..., nq] (differentiable)."""
         return self.nodes(qpos)[..., _TOP, :].mean(-2)
 
-    def node_jacobian(self, qpos, u) -> np.ndarray:
-        """dnodes/du [B, 40, 3, 40] m/MPa at equilibria qpos [B, nq] under u [B, 40] MPa (compiled, batched)."""
+    def jacobians(self, qpos, u) -> tuple[np.ndarray, np.ndarray]:
+        """(dnodes/du [B, 40, 3, 40] m/MPa, dx/du [B, nk, 40] in the settle's tangent space) at equilibria
+        qpos [B, nq] under u [B, 40] MPa: one compiled, batched call."""
         with jax.enable_x64(True):
-            return np.asarray(self._node_jac(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32)))
+            out = self._jac(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32))
+        return tuple(np.asarray(a) for a in out)
+
+    def node_jacobian(self, qpos, u) -> np.ndarray:
+        """dnodes/du [B, 40, 3, 40] m/MPa at equilibria qpos [B, nq] under u [B, 40] MPa."""
+        return self.jacobians(qpos, u)[0]
+
+    def predict(self, qpos, dx) -> np.ndarray:
+        """qpos [B, nq] moved by tangent steps dx [B, nk] (e.g. dx/du @ du: the first-order equilibrium)."""
+        with jax.enable_x64(True):  # traced in float64 mode, like the rest of this class's compiled pieces
+            return np.asarray(self._move(jnp.asarray(qpos, jnp.float64), jnp.asarray(dx, jnp.float64)), float)
 
     def tip_jacobian(self, qpos, u) -> np.ndarray:
         """dy/du [B, 3, 40] m/MPa (the mean of the top nodes' rows of :meth:`node_jacobian`)."""

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import sys
+import io
 
 import jax
 import jax.numpy as jnp
@@ -64,7 +64,9 @@ try:  # jax >= 0.7
 except AttributeError:  # pragma: no cover - older jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
-with contextlib.redirect_stdout(sys.stderr):  # mujoco-mjx prints "Failed to import warp" on stdout
+# mujoco-mjx prints "Failed to import warp" (an optional backend this project does not use) on stdout,
+# which would break `tensegrax ik --json` and every one-line CLI message: kept out
+with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 from mujoco.mjx._src import collision_driver as _collision_driver
 from mujoco.mjx._src import constraint as _constraint
