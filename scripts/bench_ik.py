@@ -1,6 +1,9 @@
 """Refined IK time: T targets x K postures from a run's model, C MuJoCo settle (table + JSON).
 
     python scripts/bench_ik.py --model runs/reproduce [--targets 100] [--postures 8] [--backend mujoco]
+
+Targets: tips of settled random inputs (two thirds) and one-sided bends (a third). Each row's first call (on
+--warmup targets) compiles; the second is timed.
 """
 import argparse
 import json
@@ -23,6 +26,8 @@ def main():
     ap.add_argument("--targets", type=int, default=100)
     ap.add_argument("--postures", type=int, default=8)
     ap.add_argument("--backend", default="mujoco")
+    ap.add_argument("--warmup", type=int, default=2, help="targets of the untimed first call of each row (its "
+                    "compiles; on an accelerator as many as --targets, so the timed call meets no new shape)")
     ap.add_argument("--out", default="results/bench/bench_ik.json")
     a = ap.parse_args()
     s = make_settler(a.backend)
@@ -38,7 +43,7 @@ def main():
     rows = []
     for refine in (False, True):  # the first call of each compiles; timed on a second call
         rc = ik.RefineConfig() if refine else None
-        ik.solve(a.model, targets[:2], a.postures, rc, settler=s)
+        ik.solve(a.model, targets[:a.warmup], a.postures, rc, settler=s)
         t0 = time.perf_counter()
         res = ik.solve(a.model, targets, a.postures, rc, settler=s)
         dt = time.perf_counter() - t0
