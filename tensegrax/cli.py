@@ -309,6 +309,60 @@ def _ik(a) -> int:
     return 0
 
 
+def _reach(a) -> int:
+    from . import ik
+
+    targets = _read_targets(a)
+    if len(targets) != 1:
+        raise SystemExit("tensegrax reach takes one target")
+    if a.closed_loop < 0:
+        raise SystemExit(f"--closed-loop must be >= 0, got {a.closed_loop}")
+    try:
+        ik.load_model(a.model, a.which)
+    except ValueError as e:
+        raise SystemExit(f"tensegrax reach: {e}")
+    from .sim import make_settler
+    from .sim.implicit import ImplicitEquilibrium
+
+    settler = make_settler("mujoco", xml=_sim_xml(a))
+    res = ik.solve(a.model, targets, a.postures, ik.RefineConfig() if a.refine else None, settler=settler,
+                   which=a.which, seed=a.seed)
+    u0 = res["u"][0, 0]
+    em = None
+    if a.robot == "sim":
+        from . import robot as rb
+
+        rob = rb.SimRobot(backend="mujoco", xml=_sim_xml(a))
+    else:  # emulator (in this process, on its own DDS domain) or hardware: the adapter, its arming and limits
+        try:
+            from .hw import config as hwc
+            from .hw.robot import HardwareRobot
+        except ImportError as e:
+            raise SystemExit(f"--robot {a.robot} needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
+        cfg = hwc.load(a.hw_config)
+        domain = a.domain
+        if a.robot == "emulator":
+            from .hw.emulator import Emulator
+
+            domain = domain if domain is not None else 100 + os.getpid() % 100
+            em = Emulator(cfg, domain=domain).start()
+        rob = HardwareRobot(cfg, armed=a.arm or a.robot == "emulator", domain=domain, log_dir=a.hw_log)
+    try:
+        out = ik.reach(rob, ImplicitEquilibrium(settler), targets[0], u0, corrections=a.closed_loop, tol_mm=a.tol_mm)
+    except ValueError as e:
+        raise SystemExit(f"tensegrax reach: {e}")
+    finally:
+        if hasattr(rob, "close"):
+            rob.close()
+        if em is not None:
+            em.stop()
+    print(json.dumps({"target": targets[0].tolist(), "robot": a.robot, "u": [round(float(x), 6) for x in out["u"]],
+                      "y": [round(float(x), 6) for x in out["y"]], "error_mm": round(out["error_mm"], 4),
+                      "corrections": len(out["steps"]) - 1,
+                      "errors_mm": [round(s["error_mm"], 4) for s in out["steps"]]}))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="tensegrax", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -376,6 +430,24 @@ def main(argv=None) -> int:
     k.add_argument("--seed", type=int, default=0, help="z* draws")
     k.add_argument("--json", action="store_true", help="one JSON object on stdout (a list for several targets)")
     k.set_defaults(func=_ik)
+    rc = sub.add_parser("reach", help="send a target's IK solution to a robot (sim, DDS emulator or hardware) and "
+                        "correct it from the measured tip with the simulator's dy/du")
+    rc.add_argument("--model", required=True, help="a reproduce or active-learn folder")
+    rc.add_argument("--which", default="active", choices=["active", "random"])
+    rc.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="tip target [m]")
+    rc.add_argument("--targets", help=argparse.SUPPRESS)
+    rc.add_argument("--robot", default="sim", choices=["sim", "emulator", "hardware"])
+    rc.add_argument("--closed-loop", type=int, default=3, help="corrections from the measured tip at most")
+    rc.add_argument("--tol-mm", type=float, default=1.0, help="stop once the measured tip is this close")
+    rc.add_argument("--postures", type=int, default=8, help="z* draws; the best posture is sent")
+    rc.add_argument("--refine", action="store_true", help="refine on the simulator before sending")
+    rc.add_argument("--strut-contact", action="store_true", help="sim: struts collide with each other")
+    rc.add_argument("--hw-config", default=None, help="hardware / emulator TOML (default: the packaged one)")
+    rc.add_argument("--arm", action="store_true", help="hardware: allow sending commands")
+    rc.add_argument("--domain", type=int, default=None, help="DDS domain (emulator default: one of 100-199)")
+    rc.add_argument("--hw-log", default=None, help="hardware: command/pose/measurement logs")
+    rc.add_argument("--seed", type=int, default=0)
+    rc.set_defaults(func=_reach)
     sn = sub.add_parser("snapshot", help="pack a run folder into checked parts for another machine, or unpack one")
     snapshot.add_args(sn)
     sn.set_defaults(func=snapshot.run)

@@ -278,3 +278,37 @@ def solve(run, targets, postures: int = 8, refine_cfg: RefineConfig | None = Non
     order = best_first(res)
     return {k: np.take_along_axis(v, order.reshape(order.shape + (1,) * (v.ndim - 2)), axis=1)
             for k, v in res.items()}
+
+
+def reach(robot, ie: ImplicitEquilibrium, target, u, corrections: int = 3, tol_mm: float = 1.0,
+          cfg: RefineConfig = RefineConfig()) -> dict:
+    """Send pressures u [40] MPa to ``robot`` (any :class:`~tensegrax.robot.Robot`: the simulator, the DDS
+    emulator, the hardware) and correct them from its measured tips, at most ``corrections`` times.
+
+    A correction moves the simulator's goal by what the robot got wrong: with y_sim(u) the simulated tip of
+    the current pressures and y the measured one, the pressures are refined (:func:`refine`, on ``ie``'s
+    settler) towards target + y_sim(u) - y. A robot whose tips differ from the model's by a slowly varying
+    offset is so driven to the target itself in one or two corrections; only the robot measures, the
+    simulator and its dy/du do the searching. Stops once the measured error is below ``tol_mm``. Returns u,
+    y (measured), error_mm and ``steps`` (one dict a measurement: u, y, error_mm); raises ValueError if a
+    measurement or the simulator does not settle.
+    """
+    target = np.asarray(target, float).reshape(3)
+    lo, hi = (np.asarray(b, float) for b in robot.bounds)
+    u = np.clip(np.asarray(u, float).reshape(-1), lo, hi)
+    steps = []
+    for k in range(int(corrections) + 1):
+        m = robot.measure(u[None])
+        if not bool(m.settled[0]):
+            raise ValueError(f"measurement {k} did not settle (pressures {np.round(u, 3).tolist()})")
+        y = np.asarray(m.y[0], float)
+        err = 1e3 * float(np.linalg.norm(y - target))
+        steps.append({"u": u.tolist(), "y": y.tolist(), "error_mm": err})
+        if err <= tol_mm or k == corrections:
+            break
+        eq = ie.settler.settle(u[None])
+        if not bool(eq.converged[0]):
+            raise ValueError("the simulator does not settle the current pressures: nothing to correct with")
+        goal = target + np.asarray(eq.tip[0], float) - y
+        u = np.clip(refine(ie, goal[None], u[None, None], (lo, hi), cfg)["u"][0, 0], lo, hi)
+    return {"u": u, "y": y, "error_mm": err, "steps": steps}

@@ -138,3 +138,54 @@ def test_ik_cli_json_gives_refined_solutions_best_first(run, tmp_path):
         best = o["solutions"][0]
         assert len(best["u"]) == 40
         assert np.linalg.norm(np.array(best["tip"]) - t) * 1e3 == pytest.approx(best["error_mm"], abs=1e-2)
+
+
+class _OffsetRobot:
+    """The simulator with its tips moved by a fixed offset: a robot that differs from the model."""
+
+    def __init__(self, offset):
+        self.inner = robot.SimRobot(backend="mujoco", nthread=2)
+        self.bounds, self.offset, self.calls = self.inner.bounds, np.asarray(offset), 0
+
+    def measure(self, u):
+        self.calls += 1
+        m = self.inner.measure(u)
+        return robot.Measurement(y=m.y + self.offset, settled=m.settled, info={})
+
+
+@pytest.mark.slow
+def test_reach_corrects_a_robot_that_differs_from_the_model(run):
+    s = MujocoSettler(nthread=2)
+    target = _reachable(s, 1, 0, seed=3)[0]
+    cfg, params, u_data = ik.load_model(run)
+    import jax
+
+    u0 = np.asarray(evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=1)(target[None], jax.random.PRNGKey(0)))[0, 0]
+    rob = _OffsetRobot([0.004, -0.003, 0.002])  # 5.4 mm off the simulator
+    out = ik.reach(rob, ImplicitEquilibrium(s), target, u0, corrections=3, tol_mm=1.0)
+    errs = [st["error_mm"] for st in out["steps"]]
+    assert errs[0] > 10 and out["error_mm"] <= 1.0 and len(errs) <= 4, errs
+    # the robot's own tip is on the target, so the simulator's is off by the robot's offset
+    assert np.linalg.norm(s.settle(out["u"][None]).tip[0] + rob.offset - target) * 1e3 <= 1.0
+
+
+@pytest.mark.slow
+def test_reach_through_the_dds_emulator_within_2_mm(run):
+    pytest.importorskip("cyclonedds")
+    target = _reachable(MujocoSettler(nthread=2), 1, 0, seed=4)[0]
+    dom = int(np.random.default_rng().integers(30, 200))
+    r = _cli("reach", "--model", str(run), "--target", *map(str, target), "--robot", "emulator", "--closed-loop", "3",
+             "--domain", str(dom))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["robot"] == "emulator" and out["corrections"] <= 3
+    assert out["errors_mm"][0] > 10 and out["error_mm"] <= 2.0, out["errors_mm"]
+    assert all((lo - 1e-9 <= x <= hi + 1e-9) for x, lo, hi in zip(out["u"], LO, HI))
+
+
+def test_reach_cli_refuses_bad_input(tmp_path):
+    r = _cli("reach", "--model", str(tmp_path), "--target", "0", "0", "1", "--closed-loop", "-1")
+    assert r.returncode != 0 and "--closed-loop" in r.stderr and "Traceback" not in r.stderr
+    r = _cli("reach", "--model", str(tmp_path), "--target", "0", "0", "1")
+    assert r.returncode != 0 and "not an active-learn or reproduce folder" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
