@@ -135,8 +135,8 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
            mid=None) -> dict:
     """Refine starting pressures u0 [T, K, 40] MPa towards targets [T, 3] m on ``ie``'s settler.
 
-    Returns u [T, K, 40], tip [T, K, 3], error_mm [T, K] (NaN where the posture does not settle), nodes
-    [T, K, 40, 3], settled [T, K], iterations [T, K] and the start's error_mm_start [T, K].
+    Returns u [T, K, 40], tip [T, K, 3], error_mm [T, K] (NaN where the posture does not settle), qpos
+    [T, K, nq], nodes [T, K, 40, 3], settled [T, K], iterations [T, K] and the start's error_mm_start [T, K].
     ``progress(it, n_done, n)`` is called after every iteration; ``mid``: the node indices whose spread
     ``cfg.spread`` grows (default :func:`_mid_body` of the starts).
     """
@@ -197,6 +197,7 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
         mu[pending] = np.minimum(mu[pending] * 100, 1.0)
     err_mm = np.where(np.isfinite(err), 1e3 * err, np.nan)
     return {"u": u.reshape(T, K, n_u), "tip": tip.reshape(T, K, 3), "error_mm": err_mm.reshape(T, K),
+            "qpos": q.reshape(T, K, -1),
             "nodes": nodes.reshape(T, K, -1, 3), "settled": ok.reshape(T, K), "iterations": its.reshape(T, K),
             "error_mm_start": np.where(np.isfinite(err_start), 1e3 * err_start, np.nan).reshape(T, K)}
 
@@ -312,3 +313,40 @@ def reach(robot, ie: ImplicitEquilibrium, target, u, corrections: int = 3, tol_m
         goal = target + np.asarray(eq.tip[0], float) - y
         u = np.clip(refine(ie, goal[None], u[None, None], (lo, hi), cfg)["u"][0, 0], lo, hi)
     return {"u": u, "y": y, "error_mm": err, "steps": steps}
+
+
+#: postures a target that ``tensegrax reproduce`` refines (the first of its feedforward z* draws)
+REPORT_POSTURES = 8
+
+
+def report_metrics(ie: ImplicitEquilibrium, targets, u_ff, bounds, periph) -> dict:
+    """The report's refined-IK numbers: the first :data:`REPORT_POSTURES` feedforward postures u_ff [T, S, 40]
+    of each target refined (default :class:`RefineConfig`). Per target the best posture's error [mm]; the
+    centre and periphery means of it; the fraction of postures within 1 mm."""
+    res = refine(ie, targets, np.asarray(u_ff)[:, :REPORT_POSTURES], bounds)
+    best = np.nanmin(np.where(np.isnan(res["error_mm"]), np.inf, res["error_mm"]), axis=1)
+    best = np.where(np.isfinite(best), best, np.nan)
+    periph = np.asarray(periph, bool)
+    return {"refined_error_mm": best.tolist(), "refined_centre_error_mm": float(np.nanmean(best[~periph])),
+            "refined_periphery_error_mm": float(np.nanmean(best[periph])),
+            "refined_within_1mm": float(np.mean(res["error_mm"] < 1.0)), "refined_postures": int(res["u"].shape[1])}
+
+
+def spread_postures(ie: ImplicitEquilibrium, target, u_ff, bounds, n: int = 5, tol_mm: float = 1.0) -> dict:
+    """Up to n postures that reach one target within tol_mm with mid-bodies as far apart as refinement gets
+    them (``spread``): the refined :data:`REPORT_POSTURES` feedforward postures u_ff [S, 40], greedily the most
+    different first. Returns refine's arrays for the chosen ones (u, qpos, nodes, error_mm) and their
+    ``spread_mm`` (:func:`posture_spread`)."""
+    res = refine(ie, np.asarray(target, float)[None], np.asarray(u_ff)[None, :REPORT_POSTURES], bounds,
+                 RefineConfig(spread=0.05, iterations=25))
+    good = np.flatnonzero(res["error_mm"][0] <= tol_mm)
+    mid = _mid_body(res["nodes"])
+    x = res["nodes"][0][:, mid].reshape(res["nodes"].shape[1], -1)
+    pick = list(good[:1])
+    while len(pick) < min(n, len(good)):  # farthest from those picked
+        rest = [g for g in good if g not in pick]
+        pick.append(max(rest, key=lambda g: min(np.linalg.norm(x[g] - x[p]) for p in pick)))
+    pick = np.array(pick, int)
+    out = {k: res[k][0][pick] for k in ("u", "qpos", "nodes", "error_mm")}
+    out["spread_mm"] = float(posture_spread(res["nodes"][:, pick], mid)[0]) if len(pick) > 1 else 0.0
+    return out

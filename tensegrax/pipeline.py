@@ -33,6 +33,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, evaluate, train, vae
+from . import ik as iklib
 from .data import read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
 
 
@@ -523,7 +524,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
            "model_seeds": model_seeds, "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": cached}
-    sweeps = {}
+    sweeps, iks = {}, {}
+    implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
 
     def ik_of(params, u):
         """Feedforward IK of a model trained on u: the same targets and z* draws for every model."""
@@ -558,7 +560,10 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
                       "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
                       "target_error_mm": sw["target_error_mm"].round(2).tolist()},
         }
+        say(f"refined IK of the {name} model")
+        res["models"][name].update(iklib.report_metrics(implicit, targets, ik["u"], bounds, periph))
         res["models"][name]["_ik"] = ik
+        iks[name] = ik
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
             per = [{**_ik_errors(ik, periph), "active_units": res["models"][name]["active_units"]}]
             for k in range(1, model_seeds):
@@ -579,8 +584,14 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     eqq = settler.settle(sw["u"][pick], return_qpos=True)
     renderer = plots.postures(xml, eqq[1], np.asarray(eqq[0].nodes),
                               [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
+    # the paper's Fig. 6 claim made exact: several refined postures at one periphery target
+    i = int(np.flatnonzero(periph)[0])
+    sp = iklib.spread_postures(implicit, targets[i], iks["active"]["u"][i], bounds)
+    res["refined_postures"] = {"target": targets[i].tolist(), "n": int(len(sp["u"])), "spread_mm": sp["spread_mm"],
+                               "error_mm": sp["error_mm"].round(4).tolist(), "u": sp["u"].round(5).tolist()}
+    plots.posture_overlay(sp["nodes"], targets[i], sp["error_mm"], out / "fig6b_refined_postures.png", sp["spread_mm"])
     res["figures"] = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
-                      "fig7": "fig7_kl.png", "fig6_renderer": renderer}
+                      "fig7": "fig7_kl.png", "fig6_renderer": renderer, "fig6b": "fig6b_refined_postures.png"}
     rows = read_jsonl(out / "active" / "rounds.jsonl")
     if rows:  # none when the preset ran no rounds
         plots.rounds(rows, out / "fig_rounds.png")
@@ -615,6 +626,11 @@ def _report(r: dict) -> str:
         (f"training tips with struts interpenetrating (of {a['data_interference']['sampled']} re-settled)", None, None,
          a["data_interference"]["fraction"], b["data_interference"]["fraction"]),
         ("IK postures with struts interpenetrating", None, None, a["ik_interference_fraction"], b["ik_interference_fraction"]),
+        (f"refined IK, best of {a.get('refined_postures', 8)} postures: centre error [mm]", None, None,
+         a.get("refined_centre_error_mm"), b.get("refined_centre_error_mm")),
+        ("refined IK: periphery error [mm]", None, None, a.get("refined_periphery_error_mm"),
+         b.get("refined_periphery_error_mm")),
+        ("refined IK: postures within 1 mm", None, None, a.get("refined_within_1mm"), b.get("refined_within_1mm")),
         ("null-space sweep: tip drift [mm]", None, None, a["sweep"]["tip_drift_mm"], b["sweep"]["tip_drift_mm"]),
         ("null-space sweep: mid-body motion [mm]", None, None, a["sweep"]["posture_change_mm"], b["sweep"]["posture_change_mm"]),
     ]
@@ -636,8 +652,12 @@ def _report(r: dict) -> str:
         lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | {_fmt(oa, nd)} | {_fmt(ob, nd)} |")
     lines += ["", "Figures: [tip clouds](fig4_tip_clouds.png), [IK errors](fig5_ik_errors.png), "
               f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png)"
-              + (", [coverage round by round](fig_rounds.png)" if "rounds" in r["figures"] else "") + ". "
-              "All numbers: `results.json`.", "",
+              + (", [coverage round by round](fig_rounds.png)" if "rounds" in r["figures"] else "")
+              + (f", [refined postures at one periphery target](fig6b_refined_postures.png) "
+                 f"({r['refined_postures']['n']} within 1 mm, mid-bodies {r['refined_postures']['spread_mm']:.0f} mm apart)"
+                 if "refined_postures" in r else "") + ". "
+              "All numbers: `results.json`. Refined IK: each target's first postures refined by Gauss-Newton on "
+              "the simulator's dy/du (docs/differentiable.md).", "",
               ("The struts collide (--strut-contact): a negative clearance is the small overlap of MuJoCo's soft "
                "contact where two struts press on each other (docs/model.md, \"Strut clearance\")."
                if r.get("strut_contact", "strut-contact" in str(r.get("robot", ""))) else  # older results: by name

@@ -198,3 +198,35 @@ def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return f"mujoco ({chosen})"
+
+
+def posture_overlay(nodes, target, errors_mm, path, spread_mm: float | None = None):
+    """Several equilibria (nodes [K, 40, 3] m) that reach one target [3] m, struts drawn over each other in a
+    side view (horizontal distance along the target's azimuth, and height) and a top view, one colour each."""
+    from . import geometry as geo
+
+    plt = _plt()
+    struts = geo.build_topology().struts
+    nodes, target = np.asarray(nodes), np.asarray(target, float)
+    phi = np.arctan2(target[1], target[0])
+    along = lambda p: p[..., 0] * np.cos(phi) + p[..., 1] * np.sin(phi)  # noqa: E731
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 4.8))
+    colours = plt.cm.viridis(np.linspace(0, 0.9, len(nodes)))
+    for x, c, e in zip(nodes, colours, errors_mm):
+        for i, (a, b) in enumerate(struts):
+            lab = f"tip error {e:.2f} mm" if i == 0 else None
+            a1.plot(along(x[[a, b]]), x[[a, b], 2], c=c, lw=1.6, label=lab)
+            a2.plot(x[[a, b], 0], x[[a, b], 1], c=c, lw=1.2)
+    for ax in (a1, a2):
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    a1.plot(along(target), target[2], "r*", ms=14, label="target")
+    a2.plot(target[0], target[1], "r*", ms=14)
+    a1.set(xlabel="distance along the target's azimuth [m]", ylabel="height [m]", title="side view")
+    a2.set(xlabel="x [m]", ylabel="y [m]", title="top view")
+    a1.legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{len(nodes)} refined postures at one periphery target"
+                 + (f": mid-bodies {spread_mm:.0f} mm apart" if spread_mm is not None else ""))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

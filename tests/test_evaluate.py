@@ -225,8 +225,18 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     over = res["models"]["random"]["over_seeds"]["periphery_error_mm"]
     assert "Over 2 training seeds" in report
     assert f"| periphery error norm [mm] | {np.mean(over):.1f} ({min(over):.1f} to {max(over):.1f}) |" in report
-    for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png", "fig_rounds.png"):
+    for f in ("fig4_tip_clouds.png", "fig5_ik_errors.png", "fig6_null_space.png", "fig7_kl.png", "fig_rounds.png",
+              "fig6b_refined_postures.png"):
         assert (out / f).stat().st_size > 10_000
+    # refined IK beside the feedforward: millimetres where the VAE alone misses by centimetres
+    for m in ("random", "active"):
+        r = res["models"][m]
+        assert len(r["refined_error_mm"]) == 16 and r["refined_postures"] == 8
+        assert r["refined_within_1mm"] >= 0.9 and max(r["refined_error_mm"]) < 1.0
+        assert r["refined_periphery_error_mm"] < r["periphery_error_mm"] / 10
+    rp = res["refined_postures"]
+    assert rp["n"] >= 2 and max(rp["error_mm"]) <= 1.0 and rp["spread_mm"] > 0
+    assert "| refined IK: postures within 1 mm |" in report
 
 
 def test_posture_figure_renders_with_mujoco_or_says_wireframe(tmp_path, monkeypatch):
