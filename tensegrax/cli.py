@@ -43,14 +43,50 @@ def log_above_bars():
             logging.root.removeHandler(own)
 
 
+#: the most equilibria one collect call takes (a few hours of a GPU; 10^12 would fill no disk)
+MAX_COLLECT = 10_000_000
+
+
+def _writable_file(out: str, what: str) -> None:
+    """SystemExit unless ``out`` can be written as a new file: not a folder, under no file, not read-only,
+    and (unless it is a run's own partial) no existing dataset it would overwrite."""
+    import tempfile
+
+    path = pathlib.Path(out)
+    if path.is_dir():
+        raise SystemExit(f"{what} {out} is a folder; name a file")
+    if path.exists():
+        raise SystemExit(f"{what} {out} exists; choose another name or delete it (it is not overwritten)")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-check-"):
+            pass
+    except OSError as e:
+        raise SystemExit(f"{what} {out} cannot be written: {e.strerror or e}")
+
+
+def _collect_args(a) -> None:
+    bad = []
+    if not 1 <= a.n <= MAX_COLLECT:
+        bad.append(f"--n must be between 1 and {MAX_COLLECT:,}, got {a.n}")
+    if a.chunk < 1:
+        bad.append(f"--chunk must be >= 1, got {a.chunk}")
+    if a.threads is not None and a.threads < 1:
+        bad.append(f"--threads must be >= 1, got {a.threads}")
+    if a.seed < 0:
+        bad.append(f"--seed must be >= 0, got {a.seed}")
+    if bad:
+        raise SystemExit("tensegrax collect: " + "; ".join(bad))
+    _writable_file(a.out, "tensegrax collect: --out")
+
+
 def _collect(a) -> int:
     from tqdm import tqdm
 
     from . import assets, data, robot
     from .sim import make_settler, resolve_backend
 
-    if a.n <= 0:
-        raise SystemExit(f"--n must be positive, got {a.n}")
+    _collect_args(a)
     xml = _sim_xml(a)
     backend = resolve_backend(a.backend)  # the dataset records the physics it was settled with, not "auto"
     settler = make_settler(backend, nthread=a.threads, xml=xml)
@@ -91,20 +127,52 @@ def _collect(a) -> int:
     return 0
 
 
+def _train_args(a) -> tuple[int, ...]:
+    """The encoder widths from --hidden; SystemExit naming every bad argument, before anything is read."""
+    bad = [f"--{k.replace('_', '-')} must be an integer >= 1, got {getattr(a, k)}"
+           for k in ("epochs", "batch_size", "chunk_epochs") if getattr(a, k) < 1]
+    if not (np.isfinite(a.lr) and 0 < a.lr <= 1):
+        bad.append(f"--lr must be a finite number in (0, 1], got {a.lr}")
+    if not (np.isfinite(a.gamma) and a.gamma >= 0):
+        bad.append(f"--gamma must be a finite number >= 0, got {a.gamma}")
+    try:
+        hidden = tuple(int(h) for h in a.hidden.split(","))
+        if not hidden or min(hidden) < 1:
+            raise ValueError
+    except ValueError:
+        bad.append(f"--hidden must be comma-separated positive integers, got {a.hidden!r}")
+        hidden = ()
+    if bad:
+        raise SystemExit("tensegrax train: " + "; ".join(bad))
+    return hidden
+
+
 def _train(a) -> int:
     import jax
     from tqdm import tqdm
 
     from . import data, robot, train, vae
+    from .sim.common import actuator_bounds
 
-    d = data.load_dataset(a.data)
-    ok = d["converged"] & np.isfinite(d["y"]).all(1)
-    cfg = vae.VAEConfig(hidden=tuple(int(h) for h in a.hidden.split(",")), activation=a.activation)
-    tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size, learning_rate=a.lr, gamma=a.gamma)
-    ds = train.make_dataset(d["u"], d["y"], mask=ok, n_u=cfg.n_u, n_y=cfg.n_y)  # checks before compiling
+    hidden = _train_args(a)
+    try:  # the dataset and the output folder are checked before anything is compiled or written
+        u, y, settled = data.load_training_data(a.data)
+        ok, note = data.check_training_rows(u, y, settled, actuator_bounds())
+        cfg = vae.VAEConfig(hidden=hidden, activation=a.activation)
+        tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size, learning_rate=a.lr, gamma=a.gamma)
+    except (OSError, ValueError, TypeError) as e:
+        raise SystemExit(f"tensegrax train: {a.data}: {e}" if str(a.data) not in str(e) else f"tensegrax train: {e}")
+    if ok.sum() < 2:
+        raise SystemExit(f"tensegrax train: {a.data} has {int(ok.sum())} usable rows (a model needs 2 or more)")
+    if note:
+        print(f"tensegrax train: {note}", file=sys.stderr)
+    if train.latest_step(pathlib.Path(a.out) / "checkpoint") is not None:
+        raise SystemExit(f"tensegrax train: {a.out} already holds a trained model; choose another --out "
+                         "(nothing there is overwritten)")
+    ds = train.make_dataset(u, y, mask=ok, n_u=cfg.n_u, n_y=cfg.n_y)  # checks before compiling
     key = jax.random.PRNGKey(a.seed)
     kinit, key = jax.random.split(key)
-    params = vae.init(cfg, kinit, robot.paper_bounds(), d["y"], mask=ok)
+    params = vae.init(cfg, kinit, robot.paper_bounds(), y, mask=ok)
     opt_state = train.init_opt_state(tc, params)
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -342,7 +410,10 @@ def _reach(a) -> int:
         cfg = hwc.load(a.hw_config)
         domain = a.domain
         if a.robot == "emulator":
+            from .hw import msgs
             from .hw.emulator import Emulator
+
+            os.environ.setdefault("CYCLONEDDS_URI", msgs.LOOPBACK_URI)  # both ends in this process: loopback
 
             domain = domain if domain is not None else 100 + os.getpid() % 100
             em = Emulator(cfg, domain=domain).start()

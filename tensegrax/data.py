@@ -87,15 +87,75 @@ def save_dataset(path, u, y, nodes, converged, residual, config: dict, model_has
 
 
 def load_dataset(path) -> dict:
-    """Load a dataset file; returns a dict with the FIELDS arrays plus ``config`` (dict) and ``model_hash``."""
+    """Load a dataset file; returns a dict with the FIELDS arrays plus ``config`` (dict) and ``model_hash``.
+
+    Raises FileNotFoundError for a missing file and ValueError, naming the file and the problem in one line,
+    for anything that is not a whole tensegrax dataset: not an npz (a text file, a truncated download),
+    missing keys, or arrays whose shapes do not agree (u [N, 40], y [N, 3], nodes [N, 40, 3], converged and
+    residual [N]). Values are checked by :func:`check_training_rows`, not here (a dataset may hold unsettled
+    rows)."""
+    import zipfile
+
     path = pathlib.Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"dataset {path} does not exist")
-    with np.load(path, allow_pickle=False) as z:
-        missing = [k for k in FIELDS + ("config", "model_hash") if k not in z.files]
-        if missing:
-            raise ValueError(f"{path} is not a tensegrax dataset: missing {missing}")
-        out = {k: z[k] for k in FIELDS}
-        out["config"] = json.loads(str(z["config"]))
-        out["model_hash"] = str(z["model_hash"])
+    if not path.is_file():
+        raise FileNotFoundError(f"dataset {path} does not exist" if not path.exists() else f"dataset {path} is not a file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in FIELDS + ("config", "model_hash") if k not in z.files]
+            if missing:
+                raise ValueError(f"{path} is not a tensegrax dataset: missing {missing}")
+            out = {k: z[k] for k in FIELDS}
+            out["config"] = json.loads(str(z["config"]))
+            out["model_hash"] = str(z["model_hash"])
+    except (zipfile.BadZipFile, EOFError, OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path} is not a readable dataset (npz): {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    except ValueError as e:
+        if "tensegrax dataset" in str(e):
+            raise
+        raise ValueError(f"{path} is not a readable dataset (npz): {str(e).splitlines()[0]}") from None
+    n = len(out["u"])
+    shapes = {"u": (n, 40), "y": (n, 3), "nodes": (n, 40, 3), "converged": (n,), "residual": (n,)}
+    bad = [f"{k} {out[k].shape} (expected {v})" for k, v in shapes.items() if k in out and out[k].shape != v]
+    if bad or n == 0:
+        raise ValueError(f"{path}: arrays do not agree: " + (", ".join(bad) if bad else "no rows"))
     return out
+
+
+def check_training_rows(u, y, settled, bounds) -> tuple[np.ndarray, str]:
+    """The rows of a dataset a model may train on, and a note on the rows left out.
+
+    Raises ValueError for non-finite pressures or pressures outside the valve box ``bounds`` (they were never
+    measured as such); rows whose tip is not finite or that did not settle are left out and counted."""
+    u, y = np.asarray(u, float), np.asarray(y, float)
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    if not np.all(np.isfinite(u)):
+        rows = np.flatnonzero(~np.isfinite(u).all(1))
+        raise ValueError(f"non-finite pressures in rows {rows[:8].tolist()}{' ...' if len(rows) > 8 else ''}")
+    out = np.flatnonzero(((u < lo - 1e-6) | (u > hi + 1e-6)).any(1))
+    if len(out):
+        raise ValueError(f"pressures outside the valve box [{lo.min():g}, {hi.max():g}] MPa in rows "
+                         f"{out[:8].tolist()}{' ...' if len(out) > 8 else ''}")
+    ok = np.asarray(settled, bool) & np.isfinite(y).all(1)
+    dropped = int((~ok).sum())
+    note = (f"{dropped} of {len(u)} rows left out ({int((~np.isfinite(y).all(1)).sum())} with a non-finite tip, "
+            f"{int((~np.asarray(settled, bool)).sum())} unsettled)") if dropped else ""
+    return ok, note
+
+
+def load_training_data(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u [N, 40], y [N, 3], settled [N]) of a ``tensegrax collect`` dataset or of an active-learning run's
+    ``initial.npz`` / ``final.npz`` (u, y and, in initial.npz, settled): one reader for training."""
+    try:
+        d = load_dataset(path)
+        return d["u"], d["y"], d["converged"]
+    except ValueError as e:
+        if "missing" not in str(e):
+            raise
+    with np.load(path, allow_pickle=False) as z:  # load_dataset has opened it: a readable npz
+        if not {"u", "y"} <= set(z.files):
+            raise ValueError(f"{path} is neither a tensegrax dataset nor a run's initial/final.npz (needs u and y)")
+        u, y = np.asarray(z["u"], float), np.asarray(z["y"], float)
+        settled = np.asarray(z["settled"], bool) if "settled" in z.files else np.ones(len(u), bool)
+    if u.ndim != 2 or u.shape[1] != 40 or y.shape != (len(u), 3) or settled.shape != (len(u),) or not len(u):
+        raise ValueError(f"{path}: arrays do not agree: u {u.shape}, y {y.shape}, settled {settled.shape}")
+    return u, y, settled

@@ -67,3 +67,14 @@ def test_validation_property(u):
         return
     assert out.ndim == 2 and out.shape[1] == 40
     assert np.all(np.isfinite(out)) and np.all(out >= LO) and np.all(out <= HI)
+
+
+def test_complex_and_non_numeric_pressures_are_refused(settler):
+    lo, hi = LO, HI
+    u = np.full((2, 40), 0.4)
+    with pytest.raises(ValueError, match="real numbers"):
+        validate_pressures(u + 1e-3j, lo, hi)
+    with pytest.raises(ValueError, match="real numbers"):
+        validate_pressures(np.array([["0.4"] * 40]), lo, hi)
+    with pytest.raises(ValueError, match="real numbers"):
+        settler.settle(u.astype(complex))

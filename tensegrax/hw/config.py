@@ -78,16 +78,37 @@ def load(path=None, **overrides) -> HardwareConfig:
     return cfg
 
 
+#: The valves' range [MPa]: no limit may lie above it (the paper's proportional valves, 0-0.6 MPa).
+VALVE_MAX_MPA = 0.6
+
+
 def _check(c: HardwareConfig, path):
+    """Every problem of a config in one ValueError: a limit that is NaN, infinite or beyond the valves would
+    otherwise pass ``np.clip`` as NaN pressures or as commands the valves cannot follow."""
     problems = []
-    if c.p_min.shape != (40,) or c.p_max.shape != (40,) or np.any(c.p_min > c.p_max) or np.any(c.p_min < 0):
-        problems.append("pressure limits must be 5 layers with 0 <= min <= max")
-    R = c.rotation
-    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    lo, hi = np.asarray(c.p_min, float), np.asarray(c.p_max, float)
+    if lo.shape != (40,) or hi.shape != (40,):
+        problems.append("pressure limits must be 5 layers (layer_min, layer_max)")
+    elif not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        problems.append("pressure limits must be finite numbers (MPa)")
+    elif np.any(lo > hi) or np.any(lo < 0) or np.any(hi > VALVE_MAX_MPA):
+        problems.append(f"pressure limits must satisfy 0 <= layer_min <= layer_max <= {VALVE_MAX_MPA} MPa (the valves)")
+    R = np.asarray(c.rotation, float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+            or np.linalg.det(R) < 0:
         problems.append("frame.rotation must be a proper 3x3 rotation")
+    for k in ("translation", "tip_offset"):
+        v = np.asarray(getattr(c, k), float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            problems.append(f"frame.{k} must be three finite numbers (m)")
     for k in ("slew_mpa_per_s", "keepalive_hz", "stale_pose_s", "window_s", "spread_m", "drift_m", "max_wait_s",
               "pressure_tau_s", "pose_hz", "watchdog_s"):
-        if not getattr(c, k) > 0:
-            problems.append(f"{k} must be positive")
+        v = getattr(c, k)
+        if not (np.isfinite(v) and v > 0):
+            problems.append(f"{k} must be a finite positive number")
+    for k in ("min_wait_s", "noise_m"):
+        v = getattr(c, k)
+        if not (np.isfinite(v) and v >= 0):
+            problems.append(f"{k} must be a finite number >= 0")
     if problems:
         raise ValueError(f"hardware config {path}: " + "; ".join(problems))

@@ -102,7 +102,12 @@ def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) ->
     within ``RANGE_TOL`` (1 Pa) outside a bound count as on it and are clipped onto it: a float32 bound
     (0.6 as float32 is 0.6 + 2.4e-8) is the bound, not an error.
     """
-    u = np.asarray(u, dtype=float)
+    if np.iscomplexobj(u):  # float() would drop the imaginary part without a word
+        raise ValueError("pressures must be real numbers (MPa); got complex values")
+    u = np.asarray(u)
+    if u.dtype.kind not in "biuf":
+        raise ValueError(f"pressures must be real numbers (MPa); got an array of {u.dtype}")
+    u = u.astype(float)
     if u.ndim == 1:
         u = u[None]
     if u.ndim != 2 or u.shape[1] != lo.shape[0]:

@@ -1,0 +1,117 @@
+"""Bad arguments and bad files, tried as a new user would: a non-zero exit, one line naming the problem, no
+traceback, and nothing written or changed."""
+import hashlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tensegrax import data
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "tensegrax.cli", *args], capture_output=True, text=True, timeout=300,
+                          cwd=cwd)
+
+
+def _tree(folder):
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _refused(r, msg):
+    assert r.returncode != 0, r.stdout
+    err = r.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert msg in err, err
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """A small valid dataset (12 rows, made by hand in the collect format)."""
+    d = tmp_path_factory.mktemp("ds")
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0.3, 0.6, (12, 40))
+    data.save_dataset(d / "ok.npz", u, rng.normal(size=(12, 3)), np.zeros((12, 40, 3)), np.ones(12, bool),
+                      np.zeros(12), config={"command": "test"}, model_hash="x")
+    return d / "ok.npz"
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--epochs", "0"], "--epochs must be an integer >= 1"),
+    (["--batch-size", "0"], "--batch-size must be"),
+    (["--chunk-epochs", "0"], "--chunk-epochs must be"),
+    (["--gamma", "nan"], "--gamma must be a finite number"),
+    (["--gamma", "inf"], "--gamma must be a finite number"),
+    (["--lr", "inf"], "--lr must be a finite number in (0, 1]"),
+    (["--lr", "1e30"], "--lr must be a finite number in (0, 1]"),
+    (["--hidden", "0"], "--hidden must be comma-separated positive integers"),
+    (["--hidden", "a,b"], "--hidden must be"),
+])
+def test_train_refuses_bad_arguments_before_writing(tmp_path, dataset, args, msg):
+    out = tmp_path / "out"
+    _refused(_cli("train", "--data", str(dataset), "--out", str(out), *args), msg)
+    assert not out.exists()
+
+
+def test_train_refuses_bad_datasets(tmp_path, dataset):
+    out = tmp_path / "out"
+    _refused(_cli("train", "--data", str(tmp_path / "missing.npz"), "--out", str(out)), "does not exist")
+    (tmp_path / "text.npz").write_text("not a dataset\n")
+    _refused(_cli("train", "--data", str(tmp_path / "text.npz"), "--out", str(out)), "not a readable dataset")
+    (tmp_path / "cut.npz").write_bytes(dataset.read_bytes()[:400])
+    _refused(_cli("train", "--data", str(tmp_path / "cut.npz"), "--out", str(out)), "not a readable dataset")
+    d = dict(np.load(dataset))
+    bad = dict(d, u=d["u"].copy())
+    bad["u"][3, 5] = np.nan
+    np.savez(tmp_path / "nan.npz", **bad)
+    _refused(_cli("train", "--data", str(tmp_path / "nan.npz"), "--out", str(out)), "non-finite pressures in rows [3]")
+    bad["u"][3, 5] = 0.9
+    np.savez(tmp_path / "box.npz", **bad)
+    _refused(_cli("train", "--data", str(tmp_path / "box.npz"), "--out", str(out)), "outside the valve box")
+    np.savez(tmp_path / "shape.npz", **dict(d, y=d["y"][:, :2]))
+    _refused(_cli("train", "--data", str(tmp_path / "shape.npz"), "--out", str(out)), "arrays do not agree")
+    np.savez(tmp_path / "keys.npz", a=np.zeros(3))
+    _refused(_cli("train", "--data", str(tmp_path / "keys.npz"), "--out", str(out)), "needs u and y")
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_train_says_how_many_rows_it_drops_and_refuses_to_overwrite(tmp_path, dataset):
+    d = dict(np.load(dataset))
+    d["y"] = d["y"].copy()
+    d["y"][[1, 4]] = np.nan
+    np.savez(tmp_path / "some_nan.npz", **d)
+    out = tmp_path / "out"
+    r = _cli("train", "--data", str(tmp_path / "some_nan.npz"), "--out", str(out), "--epochs", "2", "--quiet",
+             "--hidden", "16")
+    assert r.returncode == 0, r.stderr
+    assert "2 of 12 rows left out (2 with a non-finite tip, 0 unsettled)" in r.stderr
+    before = _tree(out)
+    _refused(_cli("train", "--data", str(dataset), "--out", str(out), "--epochs", "2", "--seed", "3"),
+             "already holds a trained model")
+    assert _tree(out) == before
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--n", "1000000000000"], "--n must be between 1 and"),
+    (["--n", "0"], "--n must be between 1 and"),
+    (["--chunk", "0"], "--chunk must be >= 1"),
+    (["--chunk", "-1"], "--chunk must be >= 1"),
+    (["--threads", "-2"], "--threads must be >= 1"),
+    (["--seed", "-1"], "--seed must be >= 0"),
+])
+def test_collect_refuses_bad_arguments_before_settling(tmp_path, args, msg):
+    out = tmp_path / "d.npz"
+    _refused(_cli("collect", "--out", str(out), *args), msg)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_collect_checks_its_output_path_first(tmp_path, dataset):
+    (tmp_path / "afile").write_text("x")
+    _refused(_cli("collect", "--n", "4", "--out", str(tmp_path / "afile" / "d.npz")), "cannot be written")
+    _refused(_cli("collect", "--n", "4", "--out", str(tmp_path)), "is a folder")
+    before = hashlib.sha256(dataset.read_bytes()).hexdigest()
+    _refused(_cli("collect", "--n", "4", "--out", str(dataset)), "exists; choose another name")
+    assert hashlib.sha256(dataset.read_bytes()).hexdigest() == before
