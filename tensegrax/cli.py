@@ -290,15 +290,26 @@ def _emulate(a) -> int:
     return 0
 
 
+def _run_args(a) -> None:
+    """What active-learn and reproduce check before run.json is written or the robot built."""
+    if a.seed < 0:
+        raise SystemExit(f"--seed must be >= 0, got {a.seed}")
+
+
 def _active_learn(a) -> int:
     from . import pipeline
 
+    _run_args(a)
     preset = _preset(a)
     rob, name = _robot(a)
     try:
         summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
                                                traced=_traced(a), progress=not a.quiet,
                                                time_budget_s=_budget(a))
+    except ValueError as e:
+        if "another configuration" not in str(e):
+            raise
+        raise SystemExit(f"tensegrax active-learn: {e}")
     finally:
         if hasattr(rob, "close"):
             rob.close()
@@ -311,11 +322,17 @@ def _reproduce(a) -> int:
 
     if a.model_seeds < 1:  # before any measurement or training
         raise SystemExit(f"--model-seeds must be >= 1, got {a.model_seeds}")
+    _run_args(a)
     preset = _preset(a)
     rob, name = _robot(a)
-    res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
-                             time_budget_s=_budget(a), traced=_traced(a), command=a.command,
-                             model_seeds=a.model_seeds)
+    try:
+        res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
+                                 time_budget_s=_budget(a), traced=_traced(a), command=a.command,
+                                 model_seeds=a.model_seeds)
+    except ValueError as e:
+        if "another configuration" not in str(e):
+            raise
+        raise SystemExit(f"tensegrax reproduce: {e}")
     print((pathlib.Path(a.out) / "report.md").read_text())
     print(json.dumps({"out": a.out, "seconds": res["seconds"]}))
     return 0
@@ -524,8 +541,27 @@ def main(argv=None) -> int:
     sn.set_defaults(func=snapshot.run)
     a = ap.parse_args(argv)
     a.command = "tensegrax " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
-    with log_above_bars():
-        return a.func(a)
+    try:
+        with log_above_bars():
+            return a.func(a)
+    except KeyboardInterrupt:  # one line, not a traceback: what was kept and how to go on
+        print(f"\ntensegrax {a.cmd}: interrupted{_where(a)}; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+def _where(a) -> str:
+    """' after round N' for a run folder with finished rounds (active-learn, reproduce), else ''."""
+    out = getattr(a, "out", None)
+    for log in ((pathlib.Path(out) / "rounds.jsonl", pathlib.Path(out) / "active" / "rounds.jsonl") if out else ()):
+        try:
+            from .data import read_jsonl
+
+            rows = read_jsonl(log)
+        except (OSError, ValueError):
+            continue
+        if rows:
+            return f" after round {rows[-1].get('round')}"
+    return ""
 
 
 if __name__ == "__main__":

@@ -75,6 +75,10 @@ class Preset:
     def __post_init__(self):
         bad = [f"{k}={getattr(self, k)!r} (needs an integer >= {lo})" for k, lo in self._LEAST.items()
                if not _int_at_least(getattr(self, k), lo)]
+        S = self.al.new_per_round
+        if not bad and self.max_rounds > 0 and self.n_initial < S:  # a round replaces S of the |D_0| online points
+            bad.append(f"n_initial={self.n_initial} is below the {S} points a round adds (new_per_round): the online "
+                       f"training set holds |D_0| points and a round replaces S of them")
         if bad:  # before any measurement: a bad override is refused here, not rounds later
             raise ValueError(f"preset {self.name!r}: " + ", ".join(bad))
 
@@ -189,6 +193,19 @@ def _log_lines_through(log_path: pathlib.Path, step: int) -> list[str]:
     return [json.dumps(r) for r in rows if r["round"] <= step]
 
 
+def config_diff(old: dict, new: dict, prefix: str = "") -> str:
+    """The fields in which two run configurations differ, in one line: ``preset.max_rounds: 6 -> 3, seed: 0 -> 1``."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            d = config_diff(a, b, f"{prefix}{k}.")
+            out += [d] if d else []
+        elif a != b:
+            out.append(f"{prefix}{k}: {json.dumps(a)} in the folder, {json.dumps(b)} now")
+    return ", ".join(out)
+
+
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
                         traced: bool | None = None, progress: bool = True,
                         time_budget_s: float | None = None) -> dict:
@@ -222,7 +239,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     old = (json.loads(run_json.read_text()) if run_json.exists()
            else train.restore_meta(ck, step)[1] if step is not None else None)
     if old is not None and old != json.loads(json.dumps(meta)):
-        raise ValueError(f"{out} holds a run with another configuration ({old}); use a fresh --out")
+        raise ValueError(f"{out} holds a run with another configuration ({config_diff(old, json.loads(json.dumps(meta)))});"
+                         " rerun with its settings to resume, or use a fresh --out")
     if not run_json.exists():
         save_json_atomic(run_json, meta, indent=1)
 

@@ -115,3 +115,41 @@ def test_collect_checks_its_output_path_first(tmp_path, dataset):
     before = hashlib.sha256(dataset.read_bytes()).hexdigest()
     _refused(_cli("collect", "--n", "4", "--out", str(dataset)), "exists; choose another name")
     assert hashlib.sha256(dataset.read_bytes()).hexdigest() == before
+
+
+def test_active_learn_refuses_a_d0_smaller_than_a_round_and_a_negative_seed(tmp_path):
+    out = tmp_path / "al"
+    _refused(_cli("active-learn", "--preset", "small", "--n-initial", "10", "--out", str(out)),
+             "n_initial=10 is below the 48 points a round adds")
+    _refused(_cli("active-learn", "--preset", "small", "--seed", "-1", "--out", str(out)), "--seed must be >= 0")
+    assert not out.exists()
+
+
+def test_a_rerun_with_other_settings_names_the_fields_that_differ(tmp_path):
+    out = tmp_path / "al"
+    r = _cli("active-learn", "--preset", "small", "--rounds", "0", "--n-initial", "60", "--backend", "mujoco",
+             "--quiet", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    before = _tree(out)
+    r = _cli("active-learn", "--preset", "small", "--rounds", "2", "--n-initial", "60", "--seed", "1",
+             "--backend", "mujoco", "--quiet", "--out", str(out))
+    _refused(r, "another configuration (preset.max_rounds: 0 in the folder, 2 now, seed: 0 in the folder, 1 now)")
+    assert _tree(out) == before
+
+
+def test_sigint_says_how_to_resume_in_one_line(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "d.npz"
+    p = subprocess.Popen([sys.executable, "-m", "tensegrax.cli", "collect", "--n", "100000", "--quiet", "--out", str(out),
+                          "--backend", "mujoco"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    partial = tmp_path / "d.npz.partial.npz"
+    t0 = time.time()
+    while not partial.exists() and time.time() - t0 < 120:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130
+    assert err.strip().splitlines() == ["tensegrax collect: interrupted; rerun the same command to resume"]
+    assert partial.exists() and not out.exists()  # the settled chunks are kept for the rerun
