@@ -255,10 +255,12 @@ def _preset(a):
     from . import pipeline
 
     overrides = {k: v for k, v in (("max_rounds", a.rounds), ("n_initial", a.n_initial)) if v is not None}
-    try:  # a bad override is refused before the robot is built or anything measured
-        preset = pipeline.get_preset(a.preset, **overrides)
+    try:  # a bad override is refused before the robot is built or anything measured; all at once, so the
+        # checks that relate fields (|D_0| against S) see the final values
         if a.new_per_round is not None:
-            preset = dataclasses.replace(preset, al=dataclasses.replace(preset.al, new_per_round=a.new_per_round))
+            al = pipeline.get_preset(a.preset).al
+            overrides["al"] = dataclasses.replace(al, new_per_round=a.new_per_round)
+        preset = pipeline.get_preset(a.preset, **overrides)
     except ValueError as e:
         raise SystemExit(f"--rounds / --n-initial / --new-per-round: {e}") from e
     return preset
