@@ -186,6 +186,7 @@ def _run_toy(out, delay=0.0, kill_after_round=None, cache=None):
     p.wait()
 
 
+@pytest.mark.slow
 def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     _run_toy(tmp_path / "a")
     # the slow robot keeps round 3 in flight when the log shows round 2: killed mid-round
@@ -279,6 +280,7 @@ def test_a_d0_cut_short_is_not_finished_by_another_robot(tmp_path):
     assert json.loads((tmp_path / "run.json").read_text())["robot"] == "hardware"
 
 
+@pytest.mark.slow
 def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
     from tensegrax import pipeline
 

@@ -270,6 +270,7 @@ def test_emulator_watchdog_vents_when_client_is_killed(emulated, cfg, fast_toml,
     assert "watchdog_vent" in events and np.all(em.p_cmd == 0)
 
 
+@pytest.mark.slow
 def test_active_learning_on_the_emulator_survives_a_kill(tmp_path):
     # The emulator runs as `tensegrax emulate` in its own process, as beside the rig (inside this test
     # process, whose heap holds every earlier test's JAX objects, a full garbage collection stopped its

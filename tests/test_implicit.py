@@ -64,6 +64,7 @@ def test_tip_jacobian_matches_central_differences(contact):
     assert np.all(rel <= 1e-3), rel
 
 
+@pytest.mark.slow
 def test_jax_grad_and_jacfwd_through_the_settle():
     s = _settler()
     ie = ImplicitEquilibrium(s)
@@ -81,6 +82,7 @@ def test_jax_grad_and_jacfwd_through_the_settle():
     np.testing.assert_allclose(np.asarray(gv), J[:, 0], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_unconverged_samples_carry_nan_gradients():
     s = _settler()
     ie = ImplicitEquilibrium(s)

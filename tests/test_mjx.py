@@ -45,6 +45,7 @@ def _perturbed(s, B=8, seed=0):
     return q, u
 
 
+@pytest.mark.slow
 def test_residual_is_mjx_inverse_and_matches_c(mjx_settler, settler):
     s = mjx_settler
     q, u = _perturbed(s)
@@ -72,6 +73,7 @@ def test_exp_map_matches_mj_integratepos(mjx_settler, settler):
     np.testing.assert_allclose(q1, q2, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_coloured_jacobian(mjx_settler, mjx_jacobian, settler):
     s = mjx_settler
     u = robot.sample_uniform(np.random.default_rng(5), 1)[0]
@@ -90,6 +92,7 @@ def test_coloured_jacobian(mjx_settler, mjx_jacobian, settler):
     assert np.abs(K - Kc).max() < 0.03 * np.abs(Kc).max()
 
 
+@pytest.mark.slow
 def test_closed_form_statics_match_mjx_including_end_stops(mjx_settler, mjx_jacobian):
     """The closed-form rest force (tensegrax.sim.statics) and its Jacobian equal MJX's at perturbed
     poses, some of them pushed into the cylinders' end stops (the soft-limit term)."""
@@ -130,6 +133,7 @@ def test_chunked_jacobians_equal_one_vmap_and_trace_once(mjx_settler, monkeypatc
     np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-5 * np.abs(whole).max())
 
 
+@pytest.mark.slow
 def test_closed_form_stiffness_settles_the_same_equilibria(agree_inputs, mjx_batch, settler):
     """stiffness="closed_form": the residuals (and so every verdict) stay MJX's, only the Jacobians
     change; the equilibria agree with C MuJoCo and with the MJX-Jacobian settle."""
@@ -256,6 +260,7 @@ def test_bad_inputs_raise_before_compiling(mjx_settler):
     assert mjx_settler._solve._cache_size() == n
 
 
+@pytest.mark.slow
 def test_streamed_settle_keeps_input_order_agrees_with_c_and_compiles_once(agree_inputs, settler):
     """A work queue of 16 slots over 64 inputs: each result belongs to its own input (checked against
     C MuJoCo per input), within the agreement bounds; batches above the pool stream, smaller ones do not."""
@@ -297,6 +302,7 @@ def test_broyden_update_meets_the_secant_condition():
     assert np.all(np.isfinite(H3)) and np.array_equal(H3, H.astype(np.float32))
 
 
+@pytest.mark.slow
 def test_broyden_settle_agrees_with_c(agree_inputs, settler):
     """Broyden updates between Jacobians (a quarter of the batch re-linearised per iteration): the
     same equilibria as C MuJoCo within the agreement bounds."""
@@ -308,6 +314,7 @@ def test_broyden_settle_agrees_with_c(agree_inputs, settler):
     assert np.all(eb.residual < 1e-2)
 
 
+@pytest.mark.slow
 def test_unstable_verdicts_flag_equilibria_without_moving_them(agree_inputs, settler):
     """The stability check runs inside the loop, at each sample's final state: with a check that
     rejects every stiffness, the same equilibria come back (residual below tol, tips within the C
@@ -321,6 +328,7 @@ def test_unstable_verdicts_flag_equilibria_without_moving_them(agree_inputs, set
     assert_agrees_with_c(eq, ec)
 
 
+@pytest.mark.slow
 def test_split_and_padded_batches_compile_one_shape(agree_inputs, mjx_batch):
     """batch_sizes (16,) over 40 inputs: three calls of the one padded shape (a single compile), the
     results in input order and equal to the one-call settle within the tolerance's reach."""
@@ -387,6 +395,7 @@ def contact_case(coordinated):
     return MjxSettler(xml=xml), u, ec, qc
 
 
+@pytest.mark.slow
 def test_closed_form_contact_law_matches_mjx(contact_case):
     """At C MuJoCo's equilibria with touching struts, the closed form's rest force (its contact law in
     place of MJX's collision and constraint rows) is as close to zero as MJX's own, against contact
@@ -413,6 +422,7 @@ def test_closed_form_contact_law_matches_mjx(contact_case):
     assert err[1:].max() < 1e-3, err
 
 
+@pytest.mark.slow
 def test_settles_touching_struts_like_c_mujoco(contact_case, settler):
     """The MJX settle of the contact model reaches C MuJoCo's equilibria (the bends with their struts
     touching, not passing through each other), away from the contact-free ones."""
@@ -463,6 +473,7 @@ np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip
 """
 
 
+@pytest.mark.slow
 def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, settler, tmp_path):
     eq, _ = mjx_batch
     np.save(tmp_path / "u.npy", agree_inputs)
