@@ -36,8 +36,8 @@ def test_collect_resumes_from_partial(tmp_path, monkeypatch):
         return orig(self, u, **kw)
 
     monkeypatch.setattr(mujoco_c.MujocoSettler, "settle", flaky)
-    with pytest.raises(KeyboardInterrupt):
-        cli.main(["collect", "--n", "6", "--seed", "5", "--out", str(out), "--chunk", "3", "--quiet"])
+    # an interrupt ends the command with 130 and a line on resuming (test_cli_errors), not a traceback
+    assert cli.main(["collect", "--n", "6", "--seed", "5", "--out", str(out), "--chunk", "3", "--quiet"]) == 130
     assert (tmp_path / "d.npz.partial.npz").exists() and not out.exists()
     monkeypatch.setattr(mujoco_c.MujocoSettler, "settle", orig)
     cli.main(["collect", "--n", "6", "--seed", "5", "--out", str(out), "--chunk", "3", "--quiet"])

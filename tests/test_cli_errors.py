@@ -125,6 +125,7 @@ def test_active_learn_refuses_a_d0_smaller_than_a_round_and_a_negative_seed(tmp_
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_a_rerun_with_other_settings_names_the_fields_that_differ(tmp_path):
     out = tmp_path / "al"
     r = _cli("active-learn", "--preset", "small", "--rounds", "0", "--n-initial", "60", "--backend", "mujoco",
