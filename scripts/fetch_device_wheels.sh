@@ -3,7 +3,7 @@
 # optax, numpy, scipy, absl, etils): mujoco and mujoco-mjx at the versions installed here, so the GPU
 # runs the same physics code as the tests, plus what those two import. ~31 MB; carry ".whl" in `run`.
 #   bash scripts/fetch_device_wheels.sh      (after `pip install -e .`)
-# MINIMAL=1: only what the settle and training import (mujoco, mujoco-core, mujoco-mjx, trimesh; ~18 MB,
+# GL=1 adds the EGL loaders (below). MINIMAL=1: only what the settle and training import (mujoco, mujoco-core, mujoco-mjx, trimesh; ~18 MB,
 # no viewer or GL, so no posture renders), leaving room in the 64 MiB a call carries for a state pack.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,3 +24,13 @@ rm -rf .whl && mkdir .whl
 python -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform any -d .whl "${pkgs[@]}"
 ls .whl && du -sh .whl
+# GL=1: also the GL loaders MuJoCo's EGL renderer needs on the device (the image has none), as Debian packages
+# in the ignored .gl/; scripts/device_bench.sh unpacks them (carry ".gl" too) and checks a render before it
+# sets MUJOCO_GL=egl, so posture figures are renders rather than wireframes.
+if [ "${GL:-0}" = 1 ]; then
+  grep -qx '/.gl/' .git/info/exclude 2>/dev/null || grep -qx '/.gl/' .gitignore || echo '/.gl/' >> .git/info/exclude
+  rm -rf .gl && mkdir -p .gl /tmp/amd64-lists/partial
+  o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64-lists'
+  apt-get $o update -qq && (cd .gl && apt-get $o download -qq libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2)
+  ls .gl && du -sh .gl
+fi

@@ -675,7 +675,9 @@ def _report(r: dict) -> str:
                  f"({r['refined_postures']['n']} within 1 mm, mid-bodies {r['refined_postures']['spread_mm']:.0f} mm apart)"
                  if "refined_postures" in r else "") + ". "
               "All numbers: `results.json`. Refined IK: each target's first postures refined by Gauss-Newton on "
-              "the simulator's dy/du (docs/differentiable.md).", "",
+              "the simulator's dy/du (docs/differentiable.md)."
+              + (" Fig. 6 is a wireframe drawing: no OpenGL renderer (EGL or OSMesa) was found on the machine that "
+                 "made it." if r["figures"].get("fig6_renderer") == "wireframe" else ""), "",
               ("The struts collide (--strut-contact): a negative clearance is the small overlap of MuJoCo's soft "
                "contact where two struts press on each other (docs/model.md, \"Strut clearance\")."
                if r.get("strut_contact", "strut-contact" in str(r.get("robot", ""))) else  # older results: by name

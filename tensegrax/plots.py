@@ -185,8 +185,11 @@ def postures(xml: str, qpos, nodes, titles, path, size=(480, 360)) -> str:
                 break
             whys.append(w)
         why = "; ".join(whys)
-    if imgs is None:
-        _wireframe(nodes, titles, path, f"matplotlib wireframe (MuJoCo renderer unavailable: {why})")
+    if imgs is None:  # the reason goes to the log; the figure and the report say only that it is a drawing
+        import logging
+
+        logging.getLogger(__name__).info("posture renders fall back to a wireframe: %s", why)
+        _wireframe(nodes, titles, path, "wireframe drawing (no OpenGL renderer on this machine)")
         return "wireframe"
     plt = _plt()
     fig, ax = plt.subplots(1, len(imgs), figsize=(2.6 * len(imgs), 3.2))
