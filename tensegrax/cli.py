@@ -320,15 +320,15 @@ def _active_learn(a) -> int:
 
 
 def _reproduce(a) -> int:
-    from . import pipeline
-
     if a.model_seeds < 1:  # before any measurement or training
         raise SystemExit(f"--model-seeds must be >= 1, got {a.model_seeds}")
     _run_args(a)
     preset = _preset(a)
     rob, name = _robot(a)
+    from . import reproduction
+
     try:
-        res = pipeline.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
+        res = reproduction.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
                                  time_budget_s=_budget(a), traced=_traced(a), command=a.command,
                                  model_seeds=a.model_seeds)
     except ValueError as e:

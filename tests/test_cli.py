@@ -104,10 +104,10 @@ def test_collect_rejects_bad_n(tmp_path):
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
 def test_reproduce_rejects_bad_model_seeds_before_any_work(tmp_path, bad):
-    from tensegrax import pipeline
+    from tensegrax import pipeline, reproduction
 
     with pytest.raises(ValueError, match="model_seeds"):
-        pipeline.reproduce(tmp_path / "r", pipeline.get_preset("small"), robot=None, model_seeds=bad)
+        reproduction.reproduce(tmp_path / "r", pipeline.get_preset("small"), robot=None, model_seeds=bad)
     with pytest.raises(SystemExit, match="--model-seeds"):
         cli.main(["reproduce", "--model-seeds", "0", "--out", str(tmp_path / "r")])
     assert not (tmp_path / "r").exists()  # nothing measured, trained or written

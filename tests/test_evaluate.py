@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from tensegrax import cli, evaluate as ev, geometry as geo, robot
+from tensegrax import cli, evaluate as ev, geometry as geo, reproduction, robot, store
 
 
 def _grid(n=10, voxel=ev.VOXEL):
@@ -73,7 +73,7 @@ def test_reference_set_reaches_beyond_random_samples(small_ref):
 
 
 def test_reference_in_chunks_resumes_after_a_kill_and_equals_one_settle(small_ref, settler, tmp_path):
-    """reproduce's reference set (pipeline.build_reference) is measured in resumable chunks: a kill after
+    """reproduce's reference set (reproduction.build_reference) is measured in resumable chunks: a kill after
     two chunks keeps them, the rerun measures only the rest, and the result is evaluate.reference_set's."""
     from tensegrax import pipeline
 
@@ -92,18 +92,18 @@ def test_reference_in_chunks_resumes_after_a_kill_and_equals_one_settle(small_re
     folder = tmp_path / "eval"
     first = Counting(fail_at=2)
     with pytest.raises(RuntimeError, match="killed"):
-        pipeline.build_reference(first, preset, az, 3, folder, "key1", progress=False)
+        reproduction.build_reference(first, preset, az, 3, folder, "key1", progress=False)
     assert first.calls == [32, 32] and not (folder / "reference.npz").exists()
     stale = folder / "reference_settles_key0.partial.npz"  # another key's chunks
     stale.write_bytes(b"")
     again = Counting()
-    ref = pipeline.build_reference(again, preset, az, 3, folder, "key1", progress=False)
+    ref = reproduction.build_reference(again, preset, az, 3, folder, "key1", progress=False)
     assert again.calls == [16]  # 80 inputs: only the last chunk is measured again
     assert sorted(f.name for f in folder.iterdir()) == ["reference.npz"]  # chunks and the stale file gone
     one = ev.reference_set(settler, robot.paper_bounds(), az, np.random.default_rng(3 + 7), 48, 8, 2)
     for a, b in ((ref.y, one.y), (ref.u, one.u), (ref.kind, one.kind)):
         np.testing.assert_array_equal(a, b)
-    back = pipeline.load_reference(folder / "reference.npz", "key1")
+    back = store.load_reference(folder / "reference.npz", "key1")
     np.testing.assert_array_equal(back.y, one.y)
 
 
@@ -145,7 +145,7 @@ def test_active_units_threshold():
 def test_seed_cell_spread_skips_seeds_without_a_value():
     """The report's seed-spread cell: mean (lowest to highest) over finite values, saying how many
     seeds gave none (NaN: that model's IK settled nothing); counts stay counts."""
-    from tensegrax.pipeline import _seed_cell
+    from tensegrax.report import _seed_cell
 
     assert _seed_cell([12.0, 20.0, 16.0]) == "16.0 (12.0 to 20.0)"
     assert _seed_cell([float("nan"), 20.0, 10.0]) == "15.0 (10.0 to 20.0; 1 of 3 seeds gave none)"
@@ -161,7 +161,7 @@ def _saved_params(directory):
     from tensegrax import pipeline
 
     key = str(np.load(directory.parent / (directory.name + ".metrics.npz"))["key"])
-    return pipeline.load_model(directory, key, pipeline.get_preset("small").vae)[0]
+    return store.load_model(directory, key, pipeline.get_preset("small").vae)[0]
 
 
 @pytest.mark.slow
@@ -267,7 +267,7 @@ def test_posture_figure_renders_with_mujoco_or_says_wireframe(tmp_path, monkeypa
 def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
     """reproduce's eval/ store: read back only under the key it was saved with; a save under another
     key replaces it."""
-    from tensegrax import pipeline, toy, train, vae
+    from tensegrax import toy, train, vae
 
     cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
     tc = train.TrainConfig(epochs=2, batch_size=16)
@@ -275,24 +275,24 @@ def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
     p = vae.init(cfg, jax.random.PRNGKey(0), toy.BOUNDS, y)
     p, _, m = train.fit(cfg, tc, p, train.init_opt_state(tc, p), train.make_dataset(u, y), jax.random.PRNGKey(1), 2)
 
-    k1 = pipeline.digest(u, y, epochs=2, seed=0)
-    assert k1 == pipeline.digest(u.copy(), y.copy(), seed=0, epochs=2)
-    assert k1 != pipeline.digest(u, y, epochs=3, seed=0) and k1 != pipeline.digest(u[:-1], y[:-1], epochs=2, seed=0)
+    k1 = store.digest(u, y, epochs=2, seed=0)
+    assert k1 == store.digest(u.copy(), y.copy(), seed=0, epochs=2)
+    assert k1 != store.digest(u, y, epochs=3, seed=0) and k1 != store.digest(u[:-1], y[:-1], epochs=2, seed=0)
     d = tmp_path / "m"
-    assert pipeline.load_model(d, k1, cfg) is None  # nothing stored yet
-    pipeline.save_model(d, k1, p, m)
-    p2, m2 = pipeline.load_model(d, k1, cfg)
+    assert store.load_model(d, k1, cfg) is None  # nothing stored yet
+    store.save_model(d, k1, p, m)
+    p2, m2 = store.load_model(d, k1, cfg)
     jax.tree_util.tree_map(np.testing.assert_array_equal, p, p2)
     assert m.keys() == m2.keys() and all(np.array_equal(m[k], m2[k]) for k in m)
-    assert pipeline.load_model(d, "another key", cfg) is None
-    pipeline.save_model(d, "another key", p, m)  # replaces the first
-    assert pipeline.load_model(d, "another key", cfg) is not None and pipeline.load_model(d, k1, cfg) is None
+    assert store.load_model(d, "another key", cfg) is None
+    store.save_model(d, "another key", p, m)  # replaces the first
+    assert store.load_model(d, "another key", cfg) is not None and store.load_model(d, k1, cfg) is None
 
     ref = ev.ReferenceSet(y=np.ones((5, 3)), u=np.zeros((5, 40)), kind=np.arange(5) % 2)
     f = tmp_path / "ref.npz"
-    assert pipeline.load_reference(f, "a") is None
-    pipeline.save_reference(f, "a", ref)
-    r2 = pipeline.load_reference(f, "a")
+    assert store.load_reference(f, "a") is None
+    store.save_reference(f, "a", ref)
+    r2 = store.load_reference(f, "a")
     np.testing.assert_array_equal(r2.y, ref.y)
     np.testing.assert_array_equal(r2.kind, ref.kind)
-    assert pipeline.load_reference(f, "b") is None
+    assert store.load_reference(f, "b") is None

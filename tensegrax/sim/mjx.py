@@ -390,9 +390,8 @@ class MjxSettler:
         from .mujoco_c import MujocoSettler
         ref = MujocoSettler(xml=self.xml, nthread=1)
         assert np.array_equal(ref.keep, self.layout.keep)
-        self.const = _Const(qpos_ref=qref, K0=jnp.asarray(ref._K0, jnp.float32),
-                            Kc=jnp.asarray(ref._Kc, jnp.float32), r0=jnp.asarray(ref._r0, jnp.float32),
-                            Rc=jnp.asarray(ref._Rc, jnp.float32), ctrl_lo=jnp.asarray(self.ctrl_lo, jnp.float32),
+        lin = {k: jnp.asarray(v, jnp.float32) for k, v in ref.reference_linearisation().items()}
+        self.const = _Const(qpos_ref=qref, **lin, ctrl_lo=jnp.asarray(self.ctrl_lo, jnp.float32),
                             ctrl_hi=jnp.asarray(self.ctrl_hi, jnp.float32))
         spec = P("batch")
         per_device = lambda f: _shard_map(f, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)

@@ -78,6 +78,11 @@ class MujocoSettler:
         self._Rc = np.stack([(r - self._r0) / probe[c] for c, (r, _) in enumerate(per_c)])
         self._Kc = np.stack([(k - self._K0) / probe[c] for c, (_, k) in enumerate(per_c)])
 
+    def reference_linearisation(self) -> dict:
+        """The residual and tangent stiffness at the start pose, affine in the pressures (float64):
+        r(u) = r0 + u @ Rc [nk], K(u) = K0 + sum_c u_c Kc[c] [nk, nk]; keys r0, Rc, K0, Kc (copies)."""
+        return {"r0": self._r0.copy(), "Rc": self._Rc.copy(), "K0": self._K0.copy(), "Kc": self._Kc.copy()}
+
     def tangent_stiffness(self, d: mujoco.MjData, K: np.ndarray) -> np.ndarray:
         """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch)."""
         mujoco.mjd_inverseFD(self.model, d, 1e-7, True, K, None, None, None, None, None, None)

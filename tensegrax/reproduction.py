@@ -1,0 +1,243 @@
+"""Section V end to end (``tensegrax reproduce``): active learning, the random-data and active models trained
+from scratch alike, their evaluation (coverage, feedforward and refined IK, null space), figures,
+``results.json`` and ``report.md``. Each stage is a function of :class:`_Eval`, what they share."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from . import evaluate, report, train
+from . import ik as iklib
+from .data import read_jsonl, save_json_atomic, save_text_atomic
+from .pipeline import collect, run_active_learning
+from .presets import Preset, _int_at_least
+from .store import digest, load_model, load_reference, save_model, save_reference
+
+
+def build_reference(robot, preset: Preset, az, seed: int, folder, key: str, progress: bool = True):
+    """The reference reachable set (:func:`evaluate.reference_set`'s inputs, seeded ``seed + 7``), measured
+    through ``robot`` in resumable chunks of ``preset.chunk`` like D_0, then saved to
+    ``folder/reference.npz`` under ``key``. A kill keeps the chunks done (the paper preset's 22,048
+    settles take ~30 min on 2 CPU cores); they are stored under ``key``, so a rerun resumes only what
+    the same robot and asset settled. az: the cylinders' azimuths [40] rad."""
+    folder = pathlib.Path(folder)
+    bounds = tuple(np.asarray(b, float) for b in robot.bounds)
+    u, kind = evaluate.reference_inputs(bounds, az, np.random.default_rng(seed + 7), preset.ref_random,
+                                        preset.ref_azimuths, preset.ref_amplitudes)
+    settles = folder / f"reference_settles_{key}.npz"
+    for old in folder.glob("reference_settles_*"):  # another key's chunks: never resumed
+        if not old.name.startswith(settles.stem):
+            old.unlink()
+    d = collect(robot, u, settles, chunk=preset.chunk, progress=progress, desc="reference set")
+    ok = d["settled"]
+    ref = evaluate.ReferenceSet(y=d["y"][ok], u=u[ok], kind=kind[ok])
+    save_reference(folder / "reference.npz", key, ref)
+    settles.unlink()
+    return ref
+
+
+def _ik_errors(ik: dict, periph: np.ndarray) -> dict:
+    """The report's IK numbers [mm] from :func:`evaluate.feedforward_ik`'s result; periph: [K] bool."""
+    e = ik["error_xyz_mm"]
+    return {"periphery_z_error_mm": float(np.nanmean(np.abs(e[periph, 2]))),
+            "periphery_error_mm": float(np.nanmean(ik["error_mm"][periph])),
+            "centre_error_mm": float(np.nanmean(ik["error_mm"][~periph])),
+            "centre_z_error_mm": float(np.nanmean(np.abs(e[~periph, 2]))),
+            "sample_error_mm": float(np.nanmean(ik["sample_error_mm"]))}
+
+
+@dataclasses.dataclass
+class _Eval:
+    """What the stages of :func:`reproduce` share: the run folder, its preset and seed, the simulator, the
+    valve box, the progress/timing line and the record of what was read back from ``eval/``."""
+
+    out: pathlib.Path
+    preset: Preset
+    seed: int
+    settler: object
+    bounds: tuple
+    say: object
+    cached: dict
+
+
+def _model(ev: _Eval, sets: dict, name: str, k: int = 0):
+    """The ``name`` model of training seed k, trained from scratch or read back from eval/."""
+    u, y = sets[name]
+    cfg, tc = ev.preset.vae, ev.preset.train
+    tag = name if k == 0 else f"{name}_seed{k}"  # seed 0 keeps the key and folder it always had
+    key = digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc),
+                 epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {}))
+    hit = load_model(ev.out / "eval" / f"{tag}_model", key, cfg)
+    ev.cached[tag] = hit is not None
+    if hit:
+        ev.say(f"the {tag} model: read back from eval/ (same data, configuration and seed)")
+        return hit
+    ev.say(f"training the {tag} model from scratch on {len(u)} points")
+    rng = jax.random.PRNGKey(ev.seed + 101)
+    hit = train.fit_from_scratch(cfg, tc, ev.bounds, u, y, rng if k == 0 else jax.random.fold_in(rng, k),
+                                 ev.preset.initial_epochs)
+    save_model(ev.out / "eval" / f"{tag}_model", key, *hit)
+    return hit
+
+
+def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) -> evaluate.ReferenceSet:
+    """The reference reachable set, built or read back from eval/ under its digest."""
+    P = ev.preset
+    key = digest(*ev.bounds, np.frombuffer(xml.encode(), np.uint8), robot=robot_name, seed=ev.seed,
+                 sizes=[P.ref_random, P.ref_azimuths, P.ref_amplitudes])
+    ref = load_reference(ev.out / "eval" / "reference.npz", key)
+    ev.cached["reference"] = ref is not None
+    if ref is not None:
+        ev.say("reference reachable set: read back from eval/")
+        return ref
+    ev.say("reference reachable set")
+    return build_reference(robot, P, az, ev.seed, ev.out / "eval", key, progress)
+
+
+def _ik_of(ev: _Eval, params, u, targets) -> dict:
+    """Feedforward IK of a model trained on u: the same targets and z* draws for every model."""
+    inv = evaluate.vae_inverse_fn(ev.preset.vae, params, u, n_samples=ev.preset.ik_samples)
+    return evaluate.feedforward_ik(inv, targets, ev.settler, ev.bounds, jax.random.PRNGKey(ev.seed + 11))
+
+
+def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit):
+    """results.json's entry of one model (coverage, feedforward and refined IK, support, interference, units,
+    null-space sweep), its feedforward IK and its sweep."""
+    ik = _ik_of(ev, params, u, targets)
+    kl = np.asarray(m["kl_units"])
+    unit = int(np.argmax(kl[-1]))
+    sw = evaluate.null_space_sweep(ev.preset.vae, params, targets[0], ev.settler, ev.bounds, unit, mid_nodes=mid_nodes)
+    support = evaluate.target_support(y, targets)
+    row = {
+        "n_train": int(len(u)),
+        "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
+        "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
+        **_ik_errors(ik, periph),
+        "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
+        "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
+        "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
+        "ik_interference_fraction": float(np.mean(ik["interference_fraction"])),
+        "data_interference": evaluate.strut_interference(ev.settler, u, np.random.default_rng(ev.seed + 13),
+                                                          ev.preset.interference_samples),
+        "error_xyz_mm": ik["error_xyz_mm"].tolist(), "error_mm": ik["error_mm"].tolist(),
+        "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
+        "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]),
+        "sweep": {"unit": unit, "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
+                  "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
+                  "target_error_mm": sw["target_error_mm"].round(2).tolist()},
+    }
+    row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
+    return row, ik, sw
+
+
+def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, model_seeds: int) -> dict:
+    """IK errors and active units of training seeds 0..model_seeds-1 on the same data, targets and z* draws."""
+    per = [{**_ik_errors(ik, periph), "active_units": row["active_units"]}]
+    for k in range(1, model_seeds):
+        params_k, m_k = _model(ev, sets, name, k)
+        ev.say(f"IK of the {name} model, training seed {k}")
+        per.append({**_ik_errors(_ik_of(ev, params_k, sets[name][0], targets), periph),
+                    "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
+    return {"n": model_seeds, **{k: [p[k] for p in per] for k in per[0]}}
+
+
+def _figures(ev: _Eval, res: dict, sets, models, ref, iks, sweeps, targets, periph, implicit, xml: str) -> dict:
+    """Figs. 4-7, the refined postures at one periphery target and the rounds; results.json's "figures"."""
+    from . import plots
+
+    out = ev.out
+    plots.tip_clouds(sets["random"][1], sets["active"][1], ref.y, out / "fig4_tip_clouds.png")
+    plots.ik_errors(iks["random"], iks["active"], out / "fig5_ik_errors.png")
+    plots.kl_curves(models["random"][1]["kl_units"], models["active"][1]["kl_units"], out / "fig7_kl.png",
+                    threshold=evaluate.ACTIVE_KL)
+    sw = sweeps["active"]
+    pick = np.linspace(0, len(sw["values"]) - 1, 5).round().astype(int)
+    eqq = ev.settler.settle(sw["u"][pick], return_qpos=True)
+    renderer = plots.postures(xml, eqq[1], np.asarray(eqq[0].nodes),
+                              [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
+    # the paper's Fig. 6 claim made exact: several refined postures at one periphery target
+    i = int(np.flatnonzero(periph)[0])
+    sp = iklib.spread_postures(implicit, targets[i], iks["active"]["u"][i], ev.bounds)
+    res["refined_postures"] = {"target": targets[i].tolist(), "n": int(len(sp["u"])), "spread_mm": sp["spread_mm"],
+                               "error_mm": sp["error_mm"].round(4).tolist(), "u": sp["u"].round(5).tolist()}
+    plots.posture_overlay(sp["nodes"], targets[i], sp["error_mm"], out / "fig6b_refined_postures.png", sp["spread_mm"])
+    figs = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
+            "fig7": "fig7_kl.png", "fig6_renderer": renderer, "fig6b": "fig6b_refined_postures.png"}
+    rows = read_jsonl(out / "active" / "rounds.jsonl")
+    if rows:  # none when the preset ran no rounds
+        plots.rounds(rows, out / "fig_rounds.png")
+        figs["rounds"] = "fig_rounds.png"
+    return figs
+
+
+def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
+              time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None,
+              model_seeds: int = 1) -> dict:
+    """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
+    trained from scratch alike, both evaluated (coverage, feedforward and refined IK, null space); figures,
+    ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``);
+    ``traced`` and ``time_budget_s`` go to :func:`run_active_learning`; ``command`` (the command line
+    that ran it) goes into the report. ``model_seeds`` > 1 trains each model that many times (training
+    seeds 0..N-1 on the same data) and reports the IK errors and active units over them: the figures
+    and the main table are training seed 0's."""
+    from . import assets
+    from . import geometry as geo
+    from .benchmeta import run_meta
+
+    if not _int_at_least(model_seeds, 1):
+        raise ValueError(f"model_seeds must be an integer >= 1, got {model_seeds!r}")
+    model_seeds = int(model_seeds)
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = run_meta()  # at the start: the commit whose code this process runs, not HEAD at the end
+    t0, timing = time.time(), {}
+
+    def say(msg):  # progress line and a phase timer (results.json "timing")
+        timing[msg] = round(time.time() - t0, 1)
+        if progress:
+            print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
+
+    al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
+                                 time_budget_s=time_budget_s, traced=traced)
+    d0 = dict(np.load(out / "active" / "initial.npz"))
+    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
+    dT = dict(np.load(out / "active" / "final.npz"))
+    sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"])}
+    settler = robot.settler
+    ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, say=say, cached={},
+               bounds=tuple(np.asarray(b, float) for b in robot.bounds))
+    models = {name: _model(ev, sets, name) for name in sets}  # same seed, same epochs: only the data differ
+
+    mid = settler.settle(0.5 * (ev.bounds[0] + ev.bounds[1])[None])
+    az = evaluate.cylinder_azimuths(np.asarray(mid.nodes[0]), geo.build_topology().cylinders)
+    xml = getattr(settler, "xml", None) or assets.model_xml()
+    ref = _reference(ev, robot, robot_name, az, xml, progress)
+    targets, _, periph = evaluate.ik_targets(ref)
+    z_ref = np.asarray(mid.nodes[0])[:, 2]
+    mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
+    res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
+           "model_seeds": model_seeds, "strut_contact": bool(settler.contact),
+           "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
+           "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": ev.cached}
+    implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
+    iks, sweeps = {}, {}
+    for name, (params, m) in models.items():
+        say(f"evaluating the {name} model (feedforward and refined IK)")
+        row, iks[name], sweeps[name] = _evaluate_model(ev, params, m, *sets[name], targets, periph, ref, mid_nodes,
+                                                       implicit)
+        if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
+            row["over_seeds"] = _over_seeds(ev, sets, name, row, iks[name], periph, targets, model_seeds)
+        res["models"][name] = row
+    say("figures")
+    res["figures"] = _figures(ev, res, sets, models, ref, iks, sweeps, targets, periph, implicit, xml)
+    say("done")
+    res["timing"] = timing
+    res["seconds"] = round(time.time() - t0, 1)
+    res["meta"] = meta
+    save_json_atomic(out / "results.json", res, indent=1)
+    save_text_atomic(out / "report.md", report.render(res))
+    return res

@@ -1,0 +1,60 @@
+"""Run storage for the evaluation: content digests, and the reference set and trained models kept in a
+reproduce folder's ``eval/`` under them (read back only under the key they were saved with)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import pathlib
+import shutil
+
+import numpy as np
+
+from . import evaluate, train, vae
+from .data import save_npz_atomic
+
+
+def digest(*arrays, **info) -> str:
+    """A short hex digest of arrays (dtype, shape and bytes) and JSON-able ``info``: a cache key."""
+    h = hashlib.sha256(json.dumps(info, sort_keys=True, default=str).encode())
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:20]
+
+
+def load_reference(path, key: str) -> evaluate.ReferenceSet | None:
+    """The reference set stored at ``path`` if it was built under ``key``, else None."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        return None
+    with np.load(path) as d:
+        return evaluate.ReferenceSet(y=d["y"], u=d["u"], kind=d["kind"]) if str(d["key"]) == key else None
+
+
+def save_reference(path, key: str, ref: evaluate.ReferenceSet) -> None:
+    save_npz_atomic(path, y=ref.y, u=ref.u, kind=ref.kind, key=np.array(key))
+
+
+def load_model(directory, key: str, cfg: vae.VAEConfig) -> tuple[dict, dict] | None:
+    """(params, per-epoch metrics) stored in ``directory`` if trained under ``key``, else None."""
+    directory = pathlib.Path(directory)
+    mpath = directory.parent / (directory.name + ".metrics.npz")
+    step = train.latest_step(directory)
+    if step is None or not mpath.exists() or train.restore_meta(directory, step)[1].get("key") != key:
+        return None
+    with np.load(mpath) as d:
+        if str(d["key"]) != key:
+            return None
+        metrics = {k: d[k] for k in d.files if k != "key"}
+    return train.restore_tree(directory, {"params": train.params_template(cfg)}, step)["params"], metrics
+
+
+def save_model(directory, key: str, params, metrics: dict) -> None:
+    """Metrics first (``<directory>.metrics.npz``), then the orbax checkpoint, the mark of a complete save."""
+    directory = pathlib.Path(directory)
+    metrics = {k: np.asarray(v) for k, v in metrics.items()}
+    if directory.exists():  # a model of another key: orbax would not overwrite its step
+        shutil.rmtree(directory)
+    save_npz_atomic(directory.parent / (directory.name + ".metrics.npz"), key=np.array(key), **metrics)
+    train.save_tree(directory, len(metrics["loss"]), {"params": params}, {"key": key}, keep=1)
