@@ -75,6 +75,12 @@ def with_strut_contact(xml: str, timeconst: float = 0.002) -> str:
                            'solimp="0.95 0.99 0.001"', xml)
 
 
+def sim_xml(strut_contact: bool = False) -> str:
+    """The simulated tower's MJCF: the committed asset, with strut contact if asked (``--strut-contact``)."""
+    xml = model_xml()
+    return with_strut_contact(xml) if strut_contact else xml
+
+
 def has_contact(model) -> bool:
     """Whether a compiled MjModel can produce contacts (contact flag on and some geom colliding)."""
     import mujoco

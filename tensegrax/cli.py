@@ -12,15 +12,14 @@ import time
 
 import numpy as np
 
-from . import snapshot
+from . import cli_ik, snapshot
 
 
 def _sim_xml(a) -> str:
-    """The simulated tower's MJCF: the committed asset, with strut contact under --strut-contact."""
+    """The simulated tower's MJCF for the command's --strut-contact."""
     from . import assets
 
-    xml = assets.model_xml()
-    return assets.with_strut_contact(xml) if a.strut_contact else xml
+    return assets.sim_xml(a.strut_contact)
 
 
 @contextlib.contextmanager
@@ -340,119 +339,6 @@ def _reproduce(a) -> int:
     return 0
 
 
-def _read_targets(a) -> np.ndarray:
-    """--target X Y Z, or --targets FILE: rows of three numbers [m] (.npy, or text: comma/space separated, #
-    comments)."""
-    if (a.target is None) == (a.targets is None):
-        raise SystemExit("give one of --target X Y Z or --targets FILE")
-    if a.target is not None:
-        t = np.array(a.target, float)[None]
-    else:
-        path = pathlib.Path(a.targets)
-        if not path.is_file():
-            raise SystemExit(f"--targets: no such file: {path}")
-        try:
-            t = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None if path.suffix != ".csv" else ",",
-                                                                      ndmin=2)
-        except (ValueError, OSError) as e:
-            raise SystemExit(f"--targets: {path} is not a table of numbers: {str(e).splitlines()[0]}")
-        t = np.asarray(t, float)
-    if t.ndim != 2 or t.shape[1] != 3 or not len(t):
-        raise SystemExit(f"targets must be rows of three coordinates x y z [m]; got shape {t.shape}")
-    if not np.all(np.isfinite(t)):
-        raise SystemExit("targets must be finite numbers (m)")
-    return t
-
-
-def _ik(a) -> int:
-    from . import ik
-
-    targets = _read_targets(a)
-    if a.postures < 1:
-        raise SystemExit(f"--postures must be >= 1, got {a.postures}")
-    try:
-        rc = ik.RefineConfig(iterations=a.iterations, spread=a.spread) if a.refine else None
-        ik.load_model(a.model, a.which)  # a missing or foreign folder is refused before any settle
-    except ValueError as e:
-        raise SystemExit(f"tensegrax ik: {e}")
-    from .sim import make_settler
-
-    settler = make_settler(a.backend, xml=_sim_xml(a))
-    res = ik.solve(a.model, targets, a.postures, rc, settler=settler, which=a.which, seed=a.seed)
-    out = []
-    for t in range(len(targets)):
-        sols = [{"u": [round(float(x), 6) for x in res["u"][t, k]], "tip": [round(float(x), 6) for x in res["tip"][t, k]],
-                 "error_mm": None if not np.isfinite(res["error_mm"][t, k]) else round(float(res["error_mm"][t, k]), 4)}
-                for k in range(a.postures)]
-        out.append({"target": targets[t].tolist(), "solutions": sols})
-    if a.json:
-        print(json.dumps(out[0] if len(out) == 1 else out))
-    else:
-        for o, e in zip(out, res["error_mm"]):
-            best = o["solutions"][0]
-            print(f"target {o['target']}: best tip error {best['error_mm']} mm "
-                  f"({int(np.sum(e < 1.0))} of {a.postures} postures within 1 mm); u [MPa] = "
-                  + " ".join(f"{x:.3f}" for x in best["u"]))
-    return 0
-
-
-def _reach(a) -> int:
-    from . import ik
-
-    targets = _read_targets(a)
-    if len(targets) != 1:
-        raise SystemExit("tensegrax reach takes one target")
-    if a.closed_loop < 0:
-        raise SystemExit(f"--closed-loop must be >= 0, got {a.closed_loop}")
-    try:
-        ik.load_model(a.model, a.which)
-    except ValueError as e:
-        raise SystemExit(f"tensegrax reach: {e}")
-    from .sim import make_settler
-    from .sim.implicit import ImplicitEquilibrium
-
-    settler = make_settler("mujoco", xml=_sim_xml(a))
-    res = ik.solve(a.model, targets, a.postures, ik.RefineConfig() if a.refine else None, settler=settler,
-                   which=a.which, seed=a.seed)
-    u0 = res["u"][0, 0]
-    em = None
-    if a.robot == "sim":
-        from . import robot as rb
-
-        rob = rb.SimRobot(backend="mujoco", xml=_sim_xml(a))
-    else:  # emulator (in this process, on its own DDS domain) or hardware: the adapter, its arming and limits
-        try:
-            from .hw import config as hwc
-            from .hw.robot import HardwareRobot
-        except ImportError as e:
-            raise SystemExit(f"--robot {a.robot} needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
-        cfg = hwc.load(a.hw_config)
-        domain = a.domain
-        if a.robot == "emulator":
-            from .hw import msgs
-            from .hw.emulator import Emulator
-
-            os.environ.setdefault("CYCLONEDDS_URI", msgs.LOOPBACK_URI)  # both ends in this process: loopback
-
-            domain = domain if domain is not None else 100 + os.getpid() % 100
-            em = Emulator(cfg, domain=domain).start()
-        rob = HardwareRobot(cfg, armed=a.arm or a.robot == "emulator", domain=domain, log_dir=a.hw_log)
-    try:
-        out = ik.reach(rob, ImplicitEquilibrium(settler), targets[0], u0, corrections=a.closed_loop, tol_mm=a.tol_mm)
-    except ValueError as e:
-        raise SystemExit(f"tensegrax reach: {e}")
-    finally:
-        if hasattr(rob, "close"):
-            rob.close()
-        if em is not None:
-            em.stop()
-    print(json.dumps({"target": targets[0].tolist(), "robot": a.robot, "u": [round(float(x), 6) for x in out["u"]],
-                      "y": [round(float(x), 6) for x in out["y"]], "error_mm": round(out["error_mm"], 4),
-                      "corrections": len(out["steps"]) - 1,
-                      "errors_mm": [round(s["error_mm"], 4) for s in out["steps"]]}))
-    return 0
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="tensegrax", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -502,42 +388,7 @@ def main(argv=None) -> int:
     em.add_argument("--log", default=None, help="JSONL event log (vents, watchdog, bad commands)")
     em.add_argument("--seed", type=int, default=0)
     em.set_defaults(func=_emulate)
-    k = sub.add_parser("ik", help="pressures for a tip target from a run's trained model (feedforward, or "
-                       "refined through the differentiable equilibrium with --refine)")
-    k.add_argument("--model", required=True, help="a reproduce or active-learn folder")
-    k.add_argument("--which", default="active", choices=["active", "random"],
-                   help="reproduce folders: the model trained on D_T (active) or on D_0 (random)")
-    k.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="tip target [m]")
-    k.add_argument("--targets", help="file of targets, one x y z [m] a row (.npy, .csv or whitespace text)")
-    k.add_argument("--postures", type=int, default=8, help="z* draws, so postures, per target")
-    k.add_argument("--refine", action="store_true", help="Gauss-Newton on the simulator's dy/du from the "
-                   "VAE's postures (millimetres instead of centimetres)")
-    k.add_argument("--iterations", type=int, default=30, help="--refine: Gauss-Newton iterations at most")
-    k.add_argument("--spread", type=float, default=0.0,
-                   help="--refine: null-space step [MPa] that pushes the postures' mid-bodies apart")
-    k.add_argument("--backend", default="mujoco", choices=["auto", "mjx", "mujoco"])
-    k.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
-    k.add_argument("--seed", type=int, default=0, help="z* draws")
-    k.add_argument("--json", action="store_true", help="one JSON object on stdout (a list for several targets)")
-    k.set_defaults(func=_ik)
-    rc = sub.add_parser("reach", help="send a target's IK solution to a robot (sim, DDS emulator or hardware) and "
-                        "correct it from the measured tip with the simulator's dy/du")
-    rc.add_argument("--model", required=True, help="a reproduce or active-learn folder")
-    rc.add_argument("--which", default="active", choices=["active", "random"])
-    rc.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="tip target [m]")
-    rc.add_argument("--targets", help=argparse.SUPPRESS)
-    rc.add_argument("--robot", default="sim", choices=["sim", "emulator", "hardware"])
-    rc.add_argument("--closed-loop", type=int, default=3, help="corrections from the measured tip at most")
-    rc.add_argument("--tol-mm", type=float, default=1.0, help="stop once the measured tip is this close")
-    rc.add_argument("--postures", type=int, default=8, help="z* draws; the best posture is sent")
-    rc.add_argument("--refine", action="store_true", help="refine on the simulator before sending")
-    rc.add_argument("--strut-contact", action="store_true", help="sim: struts collide with each other")
-    rc.add_argument("--hw-config", default=None, help="hardware / emulator TOML (default: the packaged one)")
-    rc.add_argument("--arm", action="store_true", help="hardware: allow sending commands")
-    rc.add_argument("--domain", type=int, default=None, help="DDS domain (emulator default: one of 100-199)")
-    rc.add_argument("--hw-log", default=None, help="hardware: command/pose/measurement logs")
-    rc.add_argument("--seed", type=int, default=0)
-    rc.set_defaults(func=_reach)
+    cli_ik.add_parsers(sub)
     sn = sub.add_parser("snapshot", help="pack a run folder into checked parts for another machine, or unpack one")
     snapshot.add_args(sn)
     sn.set_defaults(func=snapshot.run)

@@ -9,9 +9,9 @@ pressures that removes the tip error to first order: a posture moves no more tha
 the K postures stay as different as the model made them. ``posture`` > 0 adds a pull towards the
 decoded pressures inside the Jacobian's null space (the tip does not feel it to first order).
 
-Each iteration settles every unfinished sample once (warm-started at its last equilibrium on the C
-backend), takes the Jacobians in fixed chunks (one compile) and accepts a step only where the tip error
-falls, halving it elsewhere. Pressures never leave the box: channels on a bound whose step points out are
+Each iteration takes the Jacobians in fixed chunks (one compile), settles every unfinished sample once
+(on the C backend started at its first-order predicted equilibrium, q + dx/du du) and accepts a step only
+where the tip error falls, halving it elsewhere; the Levenberg-Marquardt damping adapts a sample. Pressures never leave the box: channels on a bound whose step points out are
 held, and the result is projected.
 """
 from __future__ import annotations
