@@ -43,9 +43,10 @@ def main():
     rows = []
     for refine in (False, True):  # the first call of each compiles; timed on a second call
         rc = ik.RefineConfig() if refine else None
-        ik.solve(a.model, targets[:a.warmup], a.postures, rc, settler=s)
+        ie = ik.ImplicitEquilibrium(s)  # one instance: the timed call reuses the warm-up's compiles
+        ik.solve(a.model, targets[:a.warmup], a.postures, rc, implicit=ie)
         t0 = time.perf_counter()
-        res = ik.solve(a.model, targets, a.postures, rc, settler=s)
+        res = ik.solve(a.model, targets, a.postures, rc, implicit=ie)
         dt = time.perf_counter() - t0
         e = res["error_mm"]
         rows.append({"refine": refine, "targets": int(len(targets)), "postures": a.postures, "seconds": round(dt, 2),

@@ -258,9 +258,10 @@ def load_model(run, which: str = "active"):
 
 
 def solve(run, targets, postures: int = 8, refine_cfg: RefineConfig | None = None, settler=None,
-          which: str = "active", seed: int = 0, progress=None) -> dict:
+          which: str = "active", seed: int = 0, progress=None, implicit: ImplicitEquilibrium | None = None) -> dict:
     """Feedforward IK of ``run``'s model for targets [T, 3] m (``postures`` z* draws each), settled, and
-    refined when ``refine_cfg`` is given. Returns :func:`refine`'s dict (postures best first per target)."""
+    refined when ``refine_cfg`` is given. Returns :func:`refine`'s dict (postures best first per target).
+    ``implicit``: an ImplicitEquilibrium of the settler to reuse (its Jacobians are compiled per instance)."""
     from . import evaluate, robot
     from .sim import make_settler
 
@@ -268,13 +269,13 @@ def solve(run, targets, postures: int = 8, refine_cfg: RefineConfig | None = Non
     if not np.all(np.isfinite(targets)):
         raise ValueError("targets must be finite (m)")
     cfg, params, u_data = load_model(run, which)
-    settler = settler or make_settler("mujoco")
+    settler = implicit.settler if implicit is not None else settler or make_settler("mujoco")
     bounds = robot.paper_bounds()
     inv = evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=int(postures))
     import jax
 
     u0 = np.clip(np.asarray(inv(targets, jax.random.PRNGKey(seed)), float), *bounds)
-    ie = ImplicitEquilibrium(settler)
+    ie = implicit or ImplicitEquilibrium(settler)
     res = refine(ie, targets, u0, bounds, refine_cfg or RefineConfig(iterations=0), progress)
     order = best_first(res)
     return {k: np.take_along_axis(v, order.reshape(order.shape + (1,) * (v.ndim - 2)), axis=1)
