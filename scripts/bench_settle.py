@@ -5,7 +5,8 @@
 Prints a table and writes JSON (default runs/bench_settle.json). Every MJX row is timed on a second
 call with fresh random inputs; the first call, which compiles, settles the same shape of mid-range
 pressures (a few iterations), so ``first_call_s`` is ~ the compile time and a 128k row runs once.
-Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm).
+Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm). ``--contact on,off`` runs
+the whole table for the committed asset (strut contact) and the contact-free model, one after the other.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import time
 import jax
 import numpy as np
 
-from tensegrax import robot
+from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
 from tensegrax.sim.mjx import MjxSettler
 from tensegrax.sim.mujoco_c import MujocoSettler
@@ -40,6 +41,8 @@ def main():
                     "of the stored inverses between Jacobians (MjxSettler.broyden)")
     ap.add_argument("--stiffness", default="closed_form", help="comma list: mjx (Jacobians through MJX's pipeline) "
                     "and/or closed_form (tensegrax.sim.statics; MjxSettler.stiffness)")
+    ap.add_argument("--contact", default="on", help="comma list of on/off: the committed asset (strut contact) "
+                    "and/or the contact-free model (--no-strut-contact)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -49,19 +52,6 @@ def main():
     t0 = time.perf_counter()
     fracs = [float(f) for f in a.relin_frac.split(",")]
     stiff = a.stiffness.split(",")
-    settlers = {}
-
-    def settler(st, frac, pool=0, br=False):  # one per configuration, shared by the agreement check and the grid
-        key = (st, frac, pool, br)
-        if key not in settlers:
-            settlers[key] = MjxSettler(jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac,
-                                       pool=pool or None, broyden=br, stiffness=st)
-        return settlers[key]
-
-    settler(stiff[0], fracs[0])
-    meta["mjx_init_s"] = time.perf_counter() - t0
-    c = MujocoSettler()  # all cores
-
     rows = []
     agree = {}
     out = pathlib.Path(a.out)
@@ -70,13 +60,46 @@ def main():
     def dump():  # after every row, so a run cut short by a time limit keeps what it measured
         out.write_text(json.dumps({"meta": meta, "agreement": agree, "rows": rows}, indent=2))
 
+    for contact in a.contact.split(","):
+        if contact not in ("on", "off"):
+            raise SystemExit(f"--contact takes on and/or off; got {contact!r}")
+        xml = assets.sim_xml(strut_contact=contact == "on")
+        _bench_model(a, xml, "strut contact" if contact == "on" else "contact-free", rng, fracs, stiff, meta, t0,
+                     rows, agree, dump)
+
+    hdr = f"{'model':<14} {'backend':<56} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
+    print(hdr)
+    for r in rows:
+        if "error" in r:
+            print(f"{r['model']:<14} {r['backend']:<56} {r['batch']:>7} {r['error']}")
+            continue
+        print(f"{r['model']:<14} {r['backend']:<56} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
+              f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
+    dump()
+
+
+def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
+    """The C MuJoCo row, the agreement check and the MJX grid of one model (rows tagged with its name)."""
+    settlers = {}
+
+    def settler(st, frac, pool=0, br=False):  # one per configuration, shared by the agreement check and the grid
+        key = (st, frac, pool, br)
+        if key not in settlers:
+            settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac,
+                                       pool=pool or None, broyden=br, stiffness=st)
+        return settlers[key]
+
+    settler(stiff[0], fracs[0])
+    meta.setdefault("mjx_init_s", time.perf_counter() - t0)
+    c = MujocoSettler(xml=xml)  # all cores
+
     # C MuJoCo on all cores
     u = robot.sample_uniform(rng, a.c_samples)
     c.settle(u[:32])
     t = time.perf_counter()
     ec = c.settle(u)
     dt = time.perf_counter() - t
-    rows.append({"backend": f"mujoco C, {c.nthread} threads", "batch": a.c_samples, "seconds": dt,
+    rows.append({"model": model, "backend": f"mujoco C, {c.nthread} threads", "batch": a.c_samples, "seconds": dt,
                  "converged_frac": float(ec.converged.mean()), "eq_per_s": float(ec.converged.sum() / dt),
                  "iters_mean": float(ec.iterations.mean()), "iters_max": int(ec.iterations.max())})
     print(rows[-1], flush=True)
@@ -89,10 +112,10 @@ def main():
     for st in stiff:
         em = settler(st, fracs[0]).settle(ua)
         both = em.converged & ecc.converged
-        agree[st] = {"n": a.agree, "both_converged": int(both.sum()),
+        agree[f"{model}, {st}"] = {"n": a.agree, "both_converged": int(both.sum()),
                      "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
                      "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
-        print("agreement", st, agree[st], flush=True)
+        print("agreement", model, st, agree[f"{model}, {st}"], flush=True)
         dump()
 
     pools = [int(p) for p in a.pools.split(",")]
@@ -114,11 +137,11 @@ def main():
             eq = mj.settle(u)
             dt = time.perf_counter() - t
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
-            rows.append({"backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+            rows.append({"model": model, "backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "stiffness": st,
+        rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "stiffness": st,
                      "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
@@ -127,15 +150,6 @@ def main():
         print(rows[-1], flush=True)
         dump()
 
-    hdr = f"{'backend':<56} {'batch':>7} {'s':>8} {'conv %':>7} {'eq/s':>10} {'iters':>6} {'max':>4} {'x C':>6}"
-    print(hdr)
-    for r in rows:
-        if "error" in r:
-            print(f"{r['backend']:<56} {r['batch']:>7} {r['error']}")
-            continue
-        print(f"{r['backend']:<56} {r['batch']:>7} {r['seconds']:>8.2f} {100 * r['converged_frac']:>7.2f} "
-              f"{r['eq_per_s']:>10.0f} {r['iters_mean']:>6.1f} {r['iters_max']:>4} {r.get('x_c_mujoco', 1.0):>6.1f}")
-    dump()
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """CPU cost of the C-MuJoCo Newton settle per converged random equilibrium (one core).
 
-Prints a table and writes JSON (default runs/bench_settle_cpu.json). ``--strut-contact`` also times the
-contact variant of the model (``assets.with_strut_contact``) on the same inputs in the same run.
+Prints a table and writes JSON (default runs/bench_settle_cpu.json): the committed asset (strut contact) and,
+on the same inputs in the same run, the contact-free model (``assets.without_strut_contact``), with their
+ratio and how far their tips lie apart.
 """
 import os
 
@@ -17,6 +18,7 @@ import numpy as np
 
 from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
+from tensegrax.sim.common import PENETRATION_TOL
 from tensegrax.sim.mujoco_c import MujocoSettler
 
 
@@ -25,12 +27,11 @@ def main():
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle_cpu.json")
-    ap.add_argument("--strut-contact", action="store_true", help="also time the strut-contact model")
     a = ap.parse_args()
     u = robot.sample_uniform(np.random.default_rng(a.seed), a.n)
     xml = assets.model_xml()
-    models = [("contact-free", xml)] + ([("strut contact", assets.with_strut_contact(xml))] if a.strut_contact else [])
-    rows = []
+    models = [("strut contact", xml), ("contact-free", assets.without_strut_contact(xml))]
+    rows, tips = [], []
     print(f"{'model':>14} {'n':>6} {'converged':>9} {'cpu ms/eq':>10} {'wall ms/eq':>10} {'iters mean':>10} {'iters max':>9}")
     for name, x in models:
         s = MujocoSettler(xml=x, nthread=1)
@@ -39,19 +40,29 @@ def main():
         eq = s.settle(u)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
         nconv = int(eq.converged.sum())
+        tips.append((eq.tip, eq.converged))
         row = {
             "model": name, "n": a.n, "converged": nconv,
             "cpu_ms_per_converged_eq": 1e3 * cpu / max(nconv, 1), "wall_ms_per_eq": 1e3 * wall / a.n,
             "newton_iterations_mean": float(eq.iterations.mean()), "newton_iterations_max": int(eq.iterations.max()),
             "clearance_negative_fraction": float(np.mean(eq.clearance[eq.converged] < 0)),
+            "interpenetrating_fraction": float(np.mean(eq.clearance[eq.converged] < -PENETRATION_TOL)),
+            "touching_fraction": float(np.mean(eq.contact_force[eq.converged] > 0)),
         }
         rows.append(row)
         print(f"{name:>14} {a.n:>6} {nconv:>9} {row['cpu_ms_per_converged_eq']:>10.1f} {row['wall_ms_per_eq']:>10.1f} "
               f"{row['newton_iterations_mean']:>10.1f} {row['newton_iterations_max']:>9}")
-    # the first model's row at top level (the JSON layout of earlier runs), every row under "models"
+    ratio = rows[0]["cpu_ms_per_converged_eq"] / rows[1]["cpu_ms_per_converged_eq"]
+    both = tips[0][1] & tips[1][1]
+    shift = np.linalg.norm(tips[0][0] - tips[1][0], axis=1)[both] * 1e3
+    print(f"contact / contact-free cost: {ratio:.2f}x; interpenetrating: {rows[0]['interpenetrating_fraction']:.1%} "
+          f"with contact, {rows[1]['interpenetrating_fraction']:.1%} without; contact moves the tip by "
+          f"{np.median(shift):.2f} mm (median), {np.max(shift):.2f} mm (max)")
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({**run_meta(), **rows[0], "models": rows}, indent=2))
+    out.write_text(json.dumps({**run_meta(), "models": rows, "contact_cost_ratio": ratio,
+                               "tip_shift_mm_median": float(np.median(shift)), "tip_shift_mm_max": float(np.max(shift))},
+                              indent=2))
 
 
 if __name__ == "__main__":

@@ -56,35 +56,34 @@ def load_model(path: str | pathlib.Path | None = None):
     return mujoco.MjModel.from_xml_string(model_xml(path))
 
 
-_STRUT_GEOM = re.compile(r'(<geom name="g\d\d" type="capsule")')
+_CONTACT_BLOCK = re.compile(r"  <contact>\n(?:    <pair [^\n]*/>\n)+  </contact>\n")
 
 
-def with_strut_contact(xml: str, timeconst: float = 0.002) -> str:
-    """The model with strut-strut contact: the 20 strut capsules collide with each other (not with the
-    floor), frictionless (condim 1), as stiff soft contacts (solref ``timeconst`` s, critically damped).
+def without_strut_contact(xml: str) -> str:
+    """The model without strut-strut contact (``--no-strut-contact``): struts pass through each other.
 
-    The committed asset has no contact (docs/model.md, "Strut clearance"); this variant measures what contact
-    changes. The C MuJoCo settle includes it through ``mj_inverse``, the MJX settle through MJX's collision
-    and inverse constraint forces (and its closed-form Jacobian through the same contact law).
+    The committed asset has contact (docs/model.md, "Strut contact"); this variant is kept for comparisons
+    with the contact-free model (and results made with it).
     """
-    flag = '<flag contact="disable"/>'
-    if flag not in xml or len(_STRUT_GEOM.findall(xml)) != 20:
-        raise ValueError("not the tensegrity asset (expected the contact-disable flag and 20 strut capsules g00..g19)")
-    xml = xml.replace(flag, '<flag contact="enable"/>')
-    return _STRUT_GEOM.sub(rf'\1 contype="1" conaffinity="1" condim="1" solref="{timeconst:g} 1" '
-                           'solimp="0.95 0.99 0.001"', xml)
+    flag = '<flag contact="enable"/>'
+    if flag not in xml or len(_CONTACT_BLOCK.findall(xml)) != 1:
+        raise ValueError("not the tensegrity asset with strut contact (expected the contact-enable flag and "
+                         "one <contact> block of strut pairs)")
+    return _CONTACT_BLOCK.sub("", xml.replace(flag, '<flag contact="disable"/>'))
 
 
-def sim_xml(strut_contact: bool = False) -> str:
-    """The simulated tower's MJCF: the committed asset, with strut contact if asked (``--strut-contact``)."""
+def sim_xml(strut_contact: bool = True) -> str:
+    """The simulated tower's MJCF: the committed asset (strut contact on), or without contact
+    (``--no-strut-contact``)."""
     xml = model_xml()
-    return with_strut_contact(xml) if strut_contact else xml
+    return xml if strut_contact else without_strut_contact(xml)
 
 
 def has_contact(model) -> bool:
-    """Whether a compiled MjModel can produce contacts (contact flag on and some geom colliding)."""
+    """Whether a compiled MjModel can produce contacts (contact flag on, and explicit pairs or some geom
+    colliding)."""
     import mujoco
 
     if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
         return False
-    return bool(((model.geom_contype != 0) | (model.geom_conaffinity != 0)).any())
+    return bool(model.npair > 0 or ((model.geom_contype != 0) | (model.geom_conaffinity != 0)).any())

@@ -12,14 +12,9 @@ import time
 
 import numpy as np
 
-from . import cli_ik, snapshot
+from . import assets, cli_ik, snapshot
+from .cli_ik import CONTACT_HELP
 
-
-def _sim_xml(a) -> str:
-    """The simulated tower's MJCF for the command's --strut-contact."""
-    from . import assets
-
-    return assets.sim_xml(a.strut_contact)
 
 
 @contextlib.contextmanager
@@ -82,11 +77,11 @@ def _collect_args(a) -> None:
 def _collect(a) -> int:
     from tqdm import tqdm
 
-    from . import assets, data, robot
+    from . import data, robot
     from .sim import make_settler, resolve_backend
 
     _collect_args(a)
-    xml = _sim_xml(a)
+    xml = assets.sim_xml(a.strut_contact)
     backend = resolve_backend(a.backend)  # the dataset records the physics it was settled with, not "auto"
     settler = make_settler(backend, nthread=a.threads, xml=xml)
     rng = np.random.default_rng(a.seed)
@@ -208,7 +203,7 @@ def _robot(a):
 
     if a.robot == "sim":
         backend = resolve_backend(a.backend)
-        rob = robot.SimRobot(backend=backend, xml=_sim_xml(a))
+        rob = robot.SimRobot(backend=backend, xml=assets.sim_xml(a.strut_contact))
         return rob, f"sim:{backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
         try:
@@ -224,8 +219,7 @@ def _robot(a):
 def _add_robot_args(p):
     p.add_argument("--robot", default="sim", choices=["sim", "hardware"])
     p.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"], help="simulator backend")
-    p.add_argument("--strut-contact", action="store_true",
-                   help="sim: struts collide with each other (docs/model.md, 'Strut clearance')")
+    p.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     p.add_argument("--hw-config", default=None, help="hardware TOML (default: the packaged default.toml)")
     p.add_argument("--arm", action="store_true", help="hardware: allow sending commands (nothing is sent without it)")
     p.add_argument("--domain", type=int, default=None, help="DDS domain (default: config, then ROS_DOMAIN_ID)")
@@ -349,7 +343,7 @@ def main(argv=None) -> int:
     c.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"],
                    help="auto: MJX on an accelerator, C MuJoCo on CPU")
     c.add_argument("--threads", type=int, default=None)
-    c.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
+    c.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     c.add_argument("--chunk", type=int, default=64)
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_collect)
@@ -377,7 +371,7 @@ def main(argv=None) -> int:
                        "figures and report.md")
     _add_experiment_args(r, "runs/reproduce")
     r.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
-    r.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
+    r.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     r.add_argument("--model-seeds", type=int, default=1,
                    help="train each evaluated model with this many seeds and report the IK errors over them")
     r.set_defaults(robot="sim")

@@ -9,12 +9,11 @@ import pathlib
 
 import numpy as np
 
+from . import assets
 
-def _sim_xml(a) -> str:
-    """The simulated tower's MJCF for the command's --strut-contact."""
-    from . import assets
-
-    return assets.sim_xml(a.strut_contact)
+#: --no-strut-contact's help (every command that settles the simulated tower)
+CONTACT_HELP = ("sim: the contact-free model, whose struts pass through each other (for comparisons; "
+                "docs/model.md, 'Strut contact')")
 
 
 def _read_targets(a) -> np.ndarray:
@@ -54,7 +53,7 @@ def ik_command(a) -> int:
         raise SystemExit(f"tensegrax ik: {e}")
     from .sim import make_settler
 
-    settler = make_settler(a.backend, xml=_sim_xml(a))
+    settler = make_settler(a.backend, xml=assets.sim_xml(a.strut_contact))
     res = ik.solve(a.model, targets, a.postures, rc, settler=settler, which=a.which, seed=a.seed)
     out = []
     for t in range(len(targets)):
@@ -88,7 +87,7 @@ def reach_command(a) -> int:
     from .sim import make_settler
     from .sim.implicit import ImplicitEquilibrium
 
-    settler = make_settler("mujoco", xml=_sim_xml(a))
+    settler = make_settler("mujoco", xml=assets.sim_xml(a.strut_contact))
     res = ik.solve(a.model, targets, a.postures, ik.RefineConfig() if a.refine else None, settler=settler,
                    which=a.which, seed=a.seed)
     u0 = res["u"][0, 0]
@@ -96,7 +95,7 @@ def reach_command(a) -> int:
     if a.robot == "sim":
         from . import robot as rb
 
-        rob = rb.SimRobot(backend="mujoco", xml=_sim_xml(a))
+        rob = rb.SimRobot(backend="mujoco", xml=assets.sim_xml(a.strut_contact))
     else:  # emulator (in this process, on its own DDS domain) or hardware: the adapter, its arming and limits
         try:
             from .hw import config as hwc
@@ -146,7 +145,7 @@ def add_parsers(sub) -> None:
     k.add_argument("--spread", type=float, default=0.0,
                    help="--refine: null-space step [MPa] that pushes the postures' mid-bodies apart")
     k.add_argument("--backend", default="mujoco", choices=["auto", "mjx", "mujoco"])
-    k.add_argument("--strut-contact", action="store_true", help="struts collide with each other")
+    k.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     k.add_argument("--seed", type=int, default=0, help="z* draws")
     k.add_argument("--json", action="store_true", help="one JSON object on stdout (a list for several targets)")
     k.set_defaults(func=ik_command)
@@ -161,7 +160,7 @@ def add_parsers(sub) -> None:
     rc.add_argument("--tol-mm", type=float, default=1.0, help="stop once the measured tip is this close")
     rc.add_argument("--postures", type=int, default=8, help="z* draws; the best posture is sent")
     rc.add_argument("--refine", action="store_true", help="refine on the simulator before sending")
-    rc.add_argument("--strut-contact", action="store_true", help="sim: struts collide with each other")
+    rc.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     rc.add_argument("--hw-config", default=None, help="hardware / emulator TOML (default: the packaged one)")
     rc.add_argument("--arm", action="store_true", help="hardware: allow sending commands")
     rc.add_argument("--domain", type=int, default=None, help="DDS domain (emulator default: one of 100-199)")

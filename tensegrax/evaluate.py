@@ -9,6 +9,8 @@ import dataclasses
 
 import numpy as np
 
+from .sim.common import PENETRATION_TOL
+
 VOXEL = 0.03  # m; default voxel edge for coverage
 SUPPORT_RADIUS = 0.05  # m; default neighbourhood of an IK target for target_support
 
@@ -173,7 +175,8 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
 
     Decoded pressures are clipped to the control box (the valves' range). Per target: the mean reached
     tip over the S settled samples, its error per axis and as a norm [mm], the mean per-sample error [mm],
-    and the fraction of settled samples whose struts interpenetrate (``Equilibrium.clearance`` < 0).
+    and the fraction of settled samples whose struts interpenetrate (overlap deeper than
+    ``PENETRATION_TOL``, which only a contact-free model allows).
     """
     targets = np.asarray(targets, float)
     u = np.asarray(inverse_fn(targets, key), float)
@@ -187,7 +190,7 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
         mean_tip = np.nanmean(np.where(ok[..., None], tip, np.nan), axis=1)
     err = 1e3 * (mean_tip - targets)
     per_sample = 1e3 * np.linalg.norm(tip - targets[:, None], axis=-1)
-    touch = (np.asarray(eq.clearance) < 0).reshape(T, S) & ok
+    touch = (np.asarray(eq.clearance) < -PENETRATION_TOL).reshape(T, S) & ok
     return {"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
             "sample_error_mm": np.nanmean(np.where(ok, per_sample, np.nan), axis=1),
             "settled_fraction": ok.mean(axis=1), "interference_fraction": touch.sum(1) / np.maximum(ok.sum(1), 1),
@@ -195,21 +198,24 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
 
 
 def strut_interference(settler, u, rng, n: int = 512) -> dict:
-    """Re-settle a sample of n rows of u [N, 40] MPa and report how often two struts interpenetrate.
+    """Re-settle a sample of n rows of u [N, 40] MPa and report how often two struts interpenetrate or touch.
 
-    The model has no strut contact (``Equilibrium.clearance``): the fraction of equilibria with a negative
-    clearance says how much of a dataset lies where the real tower's struts would press on each other.
-    Returns sampled (rows re-settled), n (of them converged), fraction (of the converged) and the
-    clearance's 1st / 50th percentiles [mm].
+    With strut contact (the committed asset) struts that meet press on each other and overlap by the soft
+    contact's ~0.1 mm; in a contact-free model they pass through each other. Returns sampled (rows
+    re-settled), n (of them converged), fraction (of the converged whose overlap exceeds
+    ``PENETRATION_TOL``), touching (fraction with a strut-strut contact force), the clearance's 1st / 50th
+    percentiles [mm] and the largest contact force [N].
     """
     u = np.asarray(u, float)
     idx = rng.choice(len(u), size=min(n, len(u)), replace=False)
     eq = settler.settle(u[idx])
-    c = np.asarray(eq.clearance)[np.asarray(eq.converged)]
-    stats = ((float(np.mean(c < 0)), float(1e3 * np.percentile(c, 1)), float(1e3 * np.median(c))) if c.size
-             else (float("nan"),) * 3)  # none converged: no statistics
+    ok = np.asarray(eq.converged)
+    c, f = np.asarray(eq.clearance)[ok], np.asarray(eq.contact_force)[ok]
+    stats = ((float(np.mean(c < -PENETRATION_TOL)), float(np.mean(f > 0)), float(1e3 * np.percentile(c, 1)),
+              float(1e3 * np.median(c)), float(f.max())) if c.size
+             else (float("nan"),) * 5)  # none converged: no statistics
     return {"sampled": int(len(idx)), "n": int(c.size),
-            **dict(zip(("fraction", "clearance_p1_mm", "clearance_p50_mm"), stats))}
+            **dict(zip(("fraction", "touching", "clearance_p1_mm", "clearance_p50_mm", "contact_force_max_n"), stats))}
 
 
 # ------------------------------------------------------------------------------ null space (Figs. 6, 7)

@@ -161,6 +161,14 @@ def _check_topology(t: Topology) -> None:
         assert d in (135.0, 225.0)
 
 
+def contact_strut_pairs() -> list[tuple[int, int]]:
+    """Strut pairs [30] that can touch: every two struts of one stage (share no node in class 1).
+
+    Struts of different stages stay >= 30 mm apart over random, acquired and one-sided inputs (measured,
+    docs/model.md "Strut contact"), so the model's contact candidates are the six pairs of each stage."""
+    return [(a, b) for a in range(N_STRUTS) for b in range(a + 1, N_STRUTS) if a // 4 == b // 4]
+
+
 def cylinder_layer(c: int) -> int:
     return c // 8
 

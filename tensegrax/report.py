@@ -52,6 +52,8 @@ def render(r: dict) -> str:
         ("tip radius, 90th percentile [m]", None, None, a["radius_p90_m"], b["radius_p90_m"]),
         (f"training tips with struts interpenetrating (of {a['data_interference']['sampled']} re-settled)", None, None,
          a["data_interference"]["fraction"], b["data_interference"]["fraction"]),
+        ("training tips with two struts pressing on each other", None, None,
+         a["data_interference"].get("touching"), b["data_interference"].get("touching")),
         ("IK postures with struts interpenetrating", None, None, a["ik_interference_fraction"], b["ik_interference_fraction"]),
         (f"refined IK, best of {a.get('refined_postures', 8)} postures: centre error [mm]", None, None,
          a.get("refined_centre_error_mm"), b.get("refined_centre_error_mm")),
@@ -87,12 +89,12 @@ def render(r: dict) -> str:
               "the simulator's dy/du (docs/differentiable.md)."
               + (" Fig. 6 is a wireframe drawing: no OpenGL renderer (EGL or OSMesa) was found on the machine that "
                  "made it." if r["figures"].get("fig6_renderer") == "wireframe" else ""), "",
-              ("The struts collide (--strut-contact): a negative clearance is the small overlap of MuJoCo's soft "
-               "contact where two struts press on each other (docs/model.md, \"Strut clearance\")."
+              ("The struts collide: where two press on each other they overlap by the soft contact's ~0.1 mm; "
+               "interpenetrating counts overlaps deeper than 0.5 mm (docs/model.md, \"Strut contact\")."
                if r.get("strut_contact", "strut-contact" in str(r.get("robot", ""))) else  # older results: by name
-               "Struts interpenetrate where the clearance between two of them is negative; the model has no strut "
-               "contact, so those equilibria are ones the real tower would reach only with struts pressing on each "
-               "other (docs/model.md, \"Strut clearance\")."), ""]
+               "The model has no strut contact (--no-strut-contact): struts interpenetrate where they overlap by "
+               "more than 0.5 mm, equilibria the real tower would reach only with struts pressing on each other "
+               "(docs/model.md, \"Strut contact\")."), ""]
     if "over_seeds" in a and "over_seeds" in b:
         n = a["over_seeds"]["n"]
         lines += [f"Over {n} training seeds (the same data, IK targets and z* draws; seed 0 is the table above): "

@@ -38,6 +38,14 @@ def settler():
 
 
 @pytest.fixture(scope="session")
+def free_settler():
+    """The contact-free model's settler (``--no-strut-contact``), for comparisons."""
+    from tensegrax import assets
+
+    return MujocoSettler(xml=assets.without_strut_contact(assets.model_xml()), nthread=2)
+
+
+@pytest.fixture(scope="session")
 def random_batch(settler):
     """1,000 uniform paper-range inputs and their equilibria."""
     u = robot.sample_uniform(np.random.default_rng(2024), 1000)

@@ -47,14 +47,17 @@ def test_collect_resumes_from_partial(tmp_path, monkeypatch):
     assert a["config"]["backend"] == "mujoco"  # --backend auto on a CPU, recorded as what it resolved to
 
 
-def test_collect_with_strut_contact(tmp_path):
-    out = tmp_path / "c.npz"
-    assert cli.main(["collect", "--n", "2", "--out", str(out), "--backend", "mujoco", "--strut-contact", "--quiet"]) == 0
-    assert data.load_dataset(out)["config"]["strut_contact"] is True
+def test_collect_has_strut_contact_unless_told_otherwise(tmp_path):
+    out, free = tmp_path / "c.npz", tmp_path / "free.npz"
+    assert cli.main(["collect", "--n", "2", "--out", str(out), "--backend", "mujoco", "--quiet"]) == 0
+    assert cli.main(["collect", "--n", "2", "--out", str(free), "--backend", "mujoco", "--no-strut-contact", "--quiet"]) == 0
+    a, b = data.load_dataset(out), data.load_dataset(free)
+    assert a["config"]["strut_contact"] is True and b["config"]["strut_contact"] is False
+    assert a["model_hash"] != b["model_hash"]
     import argparse
 
     rob, name = cli._robot(argparse.Namespace(robot="sim", backend="mjx", strut_contact=True))  # MJX takes the contact model too (built, not compiled, here)
-    assert name == "sim:mjx+strut-contact" and rob.settler.contact and len(rob.settler.contact_pairs) == 190
+    assert name == "sim:mjx+strut-contact" and rob.settler.contact and len(rob.settler.contact_pairs) == 30
 
 
 def test_auto_backend_is_named_by_what_it_resolved_to():

@@ -130,11 +130,13 @@ def test_strut_interference_without_converged_rows_has_no_statistics():
 
     class Stub:  # settles every row as non-converged, clearance 1 mm
         def settle(self, u):
-            return SimpleNamespace(clearance=np.full(len(u), 1e-3), converged=np.zeros(len(u), bool))
+            return SimpleNamespace(clearance=np.full(len(u), 1e-3), contact_force=np.zeros(len(u)),
+                                   converged=np.zeros(len(u), bool))
 
     r = ev.strut_interference(Stub(), np.zeros((5, 40)), np.random.default_rng(0), n=3)
     assert r["sampled"] == 3 and r["n"] == 0
-    assert all(np.isnan(r[k]) for k in ("fraction", "clearance_p1_mm", "clearance_p50_mm"))
+    assert all(np.isnan(r[k]) for k in ("fraction", "touching", "clearance_p1_mm", "clearance_p50_mm",
+                                        "contact_force_max_n"))
 
 
 def test_active_units_threshold():
@@ -213,11 +215,14 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         p0, p1 = (jax.tree_util.tree_leaves(_saved_params(out / "eval" / f"{tag}_model"))
                   for tag in (m, f"{m}_seed1"))
         assert len(p0) == len(p1) and any(not np.array_equal(a, b) for a, b in zip(p0, p1))
-    assert res["strut_contact"] is False  # read from the compiled model: the default asset has no contact
+    assert res["strut_contact"] is True  # read from the compiled model: the committed asset has contact
     assert (out / "eval" / "reference.npz").exists() and (out / "eval" / "active_model.metrics.npz").exists()
     report = (out / "report.md").read_text()
     assert "| periphery z error of mean tip [mm] | 295.0 | 41.0 |" in report
     assert "| training tips with struts interpenetrating (of 128 re-settled) |" in report
+    assert "| training tips with two struts pressing on each other |" in report
+    for m in ("random", "active"):  # contact holds every strut apart (within the soft contact's depth)
+        assert res["models"][m]["data_interference"]["fraction"] == 0 and res["models"][m]["ik_interference_fraction"] == 0
     assert "the model has no strut contact" in report
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "

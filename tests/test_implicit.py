@@ -17,7 +17,7 @@ STOPS = np.where(np.arange(40) % 8 < 4, 0.6, 0.0)
 
 def _settler(contact: bool = False, **kw):
     xml = assets.model_xml()
-    return MujocoSettler(xml=assets.with_strut_contact(xml) if contact else xml, nthread=2, tol=1e-10,
+    return MujocoSettler(xml=xml if contact else assets.without_strut_contact(xml), nthread=2, tol=1e-10,
                          max_iter=200, **kw)
 
 

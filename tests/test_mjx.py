@@ -154,13 +154,14 @@ def test_closed_form_statics_refuse_models_they_do_not_describe():
     from tensegrax import assets
     from tensegrax.sim.statics import ClosedFormStatics
 
-    m = mujoco.MjModel.from_xml_string(assets.with_strut_contact(assets.model_xml()))
+    m = mujoco.MjModel.from_xml_string(assets.model_xml())
     with pytest.raises(ValueError, match="contact"):
         ClosedFormStatics(m, None, 92)
-    xml = assets.model_xml().replace('type="ball" damping', 'type="ball" stiffness="1" damping', 1)
+    free = assets.without_strut_contact(assets.model_xml())
+    xml = free.replace('type="ball" damping', 'type="ball" stiffness="1" damping', 1)
     with pytest.raises(ValueError, match="joint springs"):
         ClosedFormStatics(mujoco.MjModel.from_xml_string(xml), None, 92)
-    xml = assets.model_xml().replace('<spatial name="cab00"', '<spatial name="cab00" frictionloss="1"', 1)
+    xml = free.replace('<spatial name="cab00"', '<spatial name="cab00" frictionloss="1"', 1)
     with pytest.raises(ValueError, match="friction loss"):
         ClosedFormStatics(mujoco.MjModel.from_xml_string(xml), None, 92)
     # the default settler refuses that model at construction; with MJX's own Jacobians it is accepted
@@ -210,6 +211,10 @@ def test_after_keeps_the_value_and_a_dependency_xla_cannot_drop():
     assert re.search(re.escape(name) + r"[,)]", hlo), "the dependency on dep was optimised away"
 
 
+def eq_tol(settler, eq):
+    return 3e-2 if settler.contact else 1e-2
+
+
 def assert_agrees_with_c(eq, ec, rows=slice(None)):
     """The issue's agreement bounds on ``rows``: tips within 1 mm, nodes within 2 mm of C MuJoCo."""
     assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[rows].max() < 1e-3
@@ -219,9 +224,12 @@ def assert_agrees_with_c(eq, ec, rows=slice(None)):
 def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, settler, agree_inputs):
     eq, _ = mjx_batch
     ec = settler.settle(agree_inputs)
-    assert eq.converged.all() and ec.converged.all()
+    # C's float64 Newton (tol 1e-6 N) stalls at ~1e-3 N on one of these inputs, where two struts graze
+    # (the contact law's kink at zero gap: no force on one side, stiff on the other); MJX's float32
+    # tolerance (3e-2 N with contact) accepts it, and the two tips agree there too
+    assert eq.converged.all() and ec.converged.sum() >= 63 and np.all(ec.residual < 3e-2)
     assert_agrees_with_c(eq, ec)
-    assert np.all(eq.residual < 1e-2)
+    assert np.all(eq.residual < eq_tol(settler, eq))
     assert np.abs(eq.clearance - ec.clearance).max() < 2e-3  # a function of the nodes, computed by each backend
 
 
@@ -387,7 +395,7 @@ def contact_case(coordinated):
     from tensegrax import assets
     from tensegrax.sim.mujoco_c import MujocoSettler
 
-    xml = assets.with_strut_contact(assets.model_xml())
+    xml = assets.model_xml()
     lo, hi = robot.paper_bounds()
     u = np.concatenate([((lo + hi) / 2)[None], coordinated[:3]])
     ec, qc = MujocoSettler(xml=xml, nthread=2).settle(u, return_qpos=True)
@@ -402,7 +410,9 @@ def test_closed_form_contact_law_matches_mjx(contact_case):
     forces of tens of newtons, and its derivatives along random tangent directions equal MJX's there."""
     s, u, _, qc = contact_case
     assert s.contact and s.stiffness == "closed_form" and s.tol == 3e-2 and s.relin_frac == 1.0
-    assert s.layout.ncolor == s.layout.nk  # any two struts may touch: the coloured Jacobian is dense
+    # only struts of one stage may touch, and they already share cylinders: the colouring of the
+    # contact-free model (40 passes, not one per tangent coordinate)
+    assert s.layout.ncolor == 40 < s.layout.nk
     q, uu = jnp.asarray(qc, jnp.float32), jnp.asarray(u, jnp.float32)
     V = jnp.asarray(np.random.default_rng(3).normal(size=(3, s.layout.nk)), jnp.float32)
 

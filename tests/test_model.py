@@ -44,7 +44,11 @@ def test_model_facts(settler):
     # cables are tension-only (deadband from 0), cylinder stroke 45 mm
     np.testing.assert_array_equal(m.tendon_lengthspring[40:, 0], 0.0)
     np.testing.assert_allclose(np.diff(m.tendon_range[:40], axis=1), 0.045, atol=1e-9)
-    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    # strut contact on: the six frictionless capsule pairs of each stage, nothing else collides
+    assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    assert m.npair == 30 and np.all(m.pair_dim == 1) and not np.any(m.geom_contype | m.geom_conaffinity)
+    pairs = {tuple(sorted((int(a), int(b)))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    assert pairs == {(m.geom(f"g{a:02d}").id, m.geom(f"g{b:02d}").id) for a, b in geo.contact_strut_pairs()}
 
 
 def test_reference_pose_is_a_stable_equilibrium(settler):

@@ -4,7 +4,7 @@ import pytest
 
 from tensegrax import geometry as geo
 from tensegrax import robot
-from tensegrax.sim.common import STRUT_PAIRS, segment_distance
+from tensegrax.sim.common import PENETRATION_TOL, STRUT_PAIRS, segment_distance
 
 
 def _tilt_deg(tip):
@@ -111,40 +111,62 @@ def test_dynamics_hold_a_newton_equilibrium(settler):
     assert np.abs(d.site_xpos[settler.site_ids] - eq.nodes[0]).max() < 1e-5
 
 
-def test_strut_interference_counts_interpenetrating_equilibria(settler, coordinated):
-    """The coordinated bends of the periphery press struts into each other (the model has no strut
-    contact); the mid pose does not: a 6 + 2 mix reports 2/8 interpenetrating."""
+def test_strut_interference_counts_interpenetrating_equilibria(settler, free_settler, coordinated):
+    """The coordinated bends of the periphery press struts into each other: the contact-free model lets
+    them pass through (2 of a 6 + 2 mix interpenetrate), the committed asset holds them at the soft
+    contact's depth (none interpenetrate, both bends touch); the mid pose touches in neither."""
     from tensegrax import evaluate
 
     lo, hi = robot.paper_bounds()
     u = np.concatenate([np.repeat(((lo + hi) / 2)[None], 6, 0), coordinated[:2]])
-    eq = settler.settle(u)
-    assert np.all(eq.clearance[:6] > 0) and np.all(eq.clearance[6:] < 0)
-    r = evaluate.strut_interference(settler, u, np.random.default_rng(0), n=64)
-    assert r["sampled"] == 8 and r["n"] == 8 and r["fraction"] == 2 / 8
+    eq = free_settler.settle(u)
+    assert np.all(eq.clearance[:6] > 0) and np.all(eq.clearance[6:] < -PENETRATION_TOL)
+    assert np.all(eq.contact_force == 0)
+    r = evaluate.strut_interference(free_settler, u, np.random.default_rng(0), n=64)
+    assert r["sampled"] == 8 and r["n"] == 8 and r["fraction"] == 2 / 8 and r["touching"] == 0
     assert np.isclose(r["clearance_p50_mm"], 1e3 * eq.clearance[0])
+    r = evaluate.strut_interference(settler, u, np.random.default_rng(0), n=64)
+    assert r["n"] == 8 and r["fraction"] == 0 and r["touching"] == 2 / 8 and r["contact_force_max_n"] > 1
 
 
-def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, coordinated):
-    """With the contact variant of the asset the coordinated bends converge with the struts touching,
-    not passing through each other; the mid pose (clear by 5 mm) does not change."""
-    from tensegrax import assets
-    from tensegrax.sim.mujoco_c import MujocoSettler
-
-    sc = MujocoSettler(xml=assets.with_strut_contact(assets.model_xml()), nthread=2)
-    assert sc.contact and not settler.contact  # what reproduce's results.json records
+def test_strut_contact_keeps_struts_apart_and_leaves_clear_poses_alone(settler, free_settler, coordinated):
+    """With contact (the committed asset) the coordinated bends converge with the struts touching, not
+    passing through each other; the mid pose (clear by 5 mm) does not change."""
+    assert settler.contact and not free_settler.contact  # what reproduce's results.json records
     lo, hi = robot.paper_bounds()
     u = np.concatenate([((lo + hi) / 2)[None], coordinated[:3]])
-    free, touch = settler.settle(u), sc.settle(u)
+    free, touch = free_settler.settle(u), settler.settle(u)
     assert touch.converged.all()
     assert np.all(free.clearance[1:] < -0.003) and np.all(touch.clearance > -0.001)
     assert np.linalg.norm(touch.tip[0] - free.tip[0]) < 1e-5
+    assert touch.contact_force[0] == 0 and np.all(touch.contact_force[1:] > 1)
     shift = np.linalg.norm(touch.tip[1:] - free.tip[1:], axis=1)
     assert np.all(shift > 1e-3)  # contact forces move the bent tip
+
+
+def test_plain_dynamics_keep_struts_apart(settler, coordinated):
+    """MuJoCo's own time stepping of the committed asset (not the project's settle), from keyframe 0, for
+    random paper-range inputs and one-sided bends: at rest no two struts (any of the 190 pairs that share
+    no node, not only the 30 contact candidates) overlap by more than 0.5 mm."""
+    m = settler.model
+    u = np.concatenate([robot.sample_uniform(np.random.default_rng(11), 4), coordinated[::2]])
+    d = mujoco.MjData(m)
+    for ui in u:
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        d.ctrl[:] = ui
+        for _ in range(60):  # up to 60 x 1,000 steps of 0.5 ms, until at rest
+            mujoco.mj_step(m, d, nstep=1000)
+            if np.abs(d.qvel).max() < 1e-4:
+                break
+        assert np.abs(d.qvel).max() < 1e-4, "not at rest"
+        x = d.site_xpos[settler.site_ids]
+        ends = geo.build_topology().struts[STRUT_PAIRS]
+        gap = segment_distance(x[ends[:, 0, 0]], x[ends[:, 0, 1]], x[ends[:, 1, 0]], x[ends[:, 1, 1]]) - 2 * settler.strut_radius
+        assert gap.min() > -PENETRATION_TOL, f"struts overlap by {-1e3 * gap.min():.2f} mm"
 
 
 def test_strut_contact_rejects_other_models():
     from tensegrax import assets
 
     with pytest.raises(ValueError, match="not the tensegrity asset"):
-        assets.with_strut_contact("<mujoco/>")
+        assets.without_strut_contact("<mujoco/>")

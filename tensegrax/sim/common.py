@@ -46,9 +46,9 @@ def strut_radius_of(model) -> float:
 def strut_clearance(nodes, strut_radius: float, xp=np):
     """Surface gap [...] m between the two closest struts of nodes [..., 40, 3] (capsules of strut_radius).
 
-    Negative: two struts interpenetrate. The committed asset has no strut contact, so an equilibrium with
-    a negative clearance is one the real tower would reach only with its struts pressing on each other
-    (``assets.with_strut_contact`` adds the contact, both backends settle it).
+    Negative: two struts overlap. With strut contact they press on each other and overlap by the soft
+    contact's depth (< ``PENETRATION_TOL``); a contact-free model lets them pass through each other
+    (the committed asset has contact; ``assets.without_strut_contact`` removes it for comparisons).
     """
     end = lambda k, j: nodes[..., _PAIR_ENDS[:, k, j], :]  # noqa: E731  [..., P, 3]
     d = segment_distance(end(0, 0), end(0, 1), end(1, 0), end(1, 1), xp=xp)
@@ -70,8 +70,10 @@ class Equilibrium:
     converged: [B] bool; the residual is below tolerance and the equilibrium is stable.
     residual: [B] max |generalised force| at the returned state, N or N m.
     iterations: [B] solver iterations (Newton steps or integration steps, by backend).
-    clearance: [B] m, surface gap between the two closest struts (:func:`strut_clearance`; negative:
-      they interpenetrate, which the committed asset, having no strut contact, does not resist).
+    clearance: [B] m, surface gap between the two closest struts (:func:`strut_clearance`). With strut
+      contact (the committed asset) two struts that press on each other overlap by MuJoCo's soft-contact
+      depth, ~0.1 mm; below ``-PENETRATION_TOL`` they interpenetrate (only a contact-free model lets them).
+    contact_force: [B] N, the largest strut-strut contact force (0: no two struts touch, or no contact).
     """
 
     tip: np.ndarray
@@ -81,6 +83,11 @@ class Equilibrium:
     residual: np.ndarray
     iterations: np.ndarray
     clearance: np.ndarray
+    contact_force: np.ndarray
+
+
+#: An overlap of two struts deeper than this [m] is interpenetration, not the soft contact's small depth.
+PENETRATION_TOL = 5e-4
 
 
 def actuator_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.ndarray]:

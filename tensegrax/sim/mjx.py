@@ -3,8 +3,8 @@
 The same root as the C backend (:mod:`tensegrax.sim.mujoco_c`): the generalised force needed to hold
 the tower at rest, ``r(q, u) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``, evaluated by MJX
 itself (kinematics, tendons, tendon springs, gravity via RNE, the soft end-stop constraints through
-MJX's inverse constraint model, cylinder pulls through the actuator model; with
-``assets.with_strut_contact``, MJX's capsule collisions and their frictionless contact rows too). Why Newton and not damped
+MJX's inverse constraint model, cylinder pulls through the actuator model, and the strut
+contacts of the committed asset: MJX's capsule collision of its explicit pairs and their frictionless contact rows). Why Newton and not damped
 time stepping: measured on the C backend, time stepping needs 10-20k steps of 0.5 ms (1 ms is unstable
 with the cable stiffness) because the sway modes are ~10^5 times softer than the cables; Newton needs
 ~10.
@@ -429,7 +429,7 @@ class MjxSettler:
         d = _smooth.kinematics(mx, d)
         d = _smooth.com_pos(mx, d)
         d = _smooth.tendon(mx, d)
-        if self.contact:  # strut capsule pairs (all candidate pairs, fixed shape; separated ones inactive)
+        if self.contact:  # the asset's strut capsule pairs (fixed shape; separated ones inactive)
             d = mjx.collision(mx, d)
         d = _constraint.make_constraint(mx, d)
         d = _smooth.transmission(mx, d)
@@ -598,7 +598,15 @@ class MjxSettler:
         nodes, cyl = jax.vmap(self.nodes)(q)
         return Equilibrium(tip=tip_of(nodes), nodes=nodes, cylinder_length=cyl,
                            converged=(rmax < self.tol) & stable, residual=rmax, iterations=it,
-                           clearance=strut_clearance(nodes, self.strut_radius, xp=jnp))
+                           clearance=strut_clearance(nodes, self.strut_radius, xp=jnp),
+                           contact_force=jax.vmap(self.contact_force)(q))
+
+    def contact_force(self, qpos: jax.Array) -> jax.Array:
+        """Largest strut-strut contact force [] N at qpos [nq] (the closed-form contact law; 0 without contact)."""
+        if not self.contact:
+            return jnp.zeros((), qpos.dtype)
+        pos, quat, _ = self.statics.frames(qpos)
+        return jnp.max(self.statics.contact_force(self.statics.gaps(pos, quat)), initial=0.0)
 
     def _solve_batch(self, const: _Const, u: jax.Array):
         B = u.shape[0]

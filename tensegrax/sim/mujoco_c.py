@@ -13,6 +13,7 @@ sample to count as converged: unstable equilibria are flagged, never returned as
 from __future__ import annotations
 
 import concurrent.futures as cf
+import copy
 import os
 import threading
 
@@ -46,7 +47,10 @@ class MujocoSettler:
         self.tol, self.max_iter, self.max_step = tol, max_iter, max_step
         m = self.model
         self.strut_radius = strut_radius_of(m)
-        self.contact = assets.has_contact(m)  # strut-strut collisions on (assets.with_strut_contact)
+        self.contact = assets.has_contact(m)  # strut-strut contact on (the committed asset)
+        # Where no two struts touch, the contact-free model has the same residual nearby and a cheaper
+        # finite-difference Jacobian (no collision pass in each of its 2 nv evaluations).
+        self._free = _contact_free(m) if self.contact else None
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         d = mujoco.MjData(m)
@@ -84,8 +88,16 @@ class MujocoSettler:
         return {"r0": self._r0.copy(), "Rc": self._Rc.copy(), "K0": self._K0.copy(), "Kc": self._Kc.copy()}
 
     def tangent_stiffness(self, d: mujoco.MjData, K: np.ndarray) -> np.ndarray:
-        """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch)."""
-        mujoco.mjd_inverseFD(self.model, d, 1e-7, True, K, None, None, None, None, None, None)
+        """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch).
+
+        d's contacts must be those of d.qpos (a residual evaluated there): with none, the contact-free
+        model's Jacobian is taken, which is the same there."""
+        m = self.model
+        if self._free is not None and d.ncon == 0:
+            m, df = self._free, self._free_data()
+            df.qpos[:], df.ctrl[:] = d.qpos, d.ctrl
+            d = df
+        mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
         A = K[np.ix_(self.keep, self.keep)]
         return 0.5 * (A + A.T)
 
@@ -94,6 +106,12 @@ class MujocoSettler:
         if d is None:
             d = self._local.d = mujoco.MjData(self.model)
             self._local.K = np.zeros((self.model.nv, self.model.nv))
+        return d
+
+    def _free_data(self) -> mujoco.MjData:
+        d = getattr(self._local, "dfree", None)
+        if d is None:
+            d = self._local.dfree = mujoco.MjData(self._free)
         return d
 
     def residual(self, d: mujoco.MjData) -> np.ndarray:
@@ -142,13 +160,12 @@ class MujocoSettler:
                 alpha *= 0.5
             if not accepted:
                 d.qpos[:] = q_old
-                if not fresh:  # a stale Jacobian failed: relinearise and retry from here
-                    r_new, lu = self.residual(d), None
-                else:  # no descent even with a fresh Jacobian: small gradient-like step
+                r_new, lu = self.residual(d), None  # relinearise here next
+                if fresh:  # no descent even with a fresh Jacobian: small gradient-like step
                     g = np.zeros(m.nv)
                     g[keep] = -r[keep] / (np.abs(np.diag(A)).max() + 1.0)
                     mujoco.mj_integratePos(m, d.qpos, g, 1.0)
-                    r_new, lu = self.residual(d), None
+                    r_new = self.residual(d)
             elif np.linalg.norm(r_new[keep]) > 0.25 * n_old or alpha < 1.0:
                 lu = None  # slow progress: fresh Jacobian next time
             else:
@@ -168,9 +185,9 @@ class MujocoSettler:
                     stable = self._stable(d, K)  # decide at the solution itself
         else:
             stable = False
-        mujoco.mj_fwdPosition(m, d)
+        self.residual(d)  # kinematics, contacts and their forces at the returned state
         nodes = d.site_xpos[self.site_ids].copy()
-        return nodes, d.ten_length[self.cyl_ids].copy(), stable, float(res), it, d.qpos.copy()
+        return nodes, d.ten_length[self.cyl_ids].copy(), stable, float(res), it, d.qpos.copy(), _contact_force(d)
 
     def _stable(self, d, K) -> bool:
         return bool(np.linalg.eigvalsh(self.tangent_stiffness(d, K))[0] > 0.0)
@@ -202,7 +219,23 @@ class MujocoSettler:
             residual=np.array([o[3] for o in outs]),
             iterations=np.array([o[4] for o in outs]),
             clearance=strut_clearance(nodes, self.strut_radius),
+            contact_force=np.array([o[6] for o in outs]),
         )
         if return_qpos:
             return eq, np.stack([o[5] for o in outs])
         return eq
+
+
+def _contact_free(m: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of m with contacts disabled."""
+    free = copy.deepcopy(m)
+    free.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return free
+
+
+def _contact_force(d: mujoco.MjData) -> float:
+    """Largest normal force [N] of d's contacts after ``mj_inverse`` (0 without contacts)."""
+    if d.ncon == 0:
+        return 0.0
+    adr = d.contact.efc_address[: d.ncon]
+    return float(np.max(d.efc_force[adr[adr >= 0]], initial=0.0))

@@ -188,13 +188,10 @@ class ClosedFormStatics:
 
     def _contacts(self, m: mujoco.MjModel, pairs: np.ndarray, body_to_strut: dict):
         """Tables of the frictionless capsule-capsule contacts of geom pairs [C, 2]."""
-        if pairs.size and (np.any(m.geom_type[pairs] != mujoco.mjtGeom.mjGEOM_CAPSULE)
-                           or np.any(m.geom_condim[pairs] != 1)):
+        condim, sr, si, margin = _pair_params(m, pairs)
+        if pairs.size and (np.any(m.geom_type[pairs] != mujoco.mjtGeom.mjGEOM_CAPSULE) or np.any(condim != 1)):
             raise ValueError("closed-form statics: contacts must be frictionless (condim 1) capsule pairs")
-        if pairs.size and (np.any(m.geom_margin[pairs]) or np.any(m.geom_gap[pairs])
-                           or np.any(m.geom_priority[pairs[:, 0]] != m.geom_priority[pairs[:, 1]])
-                           or np.any(m.geom_solref[pairs[:, 0]] != m.geom_solref[pairs[:, 1]])
-                           or np.any(m.geom_solimp[pairs[:, 0]] != m.geom_solimp[pairs[:, 1]])):
+        if pairs.size and np.any(margin):
             raise ValueError("closed-form statics: contact margins, gaps and mixed solver parameters are not modelled")
         try:
             self.geom_strut = np.array([[body_to_strut[int(m.geom_bodyid[g])] for g in p] for p in pairs], int).reshape(-1, 2)
@@ -207,7 +204,6 @@ class ClosedFormStatics:
         self.cap_a = jnp.asarray(centre - axis, self.dtype)  # [C, 2, 3] segment ends in the strut frames
         self.cap_b = jnp.asarray(centre + axis, self.dtype)
         self.cap_r = jnp.asarray(m.geom_size[g, 0].reshape(-1, 2).sum(1), self.dtype)  # [C] r1 + r2
-        sr, si = m.geom_solref[pairs[:, 0]].reshape(-1, 2), m.geom_solimp[pairs[:, 0]].reshape(-1, 5)
         if np.any(sr[:, 0] <= 0):
             raise ValueError("closed-form statics: direct (negative) solref is not modelled")
         tc = np.maximum(sr[:, 0], 2 * m.opt.timestep)
@@ -279,3 +275,23 @@ class ClosedFormStatics:
 
         (pot, l, gap), pull = jax.vjp(pot_len, jnp.zeros(self.nk, qpos.dtype))
         return pull((jnp.ones_like(pot), -self.tendon_force(l, u), -self.contact_force(gap)))[0]
+
+
+def _pair_params(m: mujoco.MjModel, pairs: np.ndarray):
+    """(condim [C], solref [C, 2], solimp [C, 5], margin and gap [C, 2]) of geom pairs [C, 2]: an explicit
+    ``<pair>``'s own, else the geoms' (which must agree: mixing rules are not modelled)."""
+    explicit = {tuple(sorted((int(a), int(b)))): i for i, (a, b) in enumerate(zip(m.pair_geom1, m.pair_geom2))}
+    out = []
+    for g1, g2 in np.asarray(pairs, int).reshape(-1, 2):
+        i = explicit.get(tuple(sorted((int(g1), int(g2)))))
+        if i is not None:
+            out.append((m.pair_dim[i], m.pair_solref[i], m.pair_solimp[i], (m.pair_margin[i], m.pair_gap[i])))
+            continue
+        if (m.geom_priority[g1] != m.geom_priority[g2] or np.any(m.geom_solref[g1] != m.geom_solref[g2])
+                or np.any(m.geom_solimp[g1] != m.geom_solimp[g2]) or m.geom_condim[g1] != m.geom_condim[g2]):
+            raise ValueError("closed-form statics: contact margins, gaps and mixed solver parameters are not modelled")
+        out.append((m.geom_condim[g1], m.geom_solref[g1], m.geom_solimp[g1],
+                    (m.geom_margin[g1] + m.geom_margin[g2], m.geom_gap[g1] + m.geom_gap[g2])))
+    if not out:
+        return np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 5)), np.zeros((0, 2))
+    return tuple(np.array([o[k] for o in out], dtype=float if k else int) for k in range(4))
