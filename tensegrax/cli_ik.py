@@ -141,7 +141,7 @@ def add_parsers(sub) -> None:
     k.add_argument("--postures", type=int, default=8, help="z* draws, so postures, per target")
     k.add_argument("--refine", action="store_true", help="Gauss-Newton on the simulator's dy/du from the "
                    "VAE's postures (millimetres instead of centimetres)")
-    k.add_argument("--iterations", type=int, default=30, help="--refine: Gauss-Newton iterations at most")
+    k.add_argument("--iterations", type=int, default=60, help="--refine: Gauss-Newton iterations at most")
     k.add_argument("--spread", type=float, default=0.0,
                    help="--refine: null-space step [MPa] that pushes the postures' mid-bodies apart")
     k.add_argument("--backend", default="mujoco", choices=["auto", "mjx", "mujoco"])

@@ -41,7 +41,7 @@ class RefineConfig:
     only while the tip stays within 10 x tol_mm of it, and either one makes every iteration run (0, 0: least-norm steps only,
     a sample stops at tol_mm); chunk: samples per Jacobian call (one compiled shape)."""
 
-    iterations: int = 30
+    iterations: int = 60  # where struts touch, a target may need more than 30 (1 of 50 in test_ik at 30)
     tol_mm: float = 0.05
     max_step: float = 0.1
     damping: float = 1e-6

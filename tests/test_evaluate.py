@@ -223,7 +223,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert "| training tips with two struts pressing on each other |" in report
     for m in ("random", "active"):  # contact holds every strut apart (within the soft contact's depth)
         assert res["models"][m]["data_interference"]["fraction"] == 0 and res["models"][m]["ik_interference_fraction"] == 0
-    assert "the model has no strut contact" in report
+    assert "The struts collide: where two press on each other" in report
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "
             f"--quiet --out {out}`") in report

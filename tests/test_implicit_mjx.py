@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tensegrax import robot
+from tensegrax import assets, robot
 from tensegrax.sim.implicit import ImplicitEquilibrium
 from tensegrax.sim.mjx import MjxSettler
 from tensegrax.sim.mujoco_c import MujocoSettler
@@ -15,10 +15,12 @@ LO, HI = robot.paper_bounds()
 @pytest.mark.slow
 def test_mjx_traced_settle_has_the_c_settles_derivatives():
     u = np.vstack([robot.sample_uniform(np.random.default_rng(4), 3), np.where(np.arange(40) % 2 == 0, HI, LO)])
-    ie = ImplicitEquilibrium(MjxSettler())
+    # the contact-free model (the C derivative's contact cases are in test_implicit.py)
+    free = assets.without_strut_contact(assets.model_xml())
+    ie = ImplicitEquilibrium(MjxSettler(xml=free))
     tip = lambda v: ie.tip(ie.settle(v)[0])  # noqa: E731
     J = np.asarray(jax.jit(jax.jacrev(tip))(jnp.asarray(u, jnp.float32)))[np.arange(4), :, np.arange(4)]
-    c = MujocoSettler(nthread=2, tol=1e-10)
+    c = MujocoSettler(xml=free, nthread=2, tol=1e-10)
     _, q = c.settle(u, return_qpos=True)
     Jc = ImplicitEquilibrium(c).tip_jacobian(q, u)
     rel = np.linalg.norm(J - Jc, axis=(1, 2)) / np.linalg.norm(Jc, axis=(1, 2))
