@@ -148,6 +148,20 @@ def ik_targets(ref: ReferenceSet, n_centre: int = 8, n_periphery: int = 8, centr
     return np.array(ts), np.array(us), np.array(per)
 
 
+def ring_targets(ref: ReferenceSet, rng, n_rings: int = 6, per_ring: int = 8):
+    """IK targets by distance from the axis: ``n_rings`` rings of equal width from the axis to the reference
+    set's farthest tip, ``per_ring`` reachable reference tips drawn from each (all of a ring with fewer).
+    Returns (rings [R, 2] m (inner, outer radius), targets [T, 3] m, ring index [T])."""
+    r = radial(ref.y)
+    edges = np.linspace(0.0, r.max() * (1 + 1e-9), n_rings + 1)
+    ts, ks = [], []
+    for k in range(n_rings):
+        idx = np.flatnonzero((r >= edges[k]) & (r < edges[k + 1]))
+        pick = rng.choice(idx, size=min(per_ring, len(idx)), replace=False) if len(idx) else idx
+        ts.append(ref.y[pick]), ks.append(np.full(len(pick), k))
+    return np.stack([edges[:-1], edges[1:]], axis=1), np.concatenate(ts), np.concatenate(ks)
+
+
 def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100):
     """The paper's feedforward IK: u = mu_u(y*, z*), z* ~ N(mean, cov) of the encoder means over a dataset.
 

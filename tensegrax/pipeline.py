@@ -132,8 +132,10 @@ def _check_config(out: pathlib.Path, meta: dict, ck: pathlib.Path, step: int | N
     finished by another robot), else the newest checkpoint's configuration (older runs)."""
     run_json = out / "run.json"
     old = (json.loads(run_json.read_text()) if run_json.exists()
-           else train.restore_meta(ck, step)[1] if step is not None else None)
+           else train.restore_newest(ck, lambda s: train.restore_meta(ck, s)[1])[1] if step is not None else None)
     now = json.loads(json.dumps(meta))
+    if old is not None and "preset" in old:  # runs recorded the evaluation's fields too: not part of the run
+        old = {**old, "preset": {k: v for k, v in old["preset"].items() if k not in Preset.EVALUATION_FIELDS}}
     if old is not None and old != now:
         raise ValueError(f"{out} holds a run with another configuration ({config_diff(old, now)});"
                          " rerun with its settings to resume, or use a fresh --out")
@@ -166,8 +168,10 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
     kinit, ktrain, kal = jax.random.split(jax.random.PRNGKey(seed), 3)
     params = vae.init(cfg, kinit, bounds, d0["y"], mask=ok0)
     opt_state = train.init_opt_state(tc, params)
-    if step is not None:
-        state = _from_tree(train.restore_tree(ck, _to_tree(active.init_state(params, opt_state, data0, kal)), step))
+    if step is not None:  # the newest readable round (a damaged newest one is set aside with a warning)
+        target = _to_tree(active.init_state(params, opt_state, data0, kal))
+        step, tree = train.restore_newest(ck, lambda s: train.restore_tree(ck, target, s))
+        state = _from_tree(tree)
         save_text_atomic(log_path, "".join(ln + "\n" for ln in _log_lines_through(log_path, step)))
         if progress:
             print(f"resuming {ck.parent} after round {step}")
@@ -244,7 +248,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     P = preset
-    meta = {"preset": P.to_json(), "seed": int(seed), "robot": robot_name}
+    meta = {"preset": P.run_config(), "seed": int(seed), "robot": robot_name}
     ck = out / "ckpt"
     step = train.latest_step(ck)
     _check_config(out, meta, ck, step)

@@ -79,6 +79,32 @@ def ik_errors(res_a, res_b, path, labels=("random model", "active model")):
     plt.close(fig)
 
 
+def ring_errors(res: dict, path):
+    """IK error of the mean reached tip against the distance from the axis: each model's mean a ring, the
+    spread over training seeds (``over_seeds``) as a band where there is more than one."""
+    plt = _plt()
+    rings = np.asarray(res["rings"])
+    mid = rings.mean(1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, c in (("random", "tab:blue"), ("active", "tab:orange")):
+        m = res["models"][name]
+        ax.plot(mid, m["ring_error_mm"], "o-", color=c, label=f"{name} model")
+        over = np.asarray(m.get("over_seeds", {}).get("ring_error_mm", [m["ring_error_mm"]]), float)
+        if len(over) > 1:
+            with np.errstate(all="ignore"):
+                ax.fill_between(mid, np.nanmin(over, 0), np.nanmax(over, 0), color=c, alpha=0.2)
+    for lo, hi in rings:
+        ax.axvspan(lo, hi, color="0.5", alpha=0.04)
+    ax.set_xlabel("distance of the target from the axis [m] (ring centres)")
+    ax.set_ylabel("error of the mean reached tip [mm]")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.set_title("feedforward IK by ring (targets from the reference reachable set)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def kl_curves(kl_a, kl_b, path, labels=("random model", "active model"), threshold=None):
     """Fig. 7: per-unit KL of z [nats] over training epochs for both models."""
     plt = _plt()

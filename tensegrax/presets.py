@@ -38,11 +38,14 @@ class Preset:
     ref_amplitudes: int = 8
     ik_samples: int = 100  # z* samples per IK target (paper: 100)
     interference_samples: int = 512  # training rows re-settled per model for the strut-clearance row
+    rings: int = 6  # IK error by distance from the axis: rings from the axis to the reference set's rim
+    ring_targets: int = 8  # reference tips per ring
 
     # the integer fields and their least values: |D_0| >= 2 (y's statistics need two rows), no rounds or
     # no adoption allowed (a run of model 0 alone)
     _LEAST = {"n_initial": 2, "initial_epochs": 1, "max_rounds": 0, "adopt_total": 0, "chunk": 1, "ref_random": 1,
-              "ref_azimuths": 1, "ref_amplitudes": 1, "ik_samples": 1, "interference_samples": 1}
+              "ref_azimuths": 1, "ref_amplitudes": 1, "ik_samples": 1, "interference_samples": 1,
+              "rings": 1, "ring_targets": 1}
 
     def __post_init__(self):
         bad = [f"{k}={getattr(self, k)!r} (needs an integer >= {lo})" for k, lo in self._LEAST.items()
@@ -54,8 +57,16 @@ class Preset:
         if bad:  # before any measurement: a bad override is refused here, not rounds later
             raise ValueError(f"preset {self.name!r}: " + ", ".join(bad))
 
+    #: fields only ``tensegrax reproduce``'s evaluation reads: not part of an active-learning run's identity
+    EVALUATION_FIELDS = ("ref_random", "ref_azimuths", "ref_amplitudes", "ik_samples", "interference_samples",
+                         "rings", "ring_targets")
+
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
+
+    def run_config(self) -> dict:
+        """What an active-learning run depends on (``run.json``'s preset): everything but the evaluation's."""
+        return {k: v for k, v in self.to_json().items() if k not in self.EVALUATION_FIELDS}
 
 
 PRESETS = {

@@ -80,6 +80,7 @@ def render(r: dict) -> str:
         nd = 3 if isinstance(oa, float) and abs(oa) < 2 else 1
         lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | {_fmt(oa, nd)} | {_fmt(ob, nd)} |")
     lines += ["", "Figures: [tip clouds](fig4_tip_clouds.png), [IK errors](fig5_ik_errors.png), "
+              + ("[IK by ring](fig5b_ik_by_ring.png), " if "fig5b" in r["figures"] else "") +
               f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png)"
               + (", [coverage round by round](fig_rounds.png)" if "rounds" in r["figures"] else "")
               + (f", [refined postures at one periphery target](fig6b_refined_postures.png) "
@@ -95,6 +96,7 @@ def render(r: dict) -> str:
                "The model has no strut contact (--no-strut-contact): struts interpenetrate where they overlap by "
                "more than 0.5 mm, equilibria the real tower would reach only with struts pressing on each other "
                "(docs/model.md, \"Strut contact\")."), ""]
+    lines += _ring_table(r)
     if "over_seeds" in a and "over_seeds" in b:
         n = a["over_seeds"]["n"]
         lines += [f"Over {n} training seeds (the same data, IK targets and z* draws; seed 0 is the table above): "
@@ -105,3 +107,22 @@ def render(r: dict) -> str:
             lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _ring_table(r: dict) -> list[str]:
+    """IK error of the mean reached tip by distance from the axis (results.json ``rings``), with the spread
+    over training seeds where there are several; [] for results made before rings were reported."""
+    if "rings" not in r:
+        return []
+    a, b = r["models"]["random"], r["models"]["active"]
+    k = np.asarray(r["ring_of_target"])
+    out = ["IK error of the mean reached tip [mm] by the target's distance from the axis (targets drawn from the "
+           "reference reachable set, never from training data; over training seeds: mean (lowest to highest)).",
+           "", "| ring [m] | targets | ours, random (D0) | ours, active (DT) |", "|---|---:|---:|---:|"]
+    for i, (lo, hi) in enumerate(r["rings"]):
+        cells = []
+        for m in (a, b):
+            over = m.get("over_seeds", {}).get("ring_error_mm")
+            cells.append(_seed_cell([row[i] for row in over]) if over and len(over) > 1 else _fmt(m["ring_error_mm"][i]))
+        out.append(f"| {lo:.2f}-{hi:.2f} | {int(np.sum(k == i))} | {cells[0]} | {cells[1]} |")
+    return out + [""]

@@ -104,9 +104,16 @@ def _ik_of(ev: _Eval, params, u, targets) -> dict:
     return evaluate.feedforward_ik(inv, targets, ev.settler, ev.bounds, jax.random.PRNGKey(ev.seed + 11))
 
 
-def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit):
-    """results.json's entry of one model (coverage, feedforward and refined IK, support, interference, units,
-    null-space sweep), its feedforward IK and its sweep."""
+def _ring_errors(ev: _Eval, params, u, rings) -> list:
+    """Error [mm] of the mean reached tip a ring (mean over its targets); rings: (edges, targets, ring index)."""
+    _, t, k = rings
+    e = _ik_of(ev, params, u, t)["error_mm"]
+    return [float(np.nanmean(e[k == i])) if np.any(k == i) else float("nan") for i in range(len(rings[0]))]
+
+
+def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit, rings):
+    """results.json's entry of one model (coverage, feedforward and refined IK, IK by ring, support,
+    interference, units, null-space sweep), its feedforward IK and its sweep."""
     ik = _ik_of(ev, params, u, targets)
     kl = np.asarray(m["kl_units"])
     unit = int(np.argmax(kl[-1]))
@@ -117,6 +124,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
         "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
         **_ik_errors(ik, periph),
+        "ring_error_mm": _ring_errors(ev, params, u, rings),
         "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
         "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
         "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
@@ -134,13 +142,15 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     return row, ik, sw
 
 
-def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, model_seeds: int) -> dict:
-    """IK errors and active units of training seeds 0..model_seeds-1 on the same data, targets and z* draws."""
-    per = [{**_ik_errors(ik, periph), "active_units": row["active_units"]}]
+def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, model_seeds: int, rings) -> dict:
+    """IK errors (the report's targets and by ring) and active units of training seeds 0..model_seeds-1 on the
+    same data, targets and z* draws."""
+    per = [{**_ik_errors(ik, periph), "ring_error_mm": row["ring_error_mm"], "active_units": row["active_units"]}]
     for k in range(1, model_seeds):
         params_k, m_k = _model(ev, sets, name, k)
         ev.say(f"IK of the {name} model, training seed {k}")
         per.append({**_ik_errors(_ik_of(ev, params_k, sets[name][0], targets), periph),
+                    "ring_error_mm": _ring_errors(ev, params_k, sets[name][0], rings),
                     "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
     return {"n": model_seeds, **{k: [p[k] for p in per] for k in per[0]}}
 
@@ -152,6 +162,7 @@ def _figures(ev: _Eval, res: dict, sets, models, ref, iks, sweeps, targets, peri
     out = ev.out
     plots.tip_clouds(sets["random"][1], sets["active"][1], ref.y, out / "fig4_tip_clouds.png")
     plots.ik_errors(iks["random"], iks["active"], out / "fig5_ik_errors.png")
+    plots.ring_errors(res, out / "fig5b_ik_by_ring.png")
     plots.kl_curves(models["random"][1]["kl_units"], models["active"][1]["kl_units"], out / "fig7_kl.png",
                     threshold=evaluate.ACTIVE_KL)
     sw = sweeps["active"]
@@ -166,7 +177,8 @@ def _figures(ev: _Eval, res: dict, sets, models, ref, iks, sweeps, targets, peri
                                "error_mm": sp["error_mm"].round(4).tolist(), "u": sp["u"].round(5).tolist()}
     plots.posture_overlay(sp["nodes"], targets[i], sp["error_mm"], out / "fig6b_refined_postures.png", sp["spread_mm"])
     figs = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
-            "fig7": "fig7_kl.png", "fig6_renderer": renderer, "fig6b": "fig6b_refined_postures.png"}
+            "fig7": "fig7_kl.png", "fig6_renderer": renderer, "fig6b": "fig6b_refined_postures.png",
+            "fig5b": "fig5b_ik_by_ring.png"}
     rows = read_jsonl(out / "active" / "rounds.jsonl")
     if rows:  # none when the preset ran no rounds
         plots.rounds(rows, out / "fig_rounds.png")
@@ -217,20 +229,22 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     xml = getattr(settler, "xml", None) or assets.model_xml()
     ref = _reference(ev, robot, robot_name, az, xml, progress)
     targets, _, periph = evaluate.ik_targets(ref)
+    rings = evaluate.ring_targets(ref, np.random.default_rng(seed + 17), preset.rings, preset.ring_targets)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
     res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
            "model_seeds": model_seeds, "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
-           "targets": targets.tolist(), "periphery": periph.tolist(), "models": {}, "cached": ev.cached}
+           "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),
+           "ring_targets": rings[1].tolist(), "ring_of_target": rings[2].tolist(), "models": {}, "cached": ev.cached}
     implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
     iks, sweeps = {}, {}
     for name, (params, m) in models.items():
         say(f"evaluating the {name} model (feedforward and refined IK)")
         row, iks[name], sweeps[name] = _evaluate_model(ev, params, m, *sets[name], targets, periph, ref, mid_nodes,
-                                                       implicit)
+                                                       implicit, rings)
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
-            row["over_seeds"] = _over_seeds(ev, sets, name, row, iks[name], periph, targets, model_seeds)
+            row["over_seeds"] = _over_seeds(ev, sets, name, row, iks[name], periph, targets, model_seeds, rings)
         res["models"][name] = row
     say("figures")
     res["figures"] = _figures(ev, res, sets, models, ref, iks, sweeps, targets, periph, implicit, xml)

@@ -218,15 +218,64 @@ def save_tree(directory, step: int, tree, meta: dict, keep: int = 3):
         mgr.wait_until_finished()
 
 
+def complete_steps(directory) -> list[int]:
+    """Steps (ascending) that orbax finalised in ``directory``: integer-named folders with their
+    ``_CHECKPOINT_METADATA``. A step folder without it is a save cut short, not a checkpoint (orbax's own
+    ``latest_step`` would count it)."""
+    d = pathlib.Path(directory)
+    if not d.is_dir():
+        return []
+    return sorted(int(p.name) for p in d.iterdir()
+                  if p.is_dir() and p.name.isdigit() and (p / "_CHECKPOINT_METADATA").exists())
+
+
 def latest_step(directory) -> int | None:
     """The newest complete step in ``directory`` (None if there is none)."""
-    import orbax.checkpoint as ocp
+    steps = complete_steps(directory)
+    return steps[-1] if steps else None
 
-    directory = pathlib.Path(directory).absolute()
-    if not directory.exists():
-        return None
-    with ocp.CheckpointManager(directory) as mgr:
-        return mgr.latest_step()
+
+def set_aside(directory, keep_through: int | None) -> list[str]:
+    """Rename every step folder of ``directory`` above ``keep_through`` (all of them for None) to
+    ``<step>.unreadable`` (kept, not deleted), so that orbax, which skips a save at or below its newest
+    step, writes the next ones. Returns the new names."""
+    moved = []
+    for p in sorted(pathlib.Path(directory).iterdir()):
+        if p.is_dir() and p.name.isdigit() and (keep_through is None or int(p.name) > keep_through):
+            dest = p.with_name(p.name + ".unreadable")
+            n = 1
+            while dest.exists():
+                dest, n = p.with_name(f"{p.name}.unreadable{n}"), n + 1
+            p.rename(dest)
+            moved.append(dest.name)
+    return moved
+
+
+def restore_newest(directory, restore):
+    """(step, restore(step)) of the newest complete step of ``directory`` that can be read, or (None, None)
+    when it has none. A step that cannot be read (a corrupted file) is set aside with a warning on stderr
+    that names it and the error, and the one before it is tried; so are step folders that never completed.
+    Raises RuntimeError when no step can be read (they are all set aside then)."""
+    import sys
+
+    steps = complete_steps(directory)
+    errors = []
+    for step in reversed(steps):
+        try:
+            value = restore(step)
+        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds for a damaged file
+            errors.append(f"step {step}: {type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}")
+            print(f"warning: checkpoint {pathlib.Path(directory) / str(step)} cannot be read ({errors[-1]}); "
+                  "trying the one before", file=sys.stderr)
+            continue
+        moved = set_aside(directory, step)
+        if moved:
+            print(f"warning: resuming from step {step}; set aside {', '.join(moved)} in {directory}", file=sys.stderr)
+        return step, value
+    if steps:
+        set_aside(directory, None)
+        raise RuntimeError(f"no checkpoint in {directory} can be read ({'; '.join(errors)}); all set aside")
+    return None, None
 
 
 def restore_meta(directory, step: int | None = None) -> tuple[int, dict]:
@@ -234,10 +283,10 @@ def restore_meta(directory, step: int | None = None) -> tuple[int, dict]:
     import orbax.checkpoint as ocp
 
     directory = pathlib.Path(directory).absolute()
+    step = latest_step(directory) if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {directory}")
     with ocp.CheckpointManager(directory) as mgr:
-        step = mgr.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no checkpoint in {directory}")
         return step, mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
 
 

@@ -315,3 +315,27 @@ def test_time_budget_stops_rounds_and_a_rerun_resumes(tmp_path):
     done = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)  # its own robot: resumes
     assert done["rounds"] == 4 and done["rounds_run"] == 0
     assert json.loads((tmp_path / "run.json").read_text())["robot"] == "sim"
+
+
+@pytest.mark.slow
+def test_a_damaged_newest_round_checkpoint_resumes_from_the_one_before(tmp_path, capsys):
+    """Active learning after 3 rounds; round 3's checkpoint damaged, and a round-4 folder that never
+    completed (it does not make the run count as finished): a rerun warns, resumes after round 2 (its log
+    cut there), runs round 3 again and sets the damaged folders aside."""
+    from tensegrax import pipeline
+
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=3, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    assert pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)["rounds"] == 3
+    ck = tmp_path / "ckpt"
+    for f in (ck / "3" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size:
+            f.write_bytes(b"garbage")
+    (ck / "4").mkdir()  # a save cut short: no _CHECKPOINT_METADATA
+    capsys.readouterr()
+    s = pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)
+    err = capsys.readouterr().err
+    assert "ckpt/3 cannot be read" in err and "resuming from step 2" in err
+    assert s["rounds"] == 3 and s["rounds_run"] == 1
+    assert train.complete_steps(ck)[-1] == 3 and (ck / "3.unreadable").is_dir() and (ck / "4.unreadable").is_dir()
+    assert [json.loads(x)["round"] for x in (tmp_path / "rounds.jsonl").read_text().splitlines()] == [1, 2, 3]

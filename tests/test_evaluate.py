@@ -57,6 +57,21 @@ def test_shell_is_the_periphery_in_every_azimuth():
     assert ev.coverage(only_centre, y) == pytest.approx(len(key(only_centre)) / len(key(y)))
 
 
+def test_ring_targets_are_reference_tips_in_rings_from_the_axis_to_the_rim():
+    rng = np.random.default_rng(0)
+    phi, r = rng.uniform(-np.pi, np.pi, 3000), rng.uniform(0, 0.6, 3000) ** 1.5
+    y = np.stack([r * np.cos(phi), r * np.sin(phi), np.ones_like(r)], 1)
+    ref = ev.ReferenceSet(y=y, u=np.zeros((3000, 40)), kind=np.zeros(3000, int))
+    rings, t, k = ev.ring_targets(ref, np.random.default_rng(1), n_rings=6, per_ring=8)
+    assert rings.shape == (6, 2) and rings[0, 0] == 0 and np.isclose(rings[-1, 1], r.max())
+    assert np.all(np.bincount(k, minlength=6) == 8)
+    assert all(any(np.array_equal(ti, yi) for yi in y) for ti in t)  # drawn from the reference set
+    rt = ev.radial(t)
+    assert np.all((rt >= rings[k, 0]) & (rt < rings[k, 1]))
+    few = ev.ReferenceSet(y=y[:5], u=np.zeros((5, 40)), kind=np.zeros(5, int))  # rings with < 8 tips: all of them
+    assert len(ev.ring_targets(few, np.random.default_rng(1), n_rings=6, per_ring=8)[1]) == 5
+
+
 @pytest.fixture(scope="module")
 def small_ref(settler):
     b = robot.paper_bounds()
@@ -210,7 +225,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert over["n"] == 2 and all(len(over[k]) == 2 for k in over if k != "n")
         for k in ("periphery_z_error_mm", "periphery_error_mm", "centre_error_mm", "sample_error_mm", "active_units"):
             assert over[k][0] == res["models"][m][k]
-        assert all(np.isfinite(over[k][1]) for k in over if k != "n")
+        assert all(np.all(np.isfinite(over[k][1])) for k in over if k != "n")
         assert over["sample_error_mm"][1] != over["sample_error_mm"][0]
         p0, p1 = (jax.tree_util.tree_leaves(_saved_params(out / "eval" / f"{tag}_model"))
                   for tag in (m, f"{m}_seed1"))
@@ -224,6 +239,15 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     for m in ("random", "active"):  # contact holds every strut apart (within the soft contact's depth)
         assert res["models"][m]["data_interference"]["fraction"] == 0 and res["models"][m]["ik_interference_fraction"] == 0
     assert "The struts collide: where two press on each other" in report
+    # IK by ring: 6 rings from the axis to the rim, reference tips (8 each where the ring has them)
+    rings, k = np.asarray(res["rings"]), np.asarray(res["ring_of_target"])
+    assert rings.shape == (6, 2) and rings[0, 0] == 0 and np.all(rings[1:, 0] == rings[:-1, 1])
+    r = np.hypot(*np.asarray(res["ring_targets"])[:, :2].T)
+    assert np.all((r >= rings[k, 0]) & (r < rings[k, 1])) and np.bincount(k, minlength=6).max() == 8
+    for m in ("random", "active"):
+        assert len(res["models"][m]["ring_error_mm"]) == 6 and len(res["models"][m]["over_seeds"]["ring_error_mm"]) == 2
+    assert "| ring [m] | targets | ours, random (D0) | ours, active (DT) |" in report
+    assert (out / "fig5b_ik_by_ring.png").exists()
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "
             f"--quiet --out {out}`") in report

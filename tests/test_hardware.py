@@ -188,6 +188,69 @@ def test_poses_held_by_the_middleware_are_not_stale(emulated, cfg, monkeypatch):
             r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)
 
 
+def test_valve_box_down_raises_and_records_nothing(cfg, settler, tmp_path):
+    """Motion capture up, valve box down (no pressure feedback): the point is not taken as the rest pose; the
+    adapter vents and raises, and measurements.jsonl, which a resume would reuse, gets no row."""
+    dom = _domain()
+    em = Emulator(cfg, domain=dom, settler=settler)
+    em.feedback = False
+    em.start()
+    try:
+        c = hwc.load(None, **{**FAST, "feedback_timeout_s": 1.0})
+        with HardwareRobot(c, armed=True, log_dir=tmp_path, domain=dom, handle_signals=False) as r:
+            t0 = time.monotonic()
+            with pytest.raises(HardwareError, match="valves do not follow.*no pressure feedback"):
+                r.measure(np.full((1, 40), 0.4))
+            assert time.monotonic() - t0 < 10 and np.all(r._target == 0)  # vented
+        assert (tmp_path / "measurements.jsonl").read_text() == ""
+    finally:
+        em.stop()
+
+
+def test_nan_and_stale_stamped_poses_are_no_pose(cfg, tmp_path):
+    """A motion capture that streams NaN, or poses whose own stamps are old (a replay, a frozen stream), is
+    silent as far as the adapter goes: it vents and raises "no pose"; a fresh finite pose is taken."""
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.topic import Topic
+
+    dom = _domain()
+    dp = DomainParticipant(dom)
+    w = DataWriter(dp, Topic(dp, msgs.ros_topic(cfg.pose_topic), msgs.PoseStamped), qos=msgs.qos_pose())
+    with HardwareRobot(cfg, armed=False, log_dir=tmp_path, domain=dom, handle_signals=False) as r:
+        for pos, now in (((np.nan, 0.0, 1.2), None), ((0.0, 0.0, 1.2), time.time() - 10 * cfg.stale_pose_s)):
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.0:
+                w.write(msgs.pose_stamped(pos, now=now))
+                time.sleep(0.01)
+            assert r._last_pose_t is None and len(r._poses) == 0
+            with pytest.raises(HardwareError, match="no pose"):
+                r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)
+        t0 = time.monotonic()
+        while r._last_pose_t is None and time.monotonic() - t0 < 5:
+            w.write(msgs.pose_stamped((0.0, 0.0, 1.2)))
+            time.sleep(0.01)
+        assert r._last_pose_t is not None
+    reasons = {json.loads(x).get("reason", "")[:5] for x in (tmp_path / "io.jsonl").read_text().splitlines()}
+    assert {"not f", "stamp"} <= reasons
+
+
+def test_measured_points_are_reused_only_under_the_same_config(cfg, tmp_path):
+    """measurements.jsonl is keyed by the configuration as well as u: a point measured with another frame
+    (or limits, topics, settle detection) is measured again, not reused."""
+    u = [0.4] * 40
+    row = {"u": u, "y": [0.0, 0.0, 1.2], "settled": True, "spread": 0.0, "drift": 0.0, "seconds": 1.0, "time": 0.0}
+    other = hwc.load(None, **{**FAST, "tip_offset": np.array([0.0, 0.05, 0.0])})
+    assert other.digest() != cfg.digest()
+    (tmp_path / "measurements.jsonl").write_text("\n".join(json.dumps({**row, "config": c}) for c in
+                                                         (other.digest(), None)) + "\n")
+    with HardwareRobot(cfg, armed=False, log_dir=tmp_path, domain=_domain(), handle_signals=False) as r:
+        assert r._cache == {}
+    (tmp_path / "measurements.jsonl").write_text(json.dumps({**row, "config": cfg.digest()}) + "\n")
+    with HardwareRobot(cfg, armed=False, log_dir=tmp_path, domain=_domain(), handle_signals=False) as r:
+        assert len(r._cache) == 1
+
+
 _EMU = "from tensegrax import cli; cli.main(['emulate', '--hw-config', {toml!r}, '--domain', '{dom}', '--log', {log!r}])"
 
 

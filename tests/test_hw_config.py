@@ -27,6 +27,8 @@ LAYER_MAX = "layer_max = [0.6, 0.6, 0.6, 0.6, 0.6]"
     ("translation = [0.0, 0.0, 0.0]", "translation = [nan, 0.0, 0.0]", "frame.translation"),
     ("tip_offset = [0.0, 0.0, 0.0]", "tip_offset = [0.0, 0.0]", "frame.tip_offset"),
     ("window_s = 0.5", "window_s = nan", "window_s must be a finite positive"),
+    ("feedback_tol_mpa = 0.02", "feedback_tol_mpa = -0.02", "feedback_tol_mpa must be a finite positive"),
+    ("feedback_timeout_s = 3.0", "feedback_timeout_s = inf", "feedback_timeout_s must be a finite positive"),
 ])
 def test_config_refuses_values_the_valves_cannot_take(tmp_path, old, new, msg):
     with pytest.raises(ValueError, match=msg):

@@ -326,11 +326,12 @@ def test_broyden_settle_agrees_with_c(agree_inputs, settler):
     """Broyden updates between Jacobians (a quarter of the batch re-linearised per iteration): the
     same equilibria as C MuJoCo within the agreement bounds."""
     u = agree_inputs[:16]
-    eb = MjxSettler(broyden=True, relin_frac=0.25).settle(u)
+    sb = MjxSettler(broyden=True, relin_frac=0.25)
+    eb = sb.settle(u)
     ec = settler.settle(u)
     assert eb.converged.all() and ec.converged.all()
     assert_agrees_with_c(eb, ec)
-    assert np.all(eb.residual < 1e-2)
+    assert np.all(eb.residual < sb.tol)
 
 
 @pytest.mark.slow
@@ -444,7 +445,7 @@ def test_closed_form_contact_law_matches_mjx(contact_case):
 
 
 @pytest.mark.slow
-def test_settles_touching_struts_like_c_mujoco(contact_case, settler):
+def test_settles_touching_struts_like_c_mujoco(contact_case, free_settler):
     """The MJX settle of the contact model reaches C MuJoCo's equilibria (the bends with their struts
     touching, not passing through each other), away from the contact-free ones."""
     s, u, ec, _ = contact_case
@@ -452,7 +453,7 @@ def test_settles_touching_struts_like_c_mujoco(contact_case, settler):
     assert eq.converged.all() and np.all(eq.residual < s.tol)
     assert_agrees_with_c(eq, ec)
     assert np.all(eq.clearance > -1e-3)
-    free = settler.settle(u)
+    free = free_settler.settle(u)
     assert np.all(free.clearance[1:] < -3e-3)
     assert np.all(np.linalg.norm(eq.tip[1:] - free.tip[1:], axis=1) > 1e-3)
 
@@ -483,11 +484,12 @@ def test_plain_jax_linalg_matches_lapack():
 
 _SHARDED = r"""
 import json, sys, numpy as np, jax
-from tensegrax import robot
+from tensegrax import assets, robot
 from tensegrax.sim.mjx import MjxSettler
 assert len(jax.devices()) == 4, jax.devices()
 u = np.load(sys.argv[1])
-s1, s = MjxSettler(relin_frac=1.0), MjxSettler()
+free = assets.without_strut_contact(assets.model_xml())
+s1, s = MjxSettler(xml=free, relin_frac=1.0), MjxSettler(xml=free)
 e1, eq = s1.settle(u), s.settle(u)
 np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip=eq.tip, nodes=eq.nodes,
          converged=eq.converged, linalg=s.linalg)
@@ -495,13 +497,16 @@ np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip
 
 
 @pytest.mark.slow
-def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_batch, agree_inputs, settler, tmp_path):
-    eq, _ = mjx_batch
+def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_free, agree_inputs, free_settler, tmp_path):
+    """Sharding changes nothing but the vectorisation (the contact-free model: the bounds below are its
+    tolerance's, 1e-2 N; with contact's 3e-2 a borderline sample may end on either side)."""
+    settler = free_settler
     np.save(tmp_path / "u.npy", agree_inputs)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     proc = subprocess.Popen([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz")], env=env)
     try:  # the one-device reference compiles here while the sharded run compiles there (compiles use a core each)
-        e1 = MjxSettler(relin_frac=1.0).settle(agree_inputs)
+        e1 = MjxSettler(xml=mjx_free.xml, relin_frac=1.0).settle(agree_inputs)
+        eq = mjx_free.settle(agree_inputs)
         assert proc.wait(timeout=1200) == 0
     finally:
         proc.kill()

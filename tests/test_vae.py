@@ -225,3 +225,36 @@ def test_linear_robot_refuses_bad_shapes():
     u, y = toy.linear_robot(np.random.default_rng(0), 500, b, n_y=2, strong=1, weak=0.5)
     assert u.shape == (500, 4) and y.shape == (500, 2)
     assert (u >= 0).all() and (u <= 1).all() and np.abs(u - 0.5).max() == pytest.approx(0.5)
+
+
+def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, capsys):
+    """Step 2 cut short (no _CHECKPOINT_METADATA) is no checkpoint; step 1 with a damaged file is set aside
+    with a warning naming it; step 0 is restored; a save after that is written (orbax skips saves at or
+    below its newest step, so nothing newer may be left in place) and nothing is deleted."""
+    import os
+
+    ck = tmp_path / "ck"
+    for s in range(3):
+        train.save_tree(ck, s, {"a": np.arange(3.0) + s}, {"step": s})
+    os.remove(ck / "2" / "_CHECKPOINT_METADATA")
+    assert train.complete_steps(ck) == [0, 1] and train.latest_step(ck) == 1
+    for f in (ck / "1" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size:
+            f.write_bytes(b"garbage")
+    step, tree = train.restore_newest(ck, lambda s: train.restore_tree(ck, {"a": np.zeros(3)}, s))
+    assert step == 0 and np.array_equal(tree["a"], np.arange(3.0))
+    err = capsys.readouterr().err
+    assert f"checkpoint {ck / '1'} cannot be read" in err and "set aside 1.unreadable, 2.unreadable" in err
+    assert sorted(p.name for p in ck.iterdir()) == ["0", "1.unreadable", "2.unreadable"]
+    train.save_tree(ck, 1, {"a": np.full(3, 7.0)}, {"step": 1})
+    assert train.latest_step(ck) == 1
+    assert np.array_equal(train.restore_tree(ck, {"a": np.zeros(3)}, 1)["a"], np.full(3, 7.0))
+    for f in (ck / "0" / "state").rglob("*"):  # nothing readable left: a clear error, all set aside
+        if f.is_file() and f.stat().st_size:
+            f.write_bytes(b"garbage")
+    for f in (ck / "1" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size:
+            f.write_bytes(b"garbage")
+    with pytest.raises(RuntimeError, match="no checkpoint in .* can be read"):
+        train.restore_newest(ck, lambda s: train.restore_tree(ck, {"a": np.zeros(3)}, s))
+    assert train.complete_steps(ck) == [] and train.restore_newest(ck, lambda s: s) == (None, None)

@@ -14,6 +14,7 @@ DEFAULT = pathlib.Path(__file__).with_name("default.toml")
 class HardwareConfig:
     command_topic: str
     pose_topic: str
+    feedback_topic: str
     frame_id: str
     domain_id: int | None
     p_min: np.ndarray  # [40] MPa
@@ -22,6 +23,8 @@ class HardwareConfig:
     slew_mpa_per_s: float
     keepalive_hz: float
     stale_pose_s: float
+    feedback_tol_mpa: float
+    feedback_timeout_s: float
     window_s: float
     spread_m: float
     drift_m: float
@@ -34,6 +37,20 @@ class HardwareConfig:
     noise_m: float
     pose_hz: float
     watchdog_s: float
+
+    def digest(self) -> str:
+        """What a measurement depends on (topics, frame, tip offset, limits, settle detection): the key under
+        which measured points are kept, so a point measured with another setup is measured again."""
+        import hashlib
+
+        keep = ("command_topic", "pose_topic", "feedback_topic", "frame_id", "p_min", "p_max", "clip", "window_s",
+                "spread_m", "drift_m", "min_wait_s", "max_wait_s", "rotation", "translation", "tip_offset",
+                "feedback_tol_mpa")
+        def text(v):
+            return str(v) if isinstance(v, str) else str(np.asarray(v, float).round(12).tolist())
+
+        parts = [f"{k}={text(getattr(self, k))}" for k in keep]
+        return hashlib.sha256(";".join(parts).encode()).hexdigest()[:16]
 
     def to_base(self, p_mocap, q_xyzw) -> np.ndarray:
         """Tip [3] m in the robot base frame from a mocap rigid-body pose."""
@@ -61,10 +78,12 @@ def load(path=None, **overrides) -> HardwareConfig:
     try:
         d, s, st, fr, em = c["dds"], c["safety"], c["settle"], c["frame"], c["emulator"]
         lo, hi = (np.repeat(np.asarray(s[k], float), 8) for k in ("layer_min", "layer_max"))
-        kw = dict(command_topic=d["command_topic"], pose_topic=d["pose_topic"], frame_id=d.get("frame_id", "base"),
+        kw = dict(command_topic=d["command_topic"], pose_topic=d["pose_topic"], feedback_topic=d["feedback_topic"],
+                  frame_id=d.get("frame_id", "base"),
                   domain_id=d.get("domain_id"), p_min=lo, p_max=hi, clip=bool(s.get("clip", False)),
                   slew_mpa_per_s=float(s["slew_mpa_per_s"]), keepalive_hz=float(s["keepalive_hz"]),
-                  stale_pose_s=float(s["stale_pose_s"]), window_s=float(st["window_s"]),
+                  stale_pose_s=float(s["stale_pose_s"]), feedback_tol_mpa=float(s["feedback_tol_mpa"]),
+                  feedback_timeout_s=float(s["feedback_timeout_s"]), window_s=float(st["window_s"]),
                   spread_m=float(st["spread_m"]), drift_m=float(st["drift_m"]), min_wait_s=float(st["min_wait_s"]),
                   max_wait_s=float(st["max_wait_s"]), rotation=np.asarray(fr["rotation"], float),
                   translation=np.asarray(fr["translation"], float), tip_offset=np.asarray(fr["tip_offset"], float),
@@ -101,7 +120,8 @@ def _check(c: HardwareConfig, path):
         v = np.asarray(getattr(c, k), float)
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             problems.append(f"frame.{k} must be three finite numbers (m)")
-    for k in ("slew_mpa_per_s", "keepalive_hz", "stale_pose_s", "window_s", "spread_m", "drift_m", "max_wait_s",
+    for k in ("slew_mpa_per_s", "keepalive_hz", "stale_pose_s", "feedback_tol_mpa", "feedback_timeout_s", "window_s",
+              "spread_m", "drift_m", "max_wait_s",
               "pressure_tau_s", "pose_hz", "watchdog_s"):
         v = getattr(c, k)
         if not (np.isfinite(v) and v > 0):

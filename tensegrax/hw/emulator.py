@@ -4,7 +4,8 @@ It plays the valve box and the motion capture: takes pressure commands (Float64M
 them by a first-order valve response (``pressure_tau_s``), settles the simulated tower at the
 lagged pressures (C MuJoCo, warm-started from the last equilibrium), and
 publishes the tip as the mocap rigid body's PoseStamped in the mocap frame (the config's inverse
-transform, so the adapter's transform recovers it) with Gaussian noise, at ``pose_hz``. Like the
+transform, so the adapter's transform recovers it) with Gaussian noise, and the lagged pressures on the
+valve box's feedback topic, at ``pose_hz``. Like the
 real box it has a watchdog: when no command arrives for ``watchdog_s`` it vents (all pressures 0).
 Events (first command, vents, watchdog, bad commands) go to a JSONL log.
 
@@ -41,6 +42,9 @@ class Emulator:
                                   qos=msgs.qos_command())
         self._writer = DataWriter(self._dp, Topic(self._dp, msgs.ros_topic(c.pose_topic), msgs.PoseStamped),
                                   qos=msgs.qos_pose())
+        self._fb_writer = DataWriter(self._dp, Topic(self._dp, msgs.ros_topic(c.feedback_topic), msgs.Float64MultiArray),
+                                     qos=msgs.qos_pose())
+        self.feedback = True  # publish the valves' pressures (tests turn it off: a valve box without feedback)
         self._rng = np.random.default_rng(seed)
         self._log = open(log_path, "a") if log_path else None
         self.p_cmd = np.zeros(40)
@@ -125,6 +129,8 @@ class Emulator:
                 last = self.p_act.copy()
             pos = c.to_mocap(self._tip) + self._rng.normal(0.0, c.noise_m, 3)
             self._writer.write(msgs.pose_stamped(pos, frame_id="mocap"))
+            if self.feedback:
+                self._fb_writer.write(msgs.pressure_command(self.p_act))
             self._stop.wait(max(0.0, t_loop + period - time.monotonic()))
 
     def run_forever(self):

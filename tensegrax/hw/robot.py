@@ -9,12 +9,17 @@ Safety, in the order things happen:
   (refused, or clipped only when the config says ``clip = true``);
 * every channel is ramped at ``slew_mpa_per_s`` from the current command to the target; the current
   command is re-sent at ``keepalive_hz`` (the valve box vents by itself when that stops);
-* no pose for ``stale_pose_s``: vent and raise :class:`HardwareError`;
+* no pose for ``stale_pose_s``: vent and raise :class:`HardwareError`; a pose counts only if it is finite and
+  its own header stamp is no older than ``stale_pose_s`` either (a replayed or frozen stream is no pose);
+* a point counts only once the valve box's pressure feedback (``feedback_topic``) matches the command within
+  ``feedback_tol_mpa``; valves that have not followed ``feedback_timeout_s`` after the ramp (box down,
+  hose off, supply empty): vent and raise, so a rest pose is never recorded as the pose of a command;
 * a point whose pose does not settle (spread AND drift inside a window) within ``max_wait_s`` comes back
   NaN with ``settled`` False, never silently;
 * every command and pose goes to ``io.jsonl`` and every measured point to ``measurements.jsonl`` as it
-  arrives (with ``log_dir``); points already in ``measurements.jsonl`` are not measured again, so an
-  interrupted run resumes without repeating the robot's work.
+  arrives (with ``log_dir``); points already in ``measurements.jsonl`` under the same configuration
+  (``HardwareConfig.digest``) are not measured again, so an interrupted run resumes without repeating the
+  robot's work.
 """
 from __future__ import annotations
 
@@ -68,6 +73,10 @@ class HardwareRobot:
                                   qos=msgs.qos_command())
         self._reader = DataReader(self._dp, Topic(self._dp, msgs.ros_topic(c.pose_topic), msgs.PoseStamped),
                                   qos=msgs.qos_pose())
+        self._fb_reader = DataReader(self._dp, Topic(self._dp, msgs.ros_topic(c.feedback_topic), msgs.Float64MultiArray),
+                                     qos=msgs.qos_pose())
+        self._feedback: tuple[float, np.ndarray] | None = None  # (receipt time, 40 measured pressures)
+        self._digest = c.digest()
         self._lock = threading.RLock()
         self._io_lock = threading.Lock()
         self._take_lock = threading.Lock()  # the pose thread and _stale_check both take from the reader
@@ -90,7 +99,8 @@ class HardwareRobot:
                         r = json.loads(ln)
                     except json.JSONDecodeError:  # a line cut by a kill
                         continue
-                    self._cache[_key(r["u"])] = r
+                    if r.get("config") == self._digest:  # points of another setup are measured again
+                        self._cache[_key(r["u"])] = r
             self._io = (d / "io.jsonl").open("a")
             self._meas = mp.open("a")
         self._threads = [threading.Thread(target=self._keepalive, daemon=True, name="tensegrax-keepalive"),
@@ -196,13 +206,25 @@ class HardwareRobot:
             got = self._reader.take(N=256)
             now = time.monotonic()
             got = [m for m in got if isinstance(m, msgs.PoseStamped)]  # drop InvalidSample (writer gone)
+            fresh = 0
             for m in got:
                 p, q = m.pose.position, m.pose.orientation
                 tip = self.cfg.to_base((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+                age = time.time() - (m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec)
+                if not np.all(np.isfinite(tip)):
+                    self._logio("bad_pose", reason="not finite")
+                    continue
+                if abs(age) > self.cfg.stale_pose_s:
+                    self._logio("bad_pose", reason=f"stamp {age:.3f} s old")
+                    continue
                 self._poses.append((now, tip))
                 self._last_pose_t = now
+                fresh += 1
                 self._logio("pose", p=np.round(tip, 6).tolist())
-        return len(got)
+            for m in self._fb_reader.take(N=64):
+                if isinstance(m, msgs.Float64MultiArray) and len(m.data) == 40:
+                    self._feedback = (now, np.asarray(m.data, float))
+        return fresh
 
     def _pose_loop(self):
         while not self._stop.is_set():
@@ -224,6 +246,21 @@ class HardwareRobot:
             raise HardwareError(f"no pose on {msgs.ros_topic(self.cfg.pose_topic)} for more than "
                                 f"{self.cfg.stale_pose_s:.1f} s (motion capture or robot down?); vented")
 
+    def _valves_follow(self, p: np.ndarray, since: float) -> bool:
+        """Whether feedback received after ``since`` has every pressure within feedback_tol_mpa of p; vents and
+        raises once feedback_timeout_s has passed since ``since`` without it."""
+        fb = self._feedback
+        if fb is not None and fb[0] >= since and np.all(np.abs(fb[1] - p) <= self.cfg.feedback_tol_mpa):
+            return True
+        if time.monotonic() - since > self.cfg.feedback_timeout_s:
+            self.vent("valves do not follow")
+            topic = msgs.ros_topic(self.cfg.feedback_topic)
+            seen = ("no pressure feedback on " + topic if fb is None or fb[0] < since else
+                    f"the pressures on {topic} are {np.abs(fb[1] - p).max():.3f} MPa off the command")
+            raise HardwareError(f"the valves do not follow the command {self.cfg.feedback_timeout_s:.1f} s after "
+                                f"the ramp: {seen} (valve box, air supply or hoses down?); vented")
+        return False
+
     def _measure_one(self, p: np.ndarray) -> dict:
         c = self.cfg
         t_start = time.monotonic()
@@ -236,13 +273,16 @@ class HardwareRobot:
                 break
             self._stale_check(t_start)
             time.sleep(0.002)
-        t_ramp = time.monotonic()
+        t_ramp = t_follow = time.monotonic()
+        followed = False
         while True:
             now = time.monotonic()
             self._stale_check(t_start)
             elapsed = now - t_ramp
-            win = np.array([x for (t, x) in list(self._poses) if t >= max(now - c.window_s, t_ramp)])
-            if elapsed >= max(c.min_wait_s, c.window_s) and len(win) >= 5:
+            if not followed and self._valves_follow(p, t_ramp):  # the window opens once the valves follow
+                followed, t_follow = True, now
+            win = np.array([x for (t, x) in list(self._poses) if t >= max(now - c.window_s, t_follow)])
+            if followed and elapsed >= max(c.min_wait_s, c.window_s) and len(win) >= 5:
                 mean = win.mean(0)
                 spread = float(np.linalg.norm(win - mean, axis=1).max())
                 h = len(win) // 2
@@ -267,7 +307,7 @@ class HardwareRobot:
             for p in u:
                 r = self._cache.get(_key(p))
                 if r is None:
-                    r = {"u": p.tolist(), **self._measure_one(p), "time": time.time()}
+                    r = {"u": p.tolist(), **self._measure_one(p), "time": time.time(), "config": self._digest}
                     if self._meas is not None:
                         self._meas.write(json.dumps(r) + "\n")
                         self._meas.flush()
