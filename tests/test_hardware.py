@@ -31,8 +31,17 @@ FAST_TOML = (hwc.DEFAULT.read_text()
 ENV = dict(os.environ, CYCLONEDDS_URI=msgs.LOOPBACK_URI, JAX_PLATFORMS="cpu")
 
 
+_USED_DOMAINS: set[int] = set()
+
+
 def _domain():
-    return int(np.random.default_rng().integers(30, 200))
+    """A DDS domain no other test of this process has used: a test that shares one with the module's
+    emulator (which streams poses all along) would see a robot that is never silent."""
+    rng = np.random.default_rng()
+    while (d := int(rng.integers(30, 200))) in _USED_DOMAINS:
+        pass
+    _USED_DOMAINS.add(d)
+    return d
 
 
 class CommandTap:
