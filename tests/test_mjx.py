@@ -222,17 +222,13 @@ def test_after_keeps_the_value_and_a_dependency_xla_cannot_drop():
     assert re.search(re.escape(name) + r"[,)]", hlo), "the dependency on dep was optimised away"
 
 
-def eq_tol(settler, eq):
-    return 3e-2 if settler.contact else 1e-2
-
-
 def assert_agrees_with_c(eq, ec, rows=slice(None)):
     """The issue's agreement bounds on ``rows``: tips within 1 mm, nodes within 2 mm of C MuJoCo."""
     assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[rows].max() < 1e-3
     assert np.linalg.norm(eq.nodes - ec.nodes, axis=-1)[rows].max() < 2e-3
 
 
-def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, settler, agree_inputs):
+def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, mjx_settler, settler, agree_inputs):
     eq, _ = mjx_batch
     ec = settler.settle(agree_inputs)
     # C's float64 Newton (tol 1e-6 N) stalls at ~1e-3 N on one of these inputs, where two struts graze
@@ -240,7 +236,7 @@ def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, settler, agree_inpu
     # tolerance (3e-2 N with contact) accepts it, and the two tips agree there too
     assert eq.converged.all() and ec.converged.sum() >= 63 and np.all(ec.residual < 3e-2)
     assert_agrees_with_c(eq, ec)
-    assert np.all(eq.residual < eq_tol(settler, eq))
+    assert mjx_settler.tol == 3e-2 and np.all(eq.residual < mjx_settler.tol)
     assert np.abs(eq.clearance - ec.clearance).max() < 2e-3  # a function of the nodes, computed by each backend
 
 
