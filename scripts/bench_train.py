@@ -2,8 +2,9 @@
 
 Times the compiled epoch loop after a warm-up compile; the data are random paper-range pressures with
 a smooth synthetic 3-D map (speed does not depend on the data). ``--unroll 1,8`` times one row per
-unroll factor of the minibatch loop (TrainConfig.unroll) on the same data and key. Prints a table,
-writes JSON (a list of rows).
+unroll factor of the minibatch loop (TrainConfig.unroll) on the same data and key; ``--seeds 1,3`` one row per
+count K of models trained together in one vmapped run (train.fit_seeds' program: K training seeds, the
+report's seed spread), whose ``train_s`` is the time of all K. Prints a table, writes JSON (a list of rows).
 """
 from __future__ import annotations
 
@@ -27,10 +28,12 @@ def main():
     ap.add_argument("--unroll", default="1", help="comma list of minibatch-loop unroll factors")
     ap.add_argument("--flat", default="0", help="comma list of 0/1: Adam per parameter array / on one flat "
                     "vector (TrainConfig.flat_optimizer)")
+    ap.add_argument("--seeds", default="1", help="comma list of K: models trained together, vmapped")
     ap.add_argument("--out", default="runs/bench_train.json")
     a = ap.parse_args()
     unrolls = [int(x) for x in a.unroll.split(",")]
     flats = [bool(int(x)) for x in a.flat.split(",")]
+    seeds = [int(x) for x in a.seeds.split(",")]
     rng = np.random.default_rng(0)
     u = robot.sample_uniform(rng, a.n)
     y = np.stack([np.sin(u[:, :10].sum(1)), np.cos(u[:, 10:20].sum(1)), u[:, 20:].mean(1)], 1)
@@ -41,27 +44,37 @@ def main():
     meta, rows = run_meta(), []
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"{'device':<26} {'N':>7} {'epochs':>6} {'batch':>5} {'unroll':>6} {'flat':>4} {'compile s':>9} "
+    print(f"{'device':<26} {'N':>7} {'epochs':>6} {'batch':>5} {'unroll':>6} {'flat':>4} {'K':>3} {'compile s':>9} "
           f"{'train s':>8} {'us/step':>8}")
-    for flat, k in [(f, k) for f in flats for k in unrolls]:
+    for flat, k, K in [(f, k, K) for f in flats for k in unrolls for K in seeds]:
         tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size, unroll=k, flat_optimizer=flat)
-        o = train.init_opt_state(tc, p)
-        fn = jax.jit(train.make_train_fn(cfg, tc))
+        fn, args = _program(cfg, tc, p, ds, K)
         t = time.perf_counter()
-        compiled = fn.lower(p, o, ds, jax.random.PRNGKey(1)).compile()
+        compiled = fn.lower(*args).compile()
         comp = time.perf_counter() - t
         t = time.perf_counter()
-        p2, _, m = compiled(p, o, ds, jax.random.PRNGKey(1))  # the compiled executable itself: no second compile
+        p2, _, m = compiled(*args)  # the compiled executable itself: no second compile
         jax.block_until_ready(m["loss"])
         dt = time.perf_counter() - t
         rows.append({**meta, "n": a.n, "epochs": a.epochs, "batch_size": a.batch_size, "unroll": k, "flat_optimizer": flat,
-                     "steps": steps,
+                     "seeds": K, "steps": steps,
                      "compile_s": comp, "train_s": dt, "us_per_step": 1e6 * dt / steps,
-                     "final_loss": float(m["loss"][-1]), "hidden": list(cfg.hidden)})
+                     "final_loss": np.asarray(m["loss"])[..., -1].round(4).tolist(), "hidden": list(cfg.hidden)})
         r = rows[-1]
-        print(f"{r['device']:<26} {a.n:>7} {a.epochs:>6} {a.batch_size:>5} {k:>6} {int(flat):>4} {comp:>9.1f} {dt:>8.1f} "
-              f"{r['us_per_step']:>8.1f}", flush=True)
+        print(f"{r['device']:<26} {a.n:>7} {a.epochs:>6} {a.batch_size:>5} {k:>6} {int(flat):>4} {K:>3} {comp:>9.1f} "
+              f"{dt:>8.1f} {r['us_per_step']:>8.1f}", flush=True)
         out.write_text(json.dumps(rows, indent=2))  # after every row: a run cut short keeps what it measured
+
+
+def _program(cfg, tc, p, ds, K: int):
+    """(jitted train, its arguments): one model, or K models on the same data vmapped (train.fit_seeds')."""
+    o = train.init_opt_state(tc, p)
+    fn = train.make_train_fn(cfg, tc)
+    if K == 1:
+        return jax.jit(fn), (p, o, ds, jax.random.PRNGKey(1))
+    stack = lambda t: jax.tree_util.tree_map(lambda a: jax.numpy.stack([a] * K), t)
+    keys = jax.random.split(jax.random.PRNGKey(1), K)
+    return jax.jit(jax.vmap(fn, in_axes=(0, 0, None, 0))), (stack(p), stack(o), ds, keys)
 
 
 if __name__ == "__main__":

@@ -76,7 +76,7 @@ pack() { [ -d $REPRO ] || return 0
 trap 'kill $PACKER 2>/dev/null; rm -rf "$TMPD"' EXIT
 for job in ${JOBS:-train settle}; do
   case $job in
-    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
+    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --seeds "${TRAIN_SEEDS:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
     train_flags) XLA_FLAGS="${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
               timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \

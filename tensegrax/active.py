@@ -140,7 +140,18 @@ def update(data: train.Dataset, prop: Proposal, y_new, ok):
     return data.replace(u=u, y=y), removed, n_add
 
 
+def replaced_rows(data: train.Dataset, removed, S: int) -> dict:
+    """The rows of D_t that a round replaced, fixed-shape: {u [S, n], y [S, m], mask [S]} (at most S rows go a
+    round). The robot measured them, so the run keeps them (``replaced.npz``) though the online set drops them."""
+    N = data.capacity
+    rows = jnp.nonzero(removed, size=S, fill_value=N)[0]
+    keep = rows < N
+    rows = jnp.minimum(rows, N - 1)
+    return {"u": data.u[rows], "y": data.y[rows], "mask": keep}
+
+
 def _round_metrics(prop: Proposal, removed, n_add, train_metrics, data: train.Dataset):
+    """Scalars of one round, and under ``"replaced"`` the rows of D_t it replaced (:func:`replaced_rows`)."""
     fm = jnp.where(prop.mask, prop.F_new, jnp.nan)
     ft = jnp.where(data.mask, prop.F_train, jnp.nan)
     last = jax.tree_util.tree_map(lambda a: a[-1], train_metrics)
@@ -148,7 +159,8 @@ def _round_metrics(prop: Proposal, removed, n_add, train_metrics, data: train.Da
             "F_new_mean": jnp.nanmean(fm), "F_new_max": jnp.nanmax(fm),
             "F_train_mean": jnp.nanmean(ft), "F_train_min": jnp.nanmin(ft),
             "F_removed_max": jnp.max(jnp.where(removed, prop.F_train, -jnp.inf)),
-            **{f"train_{k}": v for k, v in last.items()}}
+            **{f"train_{k}": v for k, v in last.items()},
+            "replaced": replaced_rows(data, removed, prop.u.shape[0])}
 
 
 def make_al_step(cfg: vae.VAEConfig, tc: train.TrainConfig, ac: acq.AcqConfig, al: ALConfig,

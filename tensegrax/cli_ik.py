@@ -11,6 +11,8 @@ import numpy as np
 
 from . import assets
 
+MODELS = ("active", "random", "all")  # ik.MODELS, without importing jax to build the parser
+
 #: --no-strut-contact's help (every command that settles the simulated tower)
 CONTACT_HELP = ("sim: the contact-free model, whose struts pass through each other (for comparisons; "
                 "docs/model.md, 'Strut contact')")
@@ -134,8 +136,9 @@ def add_parsers(sub) -> None:
     k = sub.add_parser("ik", help="pressures for a tip target from a run's trained model (feedforward, or "
                        "refined through the differentiable equilibrium with --refine)")
     k.add_argument("--model", required=True, help="a reproduce or active-learn folder")
-    k.add_argument("--which", default="active", choices=["active", "random"],
-                   help="reproduce folders: the model trained on D_T (active) or on D_0 (random)")
+    k.add_argument("--which", default="active", choices=MODELS,
+                   help="reproduce folders: the model trained on D_T (active), on D_0 (random) or on every "
+                   "point measured (all)")
     k.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="tip target [m]")
     k.add_argument("--targets", help="file of targets, one x y z [m] a row (.npy, .csv or whitespace text)")
     k.add_argument("--postures", type=int, default=8, help="z* draws, so postures, per target")
@@ -152,7 +155,7 @@ def add_parsers(sub) -> None:
     rc = sub.add_parser("reach", help="send a target's IK solution to a robot (sim, DDS emulator or hardware) and "
                         "correct it from the measured tip with the simulator's dy/du")
     rc.add_argument("--model", required=True, help="a reproduce or active-learn folder")
-    rc.add_argument("--which", default="active", choices=["active", "random"])
+    rc.add_argument("--which", default="active", choices=MODELS)
     rc.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"), help="tip target [m]")
     rc.add_argument("--targets", help=argparse.SUPPRESS)
     rc.add_argument("--robot", default="sim", choices=["sim", "emulator", "hardware"])

@@ -159,3 +159,23 @@ def load_training_data(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if u.ndim != 2 or u.shape[1] != 40 or y.shape != (len(u), 3) or settled.shape != (len(u),) or not len(u):
         raise ValueError(f"{path}: arrays do not agree: u {u.shape}, y {y.shape}, settled {settled.shape}")
     return u, y, settled
+
+
+def measured(out) -> tuple[np.ndarray, np.ndarray, int]:
+    """Every point a finished run's robot measured and settled: D_0 and all adopted points, however Algorithm 1's
+    replacement bounded the online set (D_T, ``replaced.npz`` and D_0, each point once). Returns (u, y, missing):
+    ``missing`` counts the adopted points no file holds, 0 unless the run began before ``replaced.npz`` was kept
+    and an adopted point was replaced later."""
+    out = pathlib.Path(out)
+    d0, dT = np.load(out / "initial.npz"), np.load(out / "final.npz")
+    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
+    parts = [(d0["u"][ok0], d0["y"][ok0]), (dT["u"], dT["y"])]
+    if (out / "replaced.npz").exists():
+        with np.load(out / "replaced.npz") as r:
+            parts.append((r["u"], r["y"]))
+    u, y = (np.concatenate([np.asarray(p[i], float) for p in parts]) for i in (0, 1))
+    _, first = np.unique(u.astype(np.float32), axis=0, return_index=True)  # as the online set holds a row
+    first = np.sort(first)  # D_0's rows first, at full precision
+    rows = read_jsonl(out / "rounds.jsonl")
+    missing = int(ok0.sum()) + (rows[-1]["adopted"] if rows else 0) - len(first)
+    return u[first], y[first], missing

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .data import measured
 from .sim.common import TOP_NODES
 from .sim.implicit import ImplicitEquilibrium
 
@@ -173,9 +174,13 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
         full = np.asarray(gn_step(jnp.asarray(Jn[:, _TOP].mean(1)), jnp.asarray(y_star[act] - tip[act], jnp.float32),
                                   jnp.asarray(u[act], jnp.float32), *box, jnp.asarray(pull, jnp.float32),
                                   cfg.max_step, jnp.asarray(mu[act], jnp.float32)), float)
+        finite = np.all(np.isfinite(full), axis=1)  # a singular tangent stiffness (dy/du not finite): no step
+        stuck[act[~finite]] = True
         full = np.clip(full, lo, hi)
-        pending, frac = act, 1.0
+        pending, frac = act[finite], 1.0
         for _ in range(cfg.halvings + 1):  # accept where the error falls; halve the rest
+            if not len(pending):
+                break
             sel = np.searchsorted(act, pending)
             trial = u[pending] + frac * (full[sel] - u[pending])
             # started at the first-order equilibrium (30 % fewer Newton iterations than at the last one)
@@ -190,8 +195,6 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
             if frac == 1.0:  # a full step taken: trust the linear model more
                 mu[g] = np.maximum(mu[g] / 10, 1e-9)
             pending, frac = pending[~good], 0.5 * frac
-            if not len(pending):
-                break
         # no step helped: damp harder and try again, until the damping has made it a gradient step
         stuck[pending[mu[pending] >= 1.0]] = True
         mu[pending] = np.minimum(mu[pending] * 100, 1.0)
@@ -217,11 +220,15 @@ def best_first(res: dict) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ a trained model from a run folder
+#: the models of a reproduce folder's eval/: trained on D_T, on D_0, on every point the robot measured
+MODELS = ("active", "random", "all")
+
+
 def load_model(run, which: str = "active"):
     """(VAEConfig, params, u_data [N, 40]) of a run folder, the z* prior's data u_data included.
 
     ``run``: a ``tensegrax reproduce`` folder (``which`` = "active": the model trained from scratch on D_T
-    in ``eval/``, "random": the one trained on D_0) or a ``tensegrax active-learn`` folder (its newest
+    in ``eval/``, "random": the one trained on D_0, "all": the one trained on every point measured) or a ``tensegrax active-learn`` folder (its newest
     online model and training set; ``which`` must be "active"). Raises ValueError naming what is missing.
     """
     import json
@@ -231,8 +238,8 @@ def load_model(run, which: str = "active"):
 
     from . import train, vae
 
-    if which not in ("active", "random"):
-        raise ValueError(f"model must be 'active' or 'random', got {which!r}")
+    if which not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}; got {which!r}")
     run = pathlib.Path(run)
     al = run / "active" if (run / "active" / "run.json").exists() else run
     if not (al / "run.json").exists():
@@ -241,13 +248,15 @@ def load_model(run, which: str = "active"):
     cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["preset"]["vae"].items()})
     ev = run / "eval" / f"{which}_model"
     if al != run and train.latest_step(ev) is not None:
-        name = "final.npz" if which == "active" else "initial.npz"
-        with np.load(al / name) as d:
-            u = d["u"][d["settled"] & np.isfinite(d["y"]).all(1)] if "settled" in d.files else d["u"]
+        if which == "all":
+            u = measured(al)[0]
+        else:
+            with np.load(al / ("final.npz" if which == "active" else "initial.npz")) as d:
+                u = d["u"][d["settled"] & np.isfinite(d["y"]).all(1)] if "settled" in d.files else d["u"]
         params = train.restore_tree(ev, {"params": train.params_template(cfg)}, train.latest_step(ev))["params"]
         return cfg, params, u
     if which != "active":
-        raise ValueError(f"{run} has no trained random model (eval/random_model): run `tensegrax reproduce`")
+        raise ValueError(f"{run} has no trained {which} model (eval/{which}_model): run `tensegrax reproduce`")
     step = train.latest_step(al / "ckpt")
     if step is None:
         raise ValueError(f"{run} has no model checkpoint yet (ckpt/ is empty)")

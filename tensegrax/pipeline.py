@@ -11,6 +11,9 @@
   newest complete round and reproduces the uninterrupted run (same keys, same data);
 * ``rounds.jsonl``: one line a round (acceptance, F statistics, training loss terms, coverage, timing),
   written before the round's checkpoint; a resume keeps the lines of the checkpointed rounds;
+* ``replaced.npz``: the rows of D_t each round replaced (u, y, round), written with the round's log line:
+  Algorithm 1 bounds the online training set, not what the robot measured, so D_0 and every adopted point
+  stay on disk (D_T and ``replaced.npz`` together);
 * ``final.npz``: the final dataset D_T (u, y).
 
 :func:`tensegrax.reproduction.reproduce` adds ``eval/``: the reference reachable set (``reference.npz``) and the two
@@ -96,6 +99,30 @@ def round_log(state: active.ALState, metrics: dict, timing: dict, y0: np.ndarray
             "voxels": evaluate.occupied_voxels(y), "voxels_initial": evaluate.occupied_voxels(y0),
             "radius_p90": float(np.percentile(r, 90)), "radius_p90_initial": float(np.percentile(r0, 90)),
             **{k: round(v, 4) for k, v in timing.items()}}
+
+
+class _Replaced:
+    """``replaced.npz``: the rows each round took out of D_t (u, y, round), kept through round ``step``."""
+
+    def __init__(self, path: pathlib.Path, step: int | None, n_u: int, n_y: int):
+        self.path = path
+        self.u, self.y, self.round = [np.zeros((0, n_u), np.float32)], [np.zeros((0, n_y), np.float32)], []
+        if step is not None and path.exists():  # a resume: the rows of the checkpointed rounds
+            with np.load(path) as d:
+                keep = d["round"] <= step
+                self.u, self.y, self.round = [d["u"][keep]], [d["y"][keep]], [d["round"][keep]]
+        self._save()
+
+    def add(self, t: int, rep: dict) -> None:
+        k = np.asarray(rep["mask"], bool)
+        self.u.append(np.asarray(rep["u"])[k])
+        self.y.append(np.asarray(rep["y"])[k])
+        self.round.append(np.full(int(k.sum()), t, np.int32))
+        self._save()
+
+    def _save(self):
+        save_npz_atomic(self.path, u=np.concatenate(self.u), y=np.concatenate(self.y),
+                        round=np.concatenate([np.zeros(0, np.int32), *self.round]))
 
 
 # ------------------------------------------------------------------------------ the driver
@@ -266,6 +293,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     state = _model_zero(P, d0, ok0, (lo, hi), seed, ck, meta, step, log_path, phases, progress)
     ac = _calibrated(out, P, state, phases)
     run_round, mode, state = _round_runner(robot, P, ac, state, traced)
+    replaced = _Replaced(out / "replaced.npz", step, P.vae.n_u, P.vae.n_y)
     t_rounds, took = time.perf_counter(), []  # this call's round times [s]
 
     def stop_reason(s):
@@ -284,11 +312,14 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
             t_r = time.perf_counter()
             state, m, timing = run_round(state)
             took.append(time.perf_counter() - t_r)
+            m = dict(m)
+            rep = jax.device_get(m.pop("replaced"))
             if len(took) == 1:  # this call's first round compiles its programs
                 phases.mark("first_round_s", time.time() - took[0])
             row = round_log(state, m, timing, y0)
             lf.write(json.dumps(row) + "\n")  # log first: a kill before the save redoes this round
             lf.flush()
+            replaced.add(int(state.t), rep)
             train.save_tree(ck, int(state.t), _to_tree(state), meta)
             bar.update(1)
             bar.set_postfix(added=row["added"], voxels=row["voxels"], loss=f"{row['train_loss']:.3f}")

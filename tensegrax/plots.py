@@ -79,6 +79,11 @@ def ik_errors(res_a, res_b, path, labels=("random model", "active model")):
     plt.close(fig)
 
 
+#: the models of a reproduction, as the figures and the report name them
+MODEL_LABELS = {"random": "random model (D0)", "active": "active model (DT, Algorithm 1's online set)",
+                "all": "all-measured model (D0 and every adopted point)"}
+
+
 def ring_errors(res: dict, path):
     """IK error of the mean reached tip against the distance from the axis: each model's mean a ring, the
     spread over training seeds (``over_seeds``) as a band where there is more than one."""
@@ -86,9 +91,10 @@ def ring_errors(res: dict, path):
     rings = np.asarray(res["rings"])
     mid = rings.mean(1)
     fig, ax = plt.subplots(figsize=(7, 4))
-    for name, c in (("random", "tab:blue"), ("active", "tab:orange")):
-        m = res["models"][name]
-        ax.plot(mid, m["ring_error_mm"], "o-", color=c, label=f"{name} model")
+    colours = {"random": "tab:blue", "active": "tab:orange", "all": "tab:green"}
+    for name, m in res["models"].items():
+        c = colours.get(name, "0.3")
+        ax.plot(mid, m["ring_error_mm"], "o-", color=c, label=MODEL_LABELS.get(name, name))
         over = np.asarray(m.get("over_seeds", {}).get("ring_error_mm", [m["ring_error_mm"]]), float)
         if len(over) > 1:
             with np.errstate(all="ignore"):

@@ -35,34 +35,45 @@ _STOPPED = {"rounds": "the preset's round limit", "adopted": "the preset's adopt
             "time": "stopped by the --max-minutes budget"}
 
 
+#: column heads of the models a reproduction evaluates, in the report's order
+_HEADS = {"random": "ours, random (D0)", "active": "ours, active (DT)", "all": "ours, all measured (D0 + adopted)"}
+
+
+def _rows(ms: list[dict]) -> list:
+    """The main table's rows: (label, paper random, paper active, one value a model)."""
+    a = ms[0]
+    col = lambda f: [f(m) for m in ms]
+    return [
+        ("training points", None, None, col(lambda m: m["n_train"])),
+        ("periphery z error of mean tip [mm]", *PAPER["periphery_z_error_mm"], col(lambda m: m["periphery_z_error_mm"])),
+        ("periphery error norm [mm]", None, None, col(lambda m: m["periphery_error_mm"])),
+        ("centre error norm [mm]", None, None, col(lambda m: m["centre_error_mm"])),
+        ("mean per-sample error [mm]", None, None, col(lambda m: m["sample_error_mm"])),
+        *[(f"training tips within {a['support_radius_m'] * 100:.0f} cm of a {w} target (mean)", None, None,
+           col(lambda m, w=w: m[f"{w}_support"])) for w in ("centre", "periphery")],
+        ("active units (KL > 0.1 nats)", *PAPER["active_units"], col(lambda m: m["active_units"])),
+        ("coverage of reference voxels", None, None, col(lambda m: m["coverage"])),
+        ("coverage of outer-shell voxels", None, None, col(lambda m: m["coverage_shell"])),
+        ("tip radius, 90th percentile [m]", None, None, col(lambda m: m["radius_p90_m"])),
+        (f"training tips with struts interpenetrating (of {a['data_interference']['sampled']} re-settled)", None, None,
+         col(lambda m: m["data_interference"]["fraction"])),
+        ("training tips with two struts pressing on each other", None, None,
+         col(lambda m: m["data_interference"].get("touching"))),
+        ("IK postures with struts interpenetrating", None, None, col(lambda m: m["ik_interference_fraction"])),
+        (f"refined IK, best of {a.get('refined_postures', 8)} postures: centre error [mm]", None, None,
+         col(lambda m: m.get("refined_centre_error_mm"))),
+        ("refined IK: periphery error [mm]", None, None, col(lambda m: m.get("refined_periphery_error_mm"))),
+        ("refined IK: postures within 1 mm", None, None, col(lambda m: m.get("refined_within_1mm"))),
+        ("null-space sweep: tip drift [mm]", None, None, col(lambda m: m["sweep"]["tip_drift_mm"])),
+        ("null-space sweep: mid-body motion [mm]", None, None, col(lambda m: m["sweep"]["posture_change_mm"])),
+    ]
+
+
 def render(r: dict) -> str:
     """report.md of a reproduction's results.json dict."""
-    a, b = r["models"]["random"], r["models"]["active"]
-    rows = [
-        ("training points", None, None, a["n_train"], b["n_train"]),
-        ("periphery z error of mean tip [mm]", *PAPER["periphery_z_error_mm"], a["periphery_z_error_mm"], b["periphery_z_error_mm"]),
-        ("periphery error norm [mm]", None, None, a["periphery_error_mm"], b["periphery_error_mm"]),
-        ("centre error norm [mm]", None, None, a["centre_error_mm"], b["centre_error_mm"]),
-        ("mean per-sample error [mm]", None, None, a["sample_error_mm"], b["sample_error_mm"]),
-        *[(f"training tips within {a['support_radius_m'] * 100:.0f} cm of a {w} target (mean)", None, None,
-           a[f"{w}_support"], b[f"{w}_support"]) for w in ("centre", "periphery")],
-        ("active units (KL > 0.1 nats)", *PAPER["active_units"], a["active_units"], b["active_units"]),
-        ("coverage of reference voxels", None, None, a["coverage"], b["coverage"]),
-        ("coverage of outer-shell voxels", None, None, a["coverage_shell"], b["coverage_shell"]),
-        ("tip radius, 90th percentile [m]", None, None, a["radius_p90_m"], b["radius_p90_m"]),
-        (f"training tips with struts interpenetrating (of {a['data_interference']['sampled']} re-settled)", None, None,
-         a["data_interference"]["fraction"], b["data_interference"]["fraction"]),
-        ("training tips with two struts pressing on each other", None, None,
-         a["data_interference"].get("touching"), b["data_interference"].get("touching")),
-        ("IK postures with struts interpenetrating", None, None, a["ik_interference_fraction"], b["ik_interference_fraction"]),
-        (f"refined IK, best of {a.get('refined_postures', 8)} postures: centre error [mm]", None, None,
-         a.get("refined_centre_error_mm"), b.get("refined_centre_error_mm")),
-        ("refined IK: periphery error [mm]", None, None, a.get("refined_periphery_error_mm"),
-         b.get("refined_periphery_error_mm")),
-        ("refined IK: postures within 1 mm", None, None, a.get("refined_within_1mm"), b.get("refined_within_1mm")),
-        ("null-space sweep: tip drift [mm]", None, None, a["sweep"]["tip_drift_mm"], b["sweep"]["tip_drift_mm"]),
-        ("null-space sweep: mid-body motion [mm]", None, None, a["sweep"]["posture_change_mm"], b["sweep"]["posture_change_mm"]),
-    ]
+    names = [n for n in _HEADS if n in r["models"]]
+    ms = [r["models"][n] for n in names]
+    a = ms[0]
     m, s = r["meta"], r["active_learning"]
     lines = [f"# tensegrax reproduce: preset `{r['preset']}`", "",
              f"{m.get('date', '')}, {m.get('device', '')}, jax {m.get('jax', '')}, commit {m.get('commit', '')}; "
@@ -72,13 +83,14 @@ def render(r: dict) -> str:
              f"Active learning: {s['rounds']} rounds, {s['adopted']} points adopted "
              f"({_STOPPED.get(s.get('stopped'), 'stopped')}); reference reachable set "
              f"{r['reference']['n']} tips ({r['reference']['shell']} in the outer shell), voxels "
-             f"{r['reference']['voxel_m'] * 100:.0f} cm. Both models trained from scratch with the same seed and epochs; "
+             f"{r['reference']['voxel_m'] * 100:.0f} cm. {len(names)} models trained from scratch with the same seed and epochs; "
              f"IK: {len(r['targets'])} targets (1-8 centre, 9-16 periphery), z* from the encoder-mean normal.", "",
-             "| metric | paper, random | paper, active | ours, random (D0) | ours, active (DT) |",
-             "|---|---:|---:|---:|---:|"]
-    for name, pa, pb, oa, ob in rows:
-        nd = 3 if isinstance(oa, float) and abs(oa) < 2 else 1
-        lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | {_fmt(oa, nd)} | {_fmt(ob, nd)} |")
+             *(_all_note(r) if "all" in names else []),
+             "| metric | paper, random | paper, active | " + " | ".join(_HEADS[n] for n in names) + " |",
+             "|---|---:|---:|" + "---:|" * len(names)]
+    for name, pa, pb, ours in _rows(ms):
+        nd = 3 if isinstance(ours[0], float) and abs(ours[0]) < 2 else 1
+        lines.append(f"| {name} | {_fmt(pa)} | {_fmt(pb)} | " + " | ".join(_fmt(v, nd) for v in ours) + " |")
     lines += ["", "Figures: [tip clouds](fig4_tip_clouds.png), [IK errors](fig5_ik_errors.png), "
               + ("[IK by ring](fig5b_ik_by_ring.png), " if "fig5b" in r["figures"] else "") +
               f"[null-space postures](fig6_null_space.png) ({r['figures']['fig6_renderer']}), [KL per unit](fig7_kl.png)"
@@ -97,16 +109,23 @@ def render(r: dict) -> str:
                "more than 0.5 mm, equilibria the real tower would reach only with struts pressing on each other "
                "(docs/model.md, \"Strut contact\")."), ""]
     lines += _ring_table(r)
-    if "over_seeds" in a and "over_seeds" in b:
+    if all("over_seeds" in m for m in ms):
         n = a["over_seeds"]["n"]
         lines += [f"Over {n} training seeds (the same data, IK targets and z* draws; seed 0 is the table above): "
                   "mean, with the lowest and highest in parentheses.", "",
-                  "| metric | ours, random (D0) | ours, active (DT) |", "|---|---:|---:|"]
+                  "| metric | " + " | ".join(_HEADS[n] for n in names) + " |", "|---|" + "---:|" * len(names)]
         for k, label in _SEED_ROWS:
-            cells = [_seed_cell(v) for v in (a["over_seeds"][k], b["over_seeds"][k])]
-            lines.append(f"| {label} | {cells[0]} | {cells[1]} |")
+            lines.append(f"| {label} | " + " | ".join(_seed_cell(m["over_seeds"][k]) for m in ms) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _all_note(r: dict) -> list[str]:
+    miss = r.get("all_measured_missing", 0)
+    return ["Algorithm 1 keeps the online training set at |D0| by replacing its lowest-F rows; the robot's data are "
+            "not thrown away, so the all-measured model trains on D0 and every adopted point (docs/learning.md, "
+            "\"The final model\")." + (f" {miss} adopted points were replaced before this run kept replaced rows, and "
+                                       "are not in it." if miss > 0 else ""), ""]
 
 
 def _ring_table(r: dict) -> list[str]:
@@ -114,15 +133,17 @@ def _ring_table(r: dict) -> list[str]:
     over training seeds where there are several; [] for results made before rings were reported."""
     if "rings" not in r:
         return []
-    a, b = r["models"]["random"], r["models"]["active"]
+    names = [n for n in _HEADS if n in r["models"]]
     k = np.asarray(r["ring_of_target"])
     out = ["IK error of the mean reached tip [mm] by the target's distance from the axis (targets drawn from the "
            "reference reachable set, never from training data; over training seeds: mean (lowest to highest)).",
-           "", "| ring [m] | targets | ours, random (D0) | ours, active (DT) |", "|---|---:|---:|---:|"]
+           "", "| ring [m] | targets | " + " | ".join(_HEADS[n] for n in names) + " | training tips in the ring: "
+           + " / ".join(n for n in names) + " |", "|---|---:|" + "---:|" * (len(names) + 1)]
     for i, (lo, hi) in enumerate(r["rings"]):
         cells = []
-        for m in (a, b):
+        for m in (r["models"][n] for n in names):
             over = m.get("over_seeds", {}).get("ring_error_mm")
             cells.append(_seed_cell([row[i] for row in over]) if over and len(over) > 1 else _fmt(m["ring_error_mm"][i]))
-        out.append(f"| {lo:.2f}-{hi:.2f} | {int(np.sum(k == i))} | {cells[0]} | {cells[1]} |")
+        tips = " / ".join(str(r["models"][n]["ring_tips"][i]) if "ring_tips" in r["models"][n] else "-" for n in names)
+        out.append(f"| {lo:.2f}-{hi:.2f} | {int(np.sum(k == i))} | " + " | ".join(cells) + f" | {tips} |")
     return out + [""]

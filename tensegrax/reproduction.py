@@ -12,7 +12,7 @@ import numpy as np
 
 from . import evaluate, report, train
 from . import ik as iklib
-from .data import read_jsonl, save_json_atomic, save_text_atomic
+from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
 from .pipeline import collect, run_active_learning
 from .presets import Preset, _int_at_least
 from .store import digest, load_model, load_reference, save_model, save_reference
@@ -64,24 +64,30 @@ class _Eval:
     cached: dict
 
 
-def _model(ev: _Eval, sets: dict, name: str, k: int = 0):
-    """The ``name`` model of training seed k, trained from scratch or read back from eval/."""
+def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
+    """The ``name`` models of training seeds 0..n-1, each read back from eval/ or trained from scratch: the
+    missing ones together, in one vmapped run (:func:`train.fit_seeds`)."""
     u, y = sets[name]
     cfg, tc = ev.preset.vae, ev.preset.train
-    tag = name if k == 0 else f"{name}_seed{k}"  # seed 0 keeps the key and folder it always had
-    key = digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc),
-                 epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {}))
-    hit = load_model(ev.out / "eval" / f"{tag}_model", key, cfg)
-    ev.cached[tag] = hit is not None
-    if hit:
-        ev.say(f"the {tag} model: read back from eval/ (same data, configuration and seed)")
-        return hit
-    ev.say(f"training the {tag} model from scratch on {len(u)} points")
     rng = jax.random.PRNGKey(ev.seed + 101)
-    hit = train.fit_from_scratch(cfg, tc, ev.bounds, u, y, rng if k == 0 else jax.random.fold_in(rng, k),
-                                 ev.preset.initial_epochs)
-    save_model(ev.out / "eval" / f"{tag}_model", key, *hit)
-    return hit
+    tags = [name if k == 0 else f"{name}_seed{k}" for k in range(n)]  # seed 0 keeps the key and folder it always had
+    keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc),
+                   epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {})) for k in range(n)]
+    got = [load_model(ev.out / "eval" / f"{t}_model", key, cfg) for t, key in zip(tags, keys)]
+    todo = [k for k in range(n) if got[k] is None]
+    for t, hit in zip(tags, got):
+        ev.cached[t] = hit is not None
+    if len(todo) < n:
+        ev.say(f"the {name} model, training seeds {[k for k in range(n) if k not in todo]}: read back from eval/ "
+               "(same data, configuration and seed)")
+    if todo:
+        ev.say(f"training the {name} model from scratch on {len(u)} points, training seeds {todo}")
+        fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k) for k in todo],
+                                ev.preset.initial_epochs)
+        for k, hit in zip(todo, fresh):
+            save_model(ev.out / "eval" / f"{tags[k]}_model", keys[k], *hit)
+            got[k] = hit
+    return got
 
 
 def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) -> evaluate.ReferenceSet:
@@ -125,6 +131,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
         **_ik_errors(ik, periph),
         "ring_error_mm": _ring_errors(ev, params, u, rings),
+        "ring_tips": [int(np.sum((r >= lo) & (r < hi))) for r in [evaluate.radial(y)] for lo, hi in rings[0]],
         "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
         "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
         "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
@@ -142,17 +149,16 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     return row, ik, sw
 
 
-def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, model_seeds: int, rings) -> dict:
-    """IK errors (the report's targets and by ring) and active units of training seeds 0..model_seeds-1 on the
-    same data, targets and z* draws."""
+def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, seeds: list, rings) -> dict:
+    """IK errors (the report's targets and by ring) and active units of the training seeds' models ``seeds``
+    (seed 0's evaluated already: ``row``, ``ik``) on the same data, targets and z* draws."""
     per = [{**_ik_errors(ik, periph), "ring_error_mm": row["ring_error_mm"], "active_units": row["active_units"]}]
-    for k in range(1, model_seeds):
-        params_k, m_k = _model(ev, sets, name, k)
+    for k, (params_k, m_k) in enumerate(seeds[1:], start=1):
         ev.say(f"IK of the {name} model, training seed {k}")
         per.append({**_ik_errors(_ik_of(ev, params_k, sets[name][0], targets), periph),
                     "ring_error_mm": _ring_errors(ev, params_k, sets[name][0], rings),
                     "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
-    return {"n": model_seeds, **{k: [p[k] for p in per] for k in per[0]}}
+    return {"n": len(seeds), **{k: [p[k] for p in per] for k in per[0]}}
 
 
 def _figures(ev: _Eval, res: dict, sets, models, ref, iks, sweeps, targets, periph, implicit, xml: str) -> dict:
@@ -218,11 +224,13 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     d0 = dict(np.load(out / "active" / "initial.npz"))
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     dT = dict(np.load(out / "active" / "final.npz"))
-    sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"])}
+    u_all, y_all, missing = measured(out / "active")
+    sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"]), "all": (u_all, y_all)}
     settler = robot.settler
     ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, say=say, cached={},
                bounds=tuple(np.asarray(b, float) for b in robot.bounds))
-    models = {name: _model(ev, sets, name) for name in sets}  # same seed, same epochs: only the data differ
+    seeds = {name: _models(ev, sets, name, model_seeds) for name in sets}  # same seeds and epochs: only the data differ
+    models = {name: s[0] for name, s in seeds.items()}
 
     mid = settler.settle(0.5 * (ev.bounds[0] + ev.bounds[1])[None])
     az = evaluate.cylinder_azimuths(np.asarray(mid.nodes[0]), geo.build_topology().cylinders)
@@ -233,7 +241,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
     res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
-           "model_seeds": model_seeds, "strut_contact": bool(settler.contact),
+           "model_seeds": model_seeds, "all_measured_missing": missing, "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),
            "ring_targets": rings[1].tolist(), "ring_of_target": rings[2].tolist(), "models": {}, "cached": ev.cached}
@@ -244,7 +252,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         row, iks[name], sweeps[name] = _evaluate_model(ev, params, m, *sets[name], targets, periph, ref, mid_nodes,
                                                        implicit, rings)
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
-            row["over_seeds"] = _over_seeds(ev, sets, name, row, iks[name], periph, targets, model_seeds, rings)
+            row["over_seeds"] = _over_seeds(ev, sets, name, row, iks[name], periph, targets, seeds[name], rings)
         res["models"][name] = row
     say("figures")
     res["figures"] = _figures(ev, res, sets, models, ref, iks, sweeps, targets, periph, implicit, xml)

@@ -207,6 +207,36 @@ def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epo
     return params, m
 
 
+def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: int, chunk: int = 50,
+              _cache: dict = {}) -> list:  # noqa: B006 - compiled-function cache
+    """K fresh models, one a key of ``keys``, trained together in one vmapped run on the same data: a model is
+    the one :func:`fit_from_scratch` gives with its key (the same initialisation, minibatch orders and draws),
+    up to the float rounding of batched matrix products. On a GPU, at the paper's batch of 100, K models take
+    little more time than one. Returns [(params, per-epoch metrics)] in the keys' order."""
+    inits, kts = [], []
+    for key in keys:
+        kinit, kt = jax.random.split(key)
+        inits.append(vae.init(cfg, kinit, bounds, y))
+        kts.append(kt)
+    stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+    params, kts = stack(inits), jnp.stack(kts)
+    opt_state = stack([init_opt_state(tc, p) for p in inits])
+    ds = make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
+    done, parts = 0, []
+    while done < epochs:  # fit's chunks and key splits, one a model
+        e = min(chunk, epochs - done)
+        if (cfg, tc, e) not in _cache:
+            _cache[(cfg, tc, e)] = jax.jit(jax.vmap(make_train_fn(cfg, tc, epochs=e), in_axes=(0, 0, None, 0)))
+        ks = jax.vmap(jax.random.split)(kts)
+        kts = ks[:, 0]
+        params, opt_state, m = _cache[(cfg, tc, e)](params, opt_state, ds, ks[:, 1])
+        parts.append(jax.tree_util.tree_map(np.asarray, m))
+        done += e
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *parts)
+    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    return [(pick(params, i), pick(metrics, i)) for i in range(len(inits))]
+
+
 # ------------------------------------------------------------------------------ checkpoints (orbax)
 def save_tree(directory, step: int, tree, meta: dict, keep: int = 3):
     """Save a pytree of arrays and a JSON ``meta`` under ``directory/step`` (orbax; atomic per step)."""

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tensegrax import acquisition as acq
-from tensegrax import active, pipeline, snapshot, toy, train, vae
+from tensegrax import active, data, pipeline, snapshot, toy, train, vae
 from tensegrax.robot import Measurement
 
 CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=1, hidden=(64, 32))
@@ -82,6 +82,11 @@ def test_round_replaces_exactly_the_lowest_F_rows(traced_rounds):
     np.testing.assert_allclose(np.asarray(s1.data.u)[changed], np.asarray(prop.u)[np.asarray(prop.mask)])
     np.testing.assert_allclose(np.asarray(s1.data.y)[changed], toy.fk(np.asarray(prop.u)[np.asarray(prop.mask)]),
                                atol=1e-5)
+    rep = metrics[0]["replaced"]  # the rows that went, as they were: the run keeps them (replaced.npz)
+    k = np.asarray(rep["mask"])
+    assert k.sum() == n and rep["u"].shape == (AL.new_per_round, CFG.n_u)
+    np.testing.assert_array_equal(rep["u"][k], np.asarray(s0.data.u)[changed])
+    np.testing.assert_array_equal(rep["y"][k], np.asarray(s0.data.y)[changed])
 
 
 def test_accepted_points_are_distanced(state0):
@@ -207,6 +212,15 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     rb = [json.loads(x) for x in (moved / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rb] == [1, 2, 3, 4, 5]
     assert [r["added"] for r in ra] == [r["added"] for r in rb]
+    ka, kb = np.load(tmp_path / "a" / "replaced.npz"), np.load(moved / "replaced.npz")  # no row twice, none lost
+    for f in ("u", "y", "round"):
+        np.testing.assert_array_equal(ka[f], kb[f])
+    # every point the robot measured and settled: D_0's and each adopted one, the replaced ones included
+    u_all, y_all, missing = data.measured(moved)
+    d0 = np.load(moved / "initial.npz")
+    assert missing == 0 and len(u_all) == int(d0["settled"].sum()) + rb[-1]["adopted"] > len(b["u"])
+    assert len(kb["u"]) == rb[-1]["adopted"] and set(kb["round"]) <= {1, 2, 3, 4, 5}
+    np.testing.assert_allclose(y_all, toy.fk(u_all), atol=1e-5)
 
 
 def test_a_resume_keeps_the_checkpointed_rounds_lines(tmp_path):

@@ -217,8 +217,13 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         sup = ev.target_support(y, res["targets"])
         assert res["models"][m]["target_support"] == sup.tolist()
         assert res["models"][m]["centre_support"] == pytest.approx(sup[~np.array(res["periphery"])].mean())
-    assert res["cached"] == {"random": False, "active": False, "reference": False,  # a fresh folder
-                             "random_seed1": False, "active_seed1": False}
+    assert res["cached"] == {"random": False, "active": False, "all": False, "reference": False,  # a fresh folder
+                             "random_seed1": False, "active_seed1": False, "all_seed1": False}
+    # the all-measured model: D_0 and every adopted point, the ones Algorithm 1 replaced included
+    rep = np.load(out / "active" / "replaced.npz")
+    assert len(rep["u"]) == rows[-1]["adopted"] and res["all_measured_missing"] == 0
+    assert res["models"]["all"]["n_train"] == int(d0["settled"].sum()) + rows[-1]["adopted"] > 300
+    assert "the all-measured model trains on D0 and every adopted point" in (out / "report.md").read_text()
     assert res["model_seeds"] == 2
     for m in ("random", "active"):  # seed 0 is the main table's model; seed 1 another model on the same data
         over = res["models"][m]["over_seeds"]
@@ -244,9 +249,11 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert rings.shape == (6, 2) and rings[0, 0] == 0 and np.all(rings[1:, 0] == rings[:-1, 1])
     r = np.hypot(*np.asarray(res["ring_targets"])[:, :2].T)
     assert np.all((r >= rings[k, 0]) & (r < rings[k, 1])) and np.bincount(k, minlength=6).max() == 8
-    for m in ("random", "active"):
+    for m in ("random", "active", "all"):
         assert len(res["models"][m]["ring_error_mm"]) == 6 and len(res["models"][m]["over_seeds"]["ring_error_mm"]) == 2
-    assert "| ring [m] | targets | ours, random (D0) | ours, active (DT) |" in report
+        assert sum(res["models"][m]["ring_tips"]) <= res["models"][m]["n_train"]
+    assert ("| ring [m] | targets | ours, random (D0) | ours, active (DT) | ours, all measured (D0 + adopted) | "
+            "training tips in the ring: random / active / all |") in report
     assert (out / "fig5b_ik_by_ring.png").exists()
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "

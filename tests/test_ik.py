@@ -189,3 +189,27 @@ def test_reach_cli_refuses_bad_input(tmp_path):
     r = _cli("reach", "--model", str(tmp_path), "--target", "0", "0", "1")
     assert r.returncode != 0 and "not an active-learn or reproduce folder" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_refine_leaves_a_posture_whose_jacobian_is_not_finite_where_it_is():
+    """A singular tangent stiffness gives dy/du of NaN: that posture takes no step (no NaN pressures reach the
+    settle) while the others are refined as usual."""
+    s = MujocoSettler(nthread=2)
+    ie = ImplicitEquilibrium(s)
+    u0 = np.stack([0.5 * (LO + HI), LO + 0.3 * (HI - LO)])[:, None]  # [T=2, K=1, 40]
+    targets = s.settle(LO + 0.35 * (HI - LO)[None]).tip.repeat(2, 0)
+
+    class NaNFirst:  # ie with the first posture's Jacobians not finite
+        settler, predict = ie.settler, ie.predict
+
+        def jacobians(self, q, u):
+            out = [np.array(a, float) for a in ie.jacobians(q, u)]
+            bad = np.all(np.isclose(u, u0[0, 0]), axis=1)
+            for a in out:
+                a[bad] = np.nan
+            return tuple(out)
+
+    res = ik.refine(NaNFirst(), targets, u0, (LO, HI), ik.RefineConfig(iterations=4, chunk=2))
+    np.testing.assert_array_equal(res["u"][0, 0], u0[0, 0])  # not moved
+    assert res["iterations"][0, 0] == 0 and res["iterations"][1, 0] > 0
+    assert res["error_mm"][1, 0] < res["error_mm_start"][1, 0]

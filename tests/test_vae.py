@@ -258,3 +258,23 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, caps
     with pytest.raises(RuntimeError, match="no checkpoint in .* can be read"):
         train.restore_newest(ck, lambda s: train.restore_tree(ck, {"a": np.zeros(3)}, s))
     assert train.complete_steps(ck) == [] and train.restore_newest(ck, lambda s: s) == (None, None)
+
+
+def test_vmapped_seeds_train_the_models_of_their_keys():
+    """train.fit_seeds: K models in one vmapped run are the K models fit_from_scratch gives with the same keys
+    (same initialisation, minibatches and draws; float rounding of batched products aside), and differ from
+    each other."""
+    tc = train.TrainConfig(epochs=6, batch_size=32)
+    u, y = toy.sample(np.random.default_rng(3), 200)
+    keys = [jax.random.PRNGKey(5), jax.random.fold_in(jax.random.PRNGKey(5), 1)]
+    together = train.fit_seeds(CFG, tc, toy.BOUNDS, u, y, keys, tc.epochs, chunk=4)  # two chunks: 4 + 2 epochs
+    for key, (p, m) in zip(keys, together):  # fit_from_scratch with fit's chunks of 4 epochs
+        kinit, kt = jax.random.split(key)
+        p1 = vae.init(CFG, kinit, toy.BOUNDS, y)
+        p1, _, m1 = train.fit(CFG, tc, p1, train.init_opt_state(tc, p1), train.make_dataset(u, y, n_u=3, n_y=2), kt,
+                              tc.epochs, chunk=4)
+        assert m["loss"].shape == m1["loss"].shape == (tc.epochs,)
+        np.testing.assert_allclose(m["loss"], m1["loss"], rtol=1e-4)
+        for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(p1)):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    assert not np.allclose(together[0][1]["loss"], together[1][1]["loss"])
