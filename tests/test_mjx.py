@@ -212,7 +212,7 @@ def test_after_keeps_the_value_and_a_dependency_xla_cannot_drop():
     # running at once can deadlock XLA's CPU thread pool; the chain must survive XLA's optimiser
     import re
 
-    from tensegrax.sim.mjx import _after
+    from tensegrax.sim.newton import after as _after
 
     x = jnp.asarray(np.random.default_rng(9).normal(size=(3, 4, 4)), jnp.float32)
     dep = jnp.asarray([True, False, True])
@@ -297,7 +297,7 @@ def test_streamed_settle_keeps_input_order_agrees_with_c_and_compiles_once(agree
 
 
 def test_broyden_update_meets_the_secant_condition():
-    from tensegrax.sim.mjx import broyden_inverse_update
+    from tensegrax.sim.newton import broyden_inverse_update
 
     rng = np.random.default_rng(5)
     B, n = 6, 92
@@ -461,7 +461,7 @@ def test_backend_choice():
 
 
 def test_plain_jax_linalg_matches_lapack():
-    from tensegrax.sim.mjx import _inv_gauss_jordan, _is_pd_elimination
+    from tensegrax.sim.newton import inv_gauss_jordan as _inv_gauss_jordan, is_pd_elimination as _is_pd_elimination
 
     rng = np.random.default_rng(3)
     A = rng.normal(size=(92, 92)).astype(np.float32)
@@ -538,7 +538,7 @@ def test_unpaired_mujoco_and_mjx_releases_name_both_versions(monkeypatch):
     import mujoco
     from mujoco import mjx
 
-    from tensegrax.sim import mjx as sim_mjx
+    from tensegrax.sim import mjx_physics as sim_mjx
 
     def put_model(m):
         raise AttributeError("'mujoco._structs.MjModel' object has no attribute 'geom_solmix'")
@@ -546,3 +546,18 @@ def test_unpaired_mujoco_and_mjx_releases_name_both_versions(monkeypatch):
     monkeypatch.setattr(mjx, "put_model", put_model)
     with pytest.raises(RuntimeError, match=r"mujoco .* and mujoco-mjx .* do not pair .*geom_solmix"):
         sim_mjx.put_model(mujoco.MjModel.from_xml_string("<mujoco/>"))
+
+
+def test_options_come_as_one_dataclass_with_keyword_overrides():
+    """MjxSettler(options=MjxOptions(...), **field): the keywords replace fields; ``options`` holds them resolved
+    for the model (the committed asset has contact: 3e-2 N, every sample re-linearised) and the devices."""
+    from tensegrax.sim.newton import MjxOptions
+
+    s = MjxSettler(options=MjxOptions(pool=16, max_iter=80), max_iter=90)
+    assert (s.options.pool, s.options.max_iter, s.max_iter) == (16, 90, 90)
+    assert s.options.tol == s.tol == 3e-2 and s.options.relin_frac == 1.0
+    assert s.options.jac_chunk == s.jac_chunk and s.options.linalg in ("lapack", "jax")
+    with pytest.raises(TypeError, match="bogus"):
+        MjxSettler(bogus=1)
+    with pytest.raises(ValueError, match="max_iter"):
+        MjxOptions(max_iter=0)

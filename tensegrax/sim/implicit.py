@@ -3,7 +3,7 @@
 At an equilibrium q*(u) the reduced rest force vanishes, r(q*(u), u) = 0, so along any change of the
 pressures ``K dx + (dr/du) du = 0``: the equilibrium moves by ``dx = -K^-1 (dr/du) du`` in the settle's
 tangent space (slides in m, ball joints as body-frame rotation vectors, strut spins left out), and qpos by
-the tangent map of :func:`tensegrax.sim.mjx.integrate` applied to it. K is the tangent stiffness the Newton
+the tangent map of :func:`tensegrax.sim.newton.integrate` applied to it. K is the tangent stiffness the Newton
 settle works with, here the forward-mode Jacobian of the closed-form rest force
 (:class:`~tensegrax.sim.statics.ClosedFormStatics`, which covers the cable springs, the cylinders, gravity,
 the cylinders' soft end stops and, in a model with contact, the frictionless strut contacts).
@@ -30,7 +30,8 @@ import numpy as np
 
 from .. import geometry as geo
 from .common import TOP_NODES
-from .mjx import _contact_pairs, _Layout, integrate
+from .mjx_physics import contact_pairs
+from .newton import Layout, integrate
 from .statics import ClosedFormStatics
 
 _TOP = np.array(TOP_NODES, np.int32)
@@ -49,8 +50,8 @@ class ImplicitEquilibrium:
     def __init__(self, settler):
         self.settler = settler
         m = settler.model
-        pairs = _contact_pairs(m)
-        self.layout = _Layout(m, pairs)
+        pairs = contact_pairs(m)
+        self.layout = Layout(m, pairs)
         self._integrate = functools.partial(integrate, self.layout)
         with jax.enable_x64(True):
             self.statics64 = ClosedFormStatics(m, self._integrate, self.layout.nk, contact_pairs=pairs,
@@ -70,7 +71,7 @@ class ImplicitEquilibrium:
     def _stiffness(self, q, u):
         """(K [nk, nk], dr/du [nk, 40]) at qpos q [nq] under u [40], float64 (call inside ``enable_x64``).
 
-        K by one forward-mode pass a colour of the structural sparsity (``_Layout``), then scattered."""
+        K by one forward-mode pass a colour of the structural sparsity (``newton.Layout``), then scattered."""
         L = self.layout
         q, u = q.astype(jnp.float64), u.astype(jnp.float64)
         res = self.statics64.residual

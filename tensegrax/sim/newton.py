@@ -1,0 +1,293 @@
+"""The Newton settle's pieces that do not touch MJX: its options, its constants, the reduced tangent space
+(layout, integration, the Jacobian's colouring) and the batched linear algebra (inverse, positive-definiteness
+test, Broyden update). :mod:`tensegrax.sim.mjx` runs the solve; :mod:`tensegrax.sim.implicit` shares the
+tangent space."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from .statics import _quat_mul
+
+JACOBIAN_MODES = ("chord", "newton")
+LINALG_MODES = ("auto", "lapack", "jax")
+STIFFNESS_MODES = ("mjx", "closed_form")
+
+
+def _positive_int_or_none(v) -> bool:
+    return v is None or (not isinstance(v, bool) and isinstance(v, (int, np.integer)) and v >= 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxOptions:
+    """How :class:`~tensegrax.sim.mjx.MjxSettler` solves; None fields take defaults that depend on the model
+    (contact) and the devices (:meth:`resolved`).
+
+    jacobian_mode: "chord" (default: a sample keeps its stiffness until a step fails or contracts slower
+      than ``refresh_ratio``) or "newton" (a fresh Jacobian every iteration).
+    refresh_ratio: a chord step whose residual norm falls by less than this factor asks for a fresh Jacobian.
+    check_stability: a converged sample counts only with a positive-definite tangent stiffness (default True).
+    colored: Jacobians by one forward-mode pass a colour of the structural sparsity (default) or a full jacfwd.
+    tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2). Default 1e-2, 3e-2 for a
+      model with contact: at C MuJoCo's float64 equilibria with struts touching, MJX's float32
+      residual is 0.016-0.019 N (0.001 N without contact), the stiff contact rows magnifying the
+      round-off of positions; at 1e-2 such samples stall at that floor.
+    max_iter: Newton iteration budget (the while loop stops earlier when the batch has converged).
+      Default 150, measured on CPU: random inputs need 21 chord iterations (median; max 50 of 2,048),
+      but the one-sided bends that reach the periphery, where active learning acquires its points,
+      need 70-110 (C MuJoCo's full Newton: 35-46). A budget of 40 settled none of 256 points the
+      paper preset's CPU run acquired; 150 settles 255 within 0.25 mm of C MuJoCo. A loop spends
+      the extra iterations only while some sample still needs them.
+    max_step: per-iteration cap on any tangent coordinate [m or rad].
+    jac_chunk: samples per Jacobian evaluation (sequential chunks above it). None (default): with
+      the closed-form Jacobian (0.52 MB of XLA temporaries per sample) 8,192 on an accelerator
+      (~4.3 GB) and 64 on CPU (per sample 1.65 ms in chunks of 64 vs 2.85 ms in one vmap of 1,024);
+      through MJX 1,024 (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples
+      at once asked for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
+    relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
+      that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
+      iterations). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
+      per iteration (longest wait first, then largest residual); the others take chord steps with
+      their old stiffness and wait their turn. A sample's iterates then depend on its batch-mates
+      (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
+      Default 0.375, measured on CPU: 4,096 random inputs in 476 s vs 1,539 s at 1.0, 99.88 % vs
+      99.98 % converged (BENCHMARKS.md). With contact 1.0: the touching bends change their active
+      contacts as they move and need fresh stiffness (CPU, 8 bends + 8 others: 71-103 iterations and all
+      converged at 1.0; 100-150 and one stalled at 0.375).
+    broyden: False (default): a sample's stiffness inverse is kept until its next Jacobian slot
+      (chord steps). True: every step also applies the "good" Broyden rank-1 update to it,
+      H += (dx - H dr) (dx^T H) / (dx^T H dr) with the step dx and residual change dr, O(nk^2) per
+      sample instead of a Jacobian's 40 JVPs and O(nk^3) inverse, so chord steps contract faster
+      and fewer samples queue for Jacobians (the GPU run spent ~90 % of its time in them).
+    pool: None (default): a call settles its whole (padded) batch in one loop, which runs until its
+      slowest sample is done. An int: calls whose batch exceeds ``pool`` per device stream through
+      ``pool`` slots per device instead (:meth:`solve_stream`).
+    batch_sizes: the padded shapes a call compiles for. None (default): a call's batch is padded
+      with mid-range pressures to the next power of two. A tuple of sizes (multiples of the device
+      count): padded to the smallest size that holds it; a batch above the largest is settled in
+      consecutive calls of the largest. Each new shape costs a compile (~35 s on the H100 for this
+      model) while the GPU is latency-bound below a few thousand samples, so on an accelerator
+      :func:`~tensegrax.sim.make_settler` uses (256, 8192): a reproduction compiles two shapes, not seven.
+    stiffness: "closed_form" (default): Jacobians (the chord steps' stiffness and the stability
+      check) are forward-mode derivatives of :class:`~tensegrax.sim.statics.ClosedFormStatics`'
+      rest force, equal to MJX's within float32 round-off (tested) and 9-15x cheaper per sample on
+      CPU; a settle of 256 random inputs ran 5.3x faster at the same iteration count (BENCHMARKS).
+      "mjx": the same derivatives through MJX's pipeline. Residuals are MJX's either way. Keep
+      "mjx" for checks: in float32 through MJX's pipeline the two softest (sway) eigenvalues lose
+      their sign (at the reference pose under mid pressures -0.14 N/m, where C MuJoCo's float64
+      finite differences give +0.34 and the closed form +0.30 / +0.33), so its stability check
+      flags the standing tower as unstable.
+    linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
+      inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
+      where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
+    """
+
+    tol: float | None = None
+    max_iter: int = 150
+    max_step: float = 0.05
+    jacobian_mode: str = "chord"
+    refresh_ratio: float = 0.5
+    check_stability: bool = True
+    colored: bool = True
+    jac_chunk: int | None = None
+    relin_frac: float | None = None
+    pool: int | None = None
+    linalg: str = "auto"
+    broyden: bool = False
+    batch_sizes: tuple[int, ...] | None = None
+    stiffness: str = "closed_form"
+
+    def __post_init__(self):
+        for name, modes in (("stiffness", STIFFNESS_MODES), ("linalg", LINALG_MODES),
+                            ("jacobian_mode", JACOBIAN_MODES)):
+            if getattr(self, name) not in modes:
+                raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
+        for name in ("jac_chunk", "pool"):
+            if not _positive_int_or_none(getattr(self, name)):
+                raise ValueError(f"{name} must be a positive integer or None; got {getattr(self, name)!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer; got {self.max_iter!r}")
+        if not (self.max_step > 0 and np.isfinite(self.max_step)) or not 0 < self.refresh_ratio <= 1:
+            raise ValueError(f"max_step must be > 0 and refresh_ratio in (0, 1]; got {self.max_step}, "
+                             f"{self.refresh_ratio}")
+        if self.relin_frac is not None and not 0.0 < self.relin_frac <= 1.0:
+            raise ValueError(f"relin_frac must be in (0, 1]; got {self.relin_frac}")
+
+    def resolved(self, contact: bool, platform: str, n_devices: int) -> "MjxOptions":
+        """The options with every default filled in for a model (``contact``) on ``n_devices`` of ``platform``;
+        batch sizes checked against the device count, sorted and deduplicated."""
+        sizes = self.batch_sizes
+        if sizes is not None:
+            if not sizes or any(isinstance(b, bool) or int(b) != b or b < 1 or b % n_devices for b in sizes):
+                raise ValueError(f"batch_sizes must be None or positive integers that are multiples of the "
+                                 f"{n_devices} devices; got {sizes!r}")
+            sizes = tuple(sorted({int(b) for b in sizes}))
+        on_cpu = platform == "cpu"  # measured (BENCHMARKS): small vmaps are faster per sample on a CPU's caches
+        jac_chunk = self.jac_chunk or (1024 if self.stiffness == "mjx" else 64 if on_cpu else 8192)
+        linalg = self.linalg if self.linalg != "auto" else "jax" if on_cpu and n_devices > 1 else "lapack"
+        return dataclasses.replace(
+            self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
+            relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
+            jac_chunk=int(jac_chunk), linalg=linalg, batch_sizes=sizes,
+            pool=None if self.pool is None else int(self.pool))
+
+@struct.dataclass
+class Const:
+    """Model-derived constants traced into the solver (pytree of arrays)."""
+
+    qpos_ref: jax.Array  # [nq]
+    K0: jax.Array  # [nk, nk] tangent stiffness at the reference pose with u = 0
+    Kc: jax.Array  # [nu, nk, nk] its change per MPa of each cylinder
+    r0: jax.Array  # [nk] residual at the reference pose with u = 0
+    Rc: jax.Array  # [nu, nk] its change per MPa of each cylinder
+    ctrl_lo: jax.Array  # [nu] MPa, the clamp MuJoCo applies to ctrl
+    ctrl_hi: jax.Array  # [nu] MPa
+
+
+
+class Layout:
+    """Index maps between qpos, dofs and the reduced (spin-free) tangent space. Static numpy."""
+
+    def __init__(self, m: mujoco.MjModel, contact_pairs: np.ndarray):
+        slide_q, slide_v, ball_q, ball_v, spin = [], [], [], [], []
+        for j in range(m.njnt):
+            qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+                slide_q.append(qa)
+                slide_v.append(va)
+            elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+                ball_q.append(range(qa, qa + 4))
+                ball_v.append(range(va, va + 3))
+                spin.append(va + 2)
+            else:  # pragma: no cover - the asset only has slides and balls
+                raise ValueError(f"unsupported joint type {m.jnt_type[j]}")
+        self.slide_q, self.slide_v = np.array(slide_q), np.array(slide_v)
+        self.ball_q, self.ball_v = np.array(ball_q), np.array(ball_v)
+        self.keep = np.setdiff1d(np.arange(m.nv), spin)
+        self.nv, self.nk = m.nv, len(self.keep)
+        # Structural sparsity of the stiffness: two dofs couple only if they move the same kinematic
+        # tree (a strut and, for base struts, its slider), trees that share a tendon, or trees whose geoms can collide. A greedy distance-2 colouring of the
+        # columns lets one forward-mode pass per colour recover the whole Jacobian (40 passes, not 92).
+        body = m.body_rootid[m.dof_bodyid[self.keep]]
+        coupled = np.eye(m.nbody, dtype=bool)
+        for t in range(m.ntendon):
+            adr, num = m.tendon_adr[t], m.tendon_num[t]
+            bodies = {int(m.body_rootid[m.site_bodyid[m.wrap_objid[w]]]) for w in range(adr, adr + num)
+                      if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_SITE}
+            for a in bodies:
+                for b in bodies:
+                    coupled[a, b] = True
+        for g1, g2 in contact_pairs:  # a contact couples the trees of two geoms that can collide
+            a, b = m.body_rootid[m.geom_bodyid[g1]], m.body_rootid[m.geom_bodyid[g2]]
+            coupled[a, b] = coupled[b, a] = True
+        self.pattern = coupled[np.ix_(body, body)]
+        self.color = colour_columns(self.pattern)
+        self.ncolor = int(self.color.max()) + 1
+        self.seeds = (self.color[:, None] == np.arange(self.ncolor)[None]).astype(np.float32)  # [nk, ncolor]
+
+
+
+def colour_columns(pattern: np.ndarray) -> np.ndarray:
+    """Greedy colouring so that no row has nonzeros in two columns of one colour."""
+    n = pattern.shape[1]
+    color = -np.ones(n, int)
+    for j in range(n):
+        rows = pattern[:, j]
+        used = {color[k] for k in range(j) if (pattern[rows, k]).any()}
+        c = 0
+        while c in used:
+            c += 1
+        color[j] = c
+    return color
+
+
+
+def inv_gauss_jordan(A: jax.Array) -> jax.Array:
+    """Inverse of A [n, n] by Gauss-Jordan elimination with partial pivoting, in plain JAX ops.
+
+    Used instead of ``jnp.linalg.inv`` where the LAPACK custom call is not usable: inside
+    ``shard_map`` over several forced host (CPU) devices it never returns (jax 0.10, 2 cores: the
+    devices' batched LAPACK kernels run at once and deadlock XLA's thread pool, see :func:`after`).
+    Singular input gives non-finite entries, like LAPACK.
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], axis=-1)
+
+    def step(k, M):
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
+        rk, rp = M[k], M[p]
+        M = M.at[k].set(rp).at[p].set(rk)
+        row = M[k] / M[k, k]
+        M = M - jnp.outer(M[:, k], row)
+        return M.at[k].set(row)
+
+    return jax.lax.fori_loop(0, n, step, M)[:, n:]
+
+
+def is_pd_elimination(A: jax.Array) -> jax.Array:
+    """Whether the symmetric A [n, n] is positive definite: all pivots of unpivoted elimination > 0.
+
+    Plain-JAX stand-in for a Cholesky (same criterion) where LAPACK is not usable (see above).
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+
+    def step(k, c):
+        M, ok = c
+        piv = M[k, k]
+        ok = ok & (piv > 0)
+        M = M - jnp.where((rows > k)[:, None], jnp.outer(M[:, k], M[k]) / piv, 0.0)
+        return M, ok
+
+    return jax.lax.fori_loop(0, n, step, (A, jnp.bool_(True)))[1]
+
+
+def after(x: jax.Array, dep: jax.Array) -> jax.Array:
+    """x, made data-dependent on dep (a zero added that XLA cannot fold: it tests dep for NaN).
+
+    Why: jaxlib's batched LAPACK kernels on CPU (LU for ``inv``, Cholesky) split their batch over
+    XLA's intra-op thread pool and block until the pieces are done, so two of them running at once
+    on a pool of two workers (the 2-core CI box) each wait for a worker the other holds, forever
+    (seen: a hung ``settle``, both workers in ``ParallelBatchMap`` of sgetrf and spotrf). XLA's CPU
+    runtime runs data-independent ops concurrently; this makes one wait for the other.
+    """
+    z = jnp.sum(dep.astype(x.dtype))
+    return x + jnp.where(jnp.isnan(z), z, jnp.zeros((), x.dtype))
+
+
+def exp_quat(w: jax.Array) -> jax.Array:
+    """Unit quaternion exp(w/2) for rotation vectors w: [..., 3]; exact derivatives at w = 0."""
+    t2 = jnp.sum(w * w, axis=-1, keepdims=True)  # theta^2
+    small = t2 < 1e-6
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
+    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)  # sin(t/2)/t
+    return jnp.concatenate([c, s * w], axis=-1)
+
+
+def integrate(layout: Layout, qpos: jax.Array, dx: jax.Array) -> jax.Array:
+    """qpos [nq] moved by a reduced tangent vector dx [nk] (m for slides, rad for balls): slides
+    additively, balls by a right-multiplied exponential map (``mj_integratePos``'s body-frame convention)."""
+    L = layout
+    v = jnp.zeros(L.nv, dx.dtype).at[L.keep].set(dx)
+    q = qpos.at[L.slide_q].add(v[L.slide_v])
+    quat = _quat_mul(qpos[L.ball_q], exp_quat(v[L.ball_v]))
+    return q.at[L.ball_q].set(quat)
+
+
+def broyden_inverse_update(H: jax.Array, dx: jax.Array, dr: jax.Array, mask: jax.Array) -> jax.Array:
+    """"Good" Broyden update of inverse Jacobians H [B, n, n] from steps dx [B, n] and residual changes
+    dr [B, n]: H + (dx - H dr)(dx^T H) / (dx^T H dr), so that the new H maps dr to dx (the secant
+    condition). Rows with ``mask`` [B] False, or a vanishing denominator, keep their H."""
+    Hdr = jnp.einsum("bij,bj->bi", H, dr)
+    den = jnp.einsum("bi,bi->b", dx, Hdr)
+    good = mask & (jnp.abs(den) > 1e-6 * jnp.linalg.norm(dx, axis=-1) * jnp.linalg.norm(Hdr, axis=-1))
+    upd = (dx - Hdr)[:, :, None] * jnp.einsum("bi,bij->bj", dx, H)[:, None, :]
+    return jnp.where(good[:, None, None], H + upd / jnp.where(good, den, 1.0)[:, None, None], H)
