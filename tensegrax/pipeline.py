@@ -35,6 +35,7 @@ import numpy as np
 from . import acquisition as acq
 from . import active, evaluate, train, vae
 from .data import read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
+from .protocols import TraceableRobot
 from .presets import PRESETS, Preset, _int_at_least, get_preset
 
 __all__ = ["PRESETS", "Preset", "get_preset", "collect", "config_diff", "round_log", "run_active_learning"]
@@ -234,14 +235,11 @@ def _calibrated(out: pathlib.Path, P: Preset, state: active.ALState, phases: _Ph
 def _round_runner(robot, P: Preset, ac, state, traced: bool | None):
     """(run_round(state) -> (state, metrics, timing), mode, state placed for it): one compiled ``al_step`` with
     a traceable robot's settle inside, else :class:`~tensegrax.active.HostRound`."""
-    fn = getattr(robot, "traceable", None) if traced is not False else None
-    if fn is None:
+    if traced is False or not isinstance(robot, TraceableRobot):
         host = active.HostRound(P.vae, P.train, ac, P.al)
         return (lambda s: host(s, robot)), "host", state
-    step_fn = jax.jit(active.make_al_step(P.vae, P.train, ac, P.al, fn))
-    place = getattr(getattr(robot, "settler", None), "replicate", None)
-    if place is not None:  # inputs sharded like the round's outputs: one compile for all rounds
-        state = place(state)
+    step_fn = jax.jit(active.make_al_step(P.vae, P.train, ac, P.al, robot.measure_fn()))
+    state = robot.replicate(state)  # inputs sharded like the round's outputs: one compile for all rounds
 
     def run_round(s):
         t0 = time.perf_counter()
@@ -264,8 +262,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
     this call's rounds ran, None if it ran none (a resume after the last round).
 
-    robot: a :class:`~tensegrax.robot.Robot` (``bounds``, ``measure``); if it offers ``traceable``
-    (the MJX simulator) and ``traced`` is not False, rounds run as one compiled ``al_step`` with
+    robot: a :class:`~tensegrax.protocols.Robot` (``bounds``, ``measure``); if it is a
+    :class:`~tensegrax.protocols.TraceableRobot` (the MJX simulator) and ``traced`` is not False, rounds run as one compiled ``al_step`` with
     the settle inside, else as :class:`~tensegrax.active.HostRound`.
     """
     from tqdm import tqdm

@@ -6,13 +6,13 @@ pairs ``8k + 2i`` / ``8k + 2i + 1`` are the two cylinders leaving bottom node ``
 """
 from __future__ import annotations
 
-import dataclasses
-from typing import Protocol
-
 import numpy as np
 
 from . import geometry as geo
+from .protocols import Measurement, Robot, TraceableRobot
 from .sim.common import Equilibrium
+
+__all__ = ["Measurement", "Robot", "TraceableRobot", "SimRobot", "paper_bounds", "sample_uniform"]
 
 
 def paper_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -31,25 +31,9 @@ def sample_uniform(rng: np.random.Generator, n: int, bounds=None) -> np.ndarray:
     return rng.uniform(lo, hi, size=(n, lo.shape[0]))
 
 
-@dataclasses.dataclass(frozen=True)
-class Measurement:
-    """y: [N, 3] m (NaN where not settled); settled: [N] bool; info: backend details."""
-
-    y: np.ndarray
-    settled: np.ndarray
-    info: dict
-
-
-class Robot(Protocol):
-    """What the learning pipeline needs of a robot, simulated or real."""
-
-    bounds: tuple[np.ndarray, np.ndarray]
-
-    def measure(self, u: np.ndarray) -> Measurement: ...
-
-
 class SimRobot:
-    """The simulated tower behind the :class:`Robot` interface.
+    """The simulated tower behind the :class:`~tensegrax.protocols.Robot` interface; with the MJX backend a
+    :class:`~tensegrax.protocols.TraceableRobot` too (``measure_fn``, ``replicate``: the settler's).
 
     Args:
       backend: "mujoco" (C MuJoCo, CPU threads), "mjx" (JAX, sharded over devices) or "auto".
@@ -60,12 +44,8 @@ class SimRobot:
 
         self.settler = make_settler(backend, **kw)
         self.bounds = paper_bounds()
-
-    @property
-    def traceable(self):
-        """``f(u) -> (y, settled)`` traceable by JAX (MJX backend), else None (measure on the host)."""
-        fn = getattr(self.settler, "measure_fn", None)
-        return fn() if fn is not None else None
+        if hasattr(self.settler, "measure_fn"):  # MJX: traceable, so active learning compiles the round whole
+            self.measure_fn, self.replicate = self.settler.measure_fn, self.settler.replicate
 
     def settle(self, u: np.ndarray, clip: bool = False) -> Equilibrium:
         return self.settler.settle(u, clip=clip)

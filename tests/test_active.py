@@ -353,3 +353,31 @@ def test_a_damaged_newest_round_checkpoint_resumes_from_the_one_before(tmp_path,
     assert s["rounds"] == 3 and s["rounds_run"] == 1
     assert train.complete_steps(ck)[-1] == 3 and (ck / "3.unreadable").is_dir() and (ck / "4.unreadable").is_dir()
     assert [json.loads(x)["round"] for x in (tmp_path / "rounds.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
+class TracedToy(ToyRobot):
+    """The toy arm as a TraceableRobot: its forward kinematics traced into the round."""
+
+    def measure_fn(self):
+        return toy_fn
+
+    def replicate(self, tree):
+        return tree
+
+
+def test_rounds_are_compiled_whole_for_a_traceable_robot_only(tmp_path):
+    """run_active_learning picks the round by protocol: traced for a TraceableRobot (unless traced=False), on
+    the host for a Robot; both keep every replaced row."""
+    from tensegrax.protocols import Robot, TraceableRobot
+
+    assert isinstance(TracedToy(), TraceableRobot) and isinstance(ToyRobot(), Robot)
+    assert not isinstance(ToyRobot(), TraceableRobot)
+    p = pipeline.Preset(name="toy", n_initial=300, initial_epochs=2, max_rounds=1, adopt_total=10**9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    modes = {}
+    for name, robot, traced in (("traced", TracedToy(), None), ("host", TracedToy(), False), ("plain", ToyRobot(), None)):
+        s = pipeline.run_active_learning(tmp_path / name, p, robot, seed=3, robot_name="toy", progress=False,
+                                         traced=traced)
+        modes[name] = s["mode"]
+        assert len(np.load(tmp_path / name / "replaced.npz")["u"]) == s["adopted"] > 0
+    assert modes == {"traced": "traced", "host": "host", "plain": "host"}
