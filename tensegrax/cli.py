@@ -75,8 +75,6 @@ def _collect_args(a) -> None:
 
 
 def _collect(a) -> int:
-    from tqdm import tqdm
-
     from . import data, robot
     from .sim import make_settler, resolve_backend
 
@@ -90,29 +88,15 @@ def _collect(a) -> int:
               "sampling": "uniform, paper layer ranges", "chunk": a.chunk}
     mh = assets.model_hash(xml)
     partial = a.out + ".partial.npz"
-    done = 0
-    parts = {k: [] for k in ("y", "nodes", "converged", "residual")}
-    if os.path.exists(partial):
-        prev = data.load_dataset(partial)
-        if prev["config"] == config and prev["model_hash"] == mh and np.array_equal(prev["u"], u[: len(prev["u"])]):
-            done = len(prev["u"])
-            for k in parts:
-                parts[k].append(prev[k])
-            print(f"resuming from {partial}: {done}/{a.n} done", file=sys.stderr)
     t0 = time.time()
-    with tqdm(total=a.n, initial=done, unit="eq", desc="settle", disable=a.quiet) as bar:
-        while done < a.n:
-            sl = slice(done, min(done + a.chunk, a.n))
-            eq = settler.settle(u[sl])
-            parts["y"].append(np.where(eq.converged[:, None], eq.tip, np.nan))
-            parts["nodes"].append(eq.nodes)
-            parts["converged"].append(eq.converged)
-            parts["residual"].append(eq.residual)
-            done = sl.stop
-            cat = {k: np.concatenate(v) for k, v in parts.items()}
-            data.save_dataset(partial, u[:done], config=config, model_hash=mh, **cat)
-            bar.update(sl.stop - sl.start)
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
+
+    def settle(uc):
+        eq = settler.settle(uc)
+        return {"y": np.where(eq.converged[:, None], eq.tip, np.nan), "nodes": eq.nodes, "converged": eq.converged,
+                "residual": eq.residual}
+
+    cat = data.measure_resumable(settle, u, partial, a.chunk, meta={**config, "model_hash": mh},
+                                 progress=not a.quiet, desc="settle", unit="eq")
     data.save_dataset(a.out, u, config=config, model_hash=mh, **cat)
     os.unlink(partial)
     conv = cat["converged"].mean()

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import sys
 import tempfile
 
 import numpy as np
@@ -179,3 +180,35 @@ def measured(out) -> tuple[np.ndarray, np.ndarray, int]:
     rows = read_jsonl(out / "rounds.jsonl")
     missing = int(ok0.sum()) + (rows[-1]["adopted"] if rows else 0) - len(first)
     return u[first], y[first], missing
+
+
+def measure_resumable(fn, u: np.ndarray, partial, chunk: int = 64, meta: dict | None = None, progress: bool = True,
+                      desc: str = "measure", unit: str = "pt") -> dict:
+    """Measure u [N, n] in chunks through ``fn(u_chunk) -> {name: array [k, ...]}``; returns the fields for all N.
+
+    After every chunk ``partial`` (npz: u measured so far, the fields, ``meta`` as JSON) is rewritten
+    atomically, so a kill loses at most the chunk in flight; a rerun with the same u and ``meta`` resumes
+    after the last saved chunk (another u or meta starts over). The caller writes its result and removes
+    ``partial``. The one resumable loop behind ``tensegrax collect``, D_0 and the reference set.
+    """
+    from tqdm import tqdm
+
+    partial, tag = pathlib.Path(partial), json.dumps(meta, sort_keys=True, default=str)
+    parts, done = {}, 0
+    if partial.exists():
+        with np.load(partial) as d:
+            prev = {k: d[k] for k in d.files}
+        if str(prev.pop("meta", "")) == tag and np.array_equal(prev["u"], u[: len(prev["u"])]):
+            done = len(prev.pop("u"))
+            parts = {k: [v] for k, v in prev.items()}
+            if progress:
+                print(f"resuming from {partial}: {done}/{len(u)} done", file=sys.stderr)
+    with tqdm(total=len(u), initial=done, unit=unit, desc=desc, disable=not progress) as bar:
+        while done < len(u):
+            sl = slice(done, min(done + chunk, len(u)))
+            for k, v in fn(u[sl]).items():
+                parts.setdefault(k, []).append(np.asarray(v))
+            done = sl.stop
+            save_npz_atomic(partial, u=u[:done], meta=np.array(tag), **{k: np.concatenate(v) for k, v in parts.items()})
+            bar.update(sl.stop - sl.start)
+    return {k: np.concatenate(v) for k, v in parts.items()}

@@ -34,7 +34,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, evaluate, train, vae
-from .data import read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
+from .data import measure_resumable, read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
 from .protocols import TraceableRobot
 from .presets import PRESETS, Preset, _int_at_least, get_preset
 
@@ -45,33 +45,22 @@ __all__ = ["PRESETS", "Preset", "get_preset", "collect", "config_diff", "round_l
 def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0") -> dict:
     """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
 
-    Every chunk is appended to ``<path>.partial.npz`` as it arrives; a rerun with the same u picks up
-    where it stopped; the finished set goes to ``path`` atomically.
+    Every chunk goes to ``<path>.partial.npz`` as it arrives (:func:`data.measure_resumable`); a rerun with
+    the same u picks up where it stopped; the finished set goes to ``path`` atomically.
     """
-    from tqdm import tqdm
-
     path = pathlib.Path(path)
     if path.exists():
         d = dict(np.load(path))
         if not np.array_equal(d["u"], u):
             raise ValueError(f"{path} holds other inputs than this run's; use a fresh output folder")
         return d
+
+    def measure(uc):
+        m = robot.measure(uc)
+        return {"y": np.asarray(m.y, float), "settled": np.asarray(m.settled, bool)}
+
     partial = path.with_suffix(".partial.npz")
-    ys, ok, done = [], [], 0
-    if partial.exists():
-        d = dict(np.load(partial))
-        if np.array_equal(d["u"], u[: len(d["u"])]):
-            ys, ok, done = [d["y"]], [d["settled"]], len(d["u"])
-    with tqdm(total=len(u), initial=done, unit="pt", desc=desc, disable=not progress) as bar:
-        while done < len(u):
-            sl = slice(done, min(done + chunk, len(u)))
-            m = robot.measure(u[sl])
-            ys.append(np.asarray(m.y, float))
-            ok.append(np.asarray(m.settled, bool))
-            done = sl.stop
-            save_npz_atomic(partial, u=u[:done], y=np.concatenate(ys), settled=np.concatenate(ok))
-            bar.update(sl.stop - sl.start)
-    d = {"u": u, "y": np.concatenate(ys), "settled": np.concatenate(ok)}
+    d = {"u": u, **measure_resumable(measure, u, partial, chunk, progress=progress, desc=desc)}
     save_npz_atomic(path, **d)
     partial.unlink()
     return d

@@ -208,15 +208,16 @@ def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epo
 
 
 def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: int, chunk: int = 50,
-              _cache: dict = {}) -> list:  # noqa: B006 - compiled-function cache
+              y_norm=None, _cache: dict = {}) -> list:  # noqa: B006 - compiled-function cache
     """K fresh models, one a key of ``keys``, trained together in one vmapped run on the same data: a model is
     the one :func:`fit_from_scratch` gives with its key (the same initialisation, minibatch orders and draws),
     up to the float rounding of batched matrix products. On a GPU, at the paper's batch of 100, K models take
-    little more time than one. Returns [(params, per-epoch metrics)] in the keys' order."""
+    little more time than one. ``y_norm``: the tips whose mean and spread normalise y (default ``y``).
+    Returns [(params, per-epoch metrics)] in the keys' order."""
     inits, kts = [], []
     for key in keys:
         kinit, kt = jax.random.split(key)
-        inits.append(vae.init(cfg, kinit, bounds, y))
+        inits.append(vae.init(cfg, kinit, bounds, y if y_norm is None else y_norm))
         kts.append(kt)
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
     params, kts = stack(inits), jnp.stack(kts)
