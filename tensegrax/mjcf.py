@@ -67,6 +67,70 @@ def node_mass(p: geo.TowerParams, topo: geo.Topology) -> np.ndarray:
     return m
 
 
+def _strut(w, s: int, a: int, b: int, p: geo.TowerParams, sim: SimParams, x: np.ndarray, mnode: np.ndarray) -> None:
+    """The body of strut s (nodes a -> b): a base strut on its radial slider with a ball joint at the lower end,
+    an upper strut free (3 slides and a ball); capsule, end sites and inertia."""
+    L = p.strut_lengths[s // 4]
+    d = x[b] - x[a]
+    q = _quat_z_to(d)
+    m_strut = p.strut_mass[s // 4]
+    rgba = ".8 .1 .1 1" if (s // 4) % 2 == 0 else ".1 .3 .8 1"
+    if s < 4:  # base strut: radial slider + ball joint at the lower end
+        r = x[a, :2] / np.linalg.norm(x[a, :2])
+        w(f'    <body name="slider{s}" pos="{_fmt(x[a])}">')
+        w(f'      <joint name="slide{s}" type="slide" axis="{_fmt([r[0], r[1], 0.0])}" damping="{sim.damping_slider:g}"/>')
+        w(f'      <geom name="carriage{s}" type="box" size="0.02 0.02 0.01" mass="{p.slider_mass:g}" rgba=".5 .5 .5 1"/>')
+        w(f'      <body name="strut{s:02d}" quat="{_fmt(q)}">')
+        w(f'        <joint name="ball{s:02d}" type="ball" damping="{sim.damping_rotation:g}"/>')
+        z0, z1, ind = 0.0, L, "        "
+    else:
+        w(f'    <body name="strut{s:02d}" pos="{_fmt(0.5 * (x[a] + x[b]))}" quat="{_fmt(q)}">')
+        for ax, name in ((("1 0 0"), "x"), (("0 1 0"), "y"), (("0 0 1"), "z")):
+            w(f'      <joint name="s{s:02d}{name}" type="slide" axis="{ax}" damping="{sim.damping_translation:g}"/>')
+        w(f'      <joint name="ball{s:02d}" type="ball" damping="{sim.damping_rotation:g}"/>')
+        z0, z1, ind = -L / 2, L / 2, "      "
+    # inertia: capsule + point masses at both ends; spin inertia floored (a zero-stiffness mode)
+    me = (mnode[a], mnode[b])
+    mt = m_strut + me[0] + me[1]
+    com = (m_strut * (z0 + z1) / 2 + me[0] * z0 + me[1] * z1) / mt
+    It = m_strut * L**2 / 12 + m_strut * ((z0 + z1) / 2 - com) ** 2 + me[0] * (z0 - com) ** 2 + me[1] * (z1 - com) ** 2
+    w(f'{ind}<inertial pos="0 0 {_num(com)}" mass="{_num(mt)}" diaginertia="{_num(It)} {_num(It)} {sim.spin_inertia:g}"/>')
+    w(f'{ind}<geom name="g{s:02d}" type="capsule" fromto="0 0 {_num(z0)} 0 0 {_num(z1)}" size="{p.strut_radius:g}" rgba="{rgba}"/>')
+    w(f'{ind}<site name="n{a:02d}" pos="0 0 {_num(z0)}" size="0.008"/>')
+    w(f'{ind}<site name="n{b:02d}" pos="0 0 {_num(z1)}" size="0.008"/>')
+    if s < 4:
+        w("      </body>")
+        w("    </body>")
+    else:
+        w("    </body>")
+
+
+def _tendons_and_actuators(w, p: geo.TowerParams, topo: geo.Topology, ff: geo.FormFound) -> None:
+    """The 40 cylinders (limited to the stroke) and the cables as spatial tendons, and the cylinders' pressure
+    actuators."""
+    w("  <tendon>")
+    half = p.stroke / 2
+    for c, (a, b) in enumerate(topo.cylinders):
+        L = ff.cylinder_length[c]
+        w(f'    <spatial name="cyl{c:02d}" limited="true" range="{_num(L - half)} {_num(L + half)}" '
+          f'stiffness="{p.cylinder_stiffness:g}" springlength="{_num(L)}" width="0.006" rgba=".9 .7 .1 1">')
+        w(f'      <site site="n{a:02d}"/><site site="n{b:02d}"/>')
+        w("    </spatial>")
+    for c, (a, b) in enumerate(topo.cables):
+        w(f'    <spatial name="cab{c:02d}" stiffness="{_num(ff.cable_stiffness[c])}" '
+          f'springlength="0 {_num(ff.cable_rest_length[c])}" width="0.002">')
+        w(f'      <site site="n{a:02d}"/><site site="n{b:02d}"/>')
+        w("    </spatial>")
+    w("  </tendon>")
+    w("  <actuator>")
+    lo, hi = p.actuator_range
+    area = np.repeat(p.bore_area, 8)
+    for c in range(geo.N_CYL):
+        w(f'    <general name="p{c:02d}" tendon="cyl{c:02d}" ctrlrange="{lo:g} {hi:g}" '
+          f'gainprm="{_num(-area[c] * 1e6)}" biastype="none"/>')
+    w("  </actuator>")
+
+
 def build_mjcf(p: geo.TowerParams | None = None, sim: SimParams | None = None,
                topo: geo.Topology | None = None, ff: geo.FormFound | None = None) -> str:
     """Return the MJCF text of the tower."""
@@ -76,7 +140,6 @@ def build_mjcf(p: geo.TowerParams | None = None, sim: SimParams | None = None,
     ff = ff or geo.form_find(p, topo)
     x = ff.nodes
     mnode = node_mass(p, topo)
-    area = np.repeat(p.bore_area, 8)
     ctrl0 = np.repeat(p.nominal_pressure, 8)
     out = []
     w = out.append
@@ -94,39 +157,7 @@ def build_mjcf(p: geo.TowerParams | None = None, sim: SimParams | None = None,
     w('    <light pos="0 -1.5 3" dir="0 0.5 -1"/>')
     w('    <geom name="floor" type="plane" size="1 1 0.01" rgba=".8 .8 .8 1"/>')
     for s, (a, b) in enumerate(topo.struts):
-        L = p.strut_lengths[s // 4]
-        d = x[b] - x[a]
-        q = _quat_z_to(d)
-        m_strut = p.strut_mass[s // 4]
-        rgba = ".8 .1 .1 1" if (s // 4) % 2 == 0 else ".1 .3 .8 1"
-        if s < 4:  # base strut: radial slider + ball joint at the lower end
-            r = x[a, :2] / np.linalg.norm(x[a, :2])
-            w(f'    <body name="slider{s}" pos="{_fmt(x[a])}">')
-            w(f'      <joint name="slide{s}" type="slide" axis="{_fmt([r[0], r[1], 0.0])}" damping="{sim.damping_slider:g}"/>')
-            w(f'      <geom name="carriage{s}" type="box" size="0.02 0.02 0.01" mass="{p.slider_mass:g}" rgba=".5 .5 .5 1"/>')
-            w(f'      <body name="strut{s:02d}" quat="{_fmt(q)}">')
-            w(f'        <joint name="ball{s:02d}" type="ball" damping="{sim.damping_rotation:g}"/>')
-            z0, z1, ind = 0.0, L, "        "
-        else:
-            w(f'    <body name="strut{s:02d}" pos="{_fmt(0.5 * (x[a] + x[b]))}" quat="{_fmt(q)}">')
-            for ax, name in ((("1 0 0"), "x"), (("0 1 0"), "y"), (("0 0 1"), "z")):
-                w(f'      <joint name="s{s:02d}{name}" type="slide" axis="{ax}" damping="{sim.damping_translation:g}"/>')
-            w(f'      <joint name="ball{s:02d}" type="ball" damping="{sim.damping_rotation:g}"/>')
-            z0, z1, ind = -L / 2, L / 2, "      "
-        # inertia: capsule + point masses at both ends; spin inertia floored (a zero-stiffness mode)
-        me = (mnode[a], mnode[b])
-        mt = m_strut + me[0] + me[1]
-        com = (m_strut * (z0 + z1) / 2 + me[0] * z0 + me[1] * z1) / mt
-        It = m_strut * L**2 / 12 + m_strut * ((z0 + z1) / 2 - com) ** 2 + me[0] * (z0 - com) ** 2 + me[1] * (z1 - com) ** 2
-        w(f'{ind}<inertial pos="0 0 {_num(com)}" mass="{_num(mt)}" diaginertia="{_num(It)} {_num(It)} {sim.spin_inertia:g}"/>')
-        w(f'{ind}<geom name="g{s:02d}" type="capsule" fromto="0 0 {_num(z0)} 0 0 {_num(z1)}" size="{p.strut_radius:g}" rgba="{rgba}"/>')
-        w(f'{ind}<site name="n{a:02d}" pos="0 0 {_num(z0)}" size="0.008"/>')
-        w(f'{ind}<site name="n{b:02d}" pos="0 0 {_num(z1)}" size="0.008"/>')
-        if s < 4:
-            w("      </body>")
-            w("    </body>")
-        else:
-            w("    </body>")
+        _strut(w, s, a, b, p, sim, x, mnode)
     w("  </worldbody>")
     if sim.strut_contact:
         w("  <contact>")
@@ -134,26 +165,7 @@ def build_mjcf(p: geo.TowerParams | None = None, sim: SimParams | None = None,
             w(f'    <pair geom1="g{a:02d}" geom2="g{b:02d}" condim="1" solref="{sim.contact_timeconst:g} 1" '
               'solimp="0.95 0.99 0.001"/>')
         w("  </contact>")
-    w("  <tendon>")
-    half = p.stroke / 2
-    for c, (a, b) in enumerate(topo.cylinders):
-        L = ff.cylinder_length[c]
-        w(f'    <spatial name="cyl{c:02d}" limited="true" range="{_num(L - half)} {_num(L + half)}" '
-          f'stiffness="{p.cylinder_stiffness:g}" springlength="{_num(L)}" width="0.006" rgba=".9 .7 .1 1">')
-        w(f'      <site site="n{a:02d}"/><site site="n{b:02d}"/>')
-        w("    </spatial>")
-    for c, (a, b) in enumerate(topo.cables):
-        w(f'    <spatial name="cab{c:02d}" stiffness="{_num(ff.cable_stiffness[c])}" '
-          f'springlength="0 {_num(ff.cable_rest_length[c])}" width="0.002">')
-        w(f'      <site site="n{a:02d}"/><site site="n{b:02d}"/>')
-        w("    </spatial>")
-    w("  </tendon>")
-    w("  <actuator>")
-    lo, hi = p.actuator_range
-    for c in range(geo.N_CYL):
-        w(f'    <general name="p{c:02d}" tendon="cyl{c:02d}" ctrlrange="{lo:g} {hi:g}" '
-          f'gainprm="{_num(-area[c] * 1e6)}" biastype="none"/>')
-    w("  </actuator>")
+    _tendons_and_actuators(w, p, topo, ff)
     w("  <keyframe>")
     w(f'    <key name="reference" ctrl="{_fmt(ctrl0)}"/>')
     w("  </keyframe>")

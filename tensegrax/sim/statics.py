@@ -82,7 +82,16 @@ class ClosedFormStatics:
                  dtype=jnp.float32):
         self.integrate, self.nk = integrate, int(nk)
         self.dtype = dtype  # float64 tables need jax.enable_x64 while they are built and used
-        J = mujoco.mjtJoint
+        contact_on = self._check_supported(m, contact_pairs)
+        struts = self._chains(m)
+        body_to_strut = {b: i for i, b in enumerate(struts)}
+        self._tendons(m, body_to_strut)
+        self._actuators(m)
+        self._contacts(m, np.zeros((0, 2), int) if not contact_on else np.asarray(contact_pairs, int), body_to_strut)
+
+    @staticmethod
+    def _check_supported(m: mujoco.MjModel, contact_pairs) -> bool:
+        """Refuse a model the closed form does not describe; whether it has contact."""
         dis = mujoco.mjtDisableBit
         contact_on = assets.has_contact(m)
         if contact_on and contact_pairs is None:
@@ -97,6 +106,11 @@ class ClosedFormStatics:
                              "constraints are not modelled")
         if np.any(m.jnt_pos):
             raise ValueError("closed-form statics: joints must sit at their body's origin")
+        return contact_on
+
+    def _chains(self, m: mujoco.MjModel) -> list:
+        """Each strut's kinematic chain ([slider carriage] -> slides -> ball), masses and gravity; the strut bodies."""
+        J = mujoco.mjtJoint
         # one chain per strut: [slider (1 slide)] -> strut (3 slides + ball | ball)
         struts = [b for b in range(1, m.nbody) if m.body_jntnum[b] and
                   m.jnt_type[m.body_jntadr[b] + m.body_jntnum[b] - 1] == J.mjJNT_BALL]
@@ -141,8 +155,10 @@ class ClosedFormStatics:
         self.car_mass = jnp.asarray(np.array(car_mass, float), self.dtype)
         self.car_ipos = jnp.asarray(np.array(car_ipos, float).reshape(-1, 3), self.dtype)
         self.gravity = jnp.asarray(m.opt.gravity, self.dtype)
-        # tendons: two sites each, on struts
-        body_to_strut = {b: i for i, b in enumerate(struts)}
+        return struts
+
+    def _tendons(self, m: mujoco.MjModel, body_to_strut: dict) -> None:
+        """Cables and cylinders: straight two-site tendons between struts, their springs and end stops."""
         ends = []
         for t in range(m.ntendon):
             adr, num = m.tendon_adr[t], m.tendon_num[t]
@@ -174,7 +190,9 @@ class ClosedFormStatics:
         self.range = jnp.asarray(m.tendon_range, self.dtype)
         self.limited = jnp.asarray(lim)
         self.invweight = jnp.asarray(m.tendon_invweight0, self.dtype)
-        # actuators on tendons: force = gain * clip(ctrl)
+
+    def _actuators(self, m: mujoco.MjModel) -> None:
+        """The cylinders' pulls: plain gains on tendons, force = gain * clip(ctrl)."""
         if np.any(m.actuator_trntype != mujoco.mjtTrn.mjTRN_TENDON) or np.any(m.actuator_dyntype) \
                 or np.any(m.actuator_gaintype) or np.any(m.actuator_biastype) or np.any(m.actuator_forcelimited):
             raise ValueError("closed-form statics: actuators must be plain gains on tendons")
@@ -184,7 +202,6 @@ class ClosedFormStatics:
         self.ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], self.dtype)
         self.ctrl_limited = jnp.asarray(m.actuator_ctrllimited.astype(bool))
         self.ctrl_mid = 0.5 * (self.ctrl_lo + self.ctrl_hi)
-        self._contacts(m, np.zeros((0, 2), int) if not contact_on else np.asarray(contact_pairs, int), body_to_strut)
 
     def _contacts(self, m: mujoco.MjModel, pairs: np.ndarray, body_to_strut: dict):
         """Tables of the frictionless capsule-capsule contacts of geom pairs [C, 2]."""
