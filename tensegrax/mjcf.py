@@ -18,6 +18,7 @@ import dataclasses
 import numpy as np
 
 from . import geometry as geo
+from .formfind import FormFound, form_find
 
 #: Settling parameters written into the model (chosen by measurement, see BENCHMARKS.md).
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +106,7 @@ def _strut(w, s: int, a: int, b: int, p: geo.TowerParams, sim: SimParams, x: np.
         w("    </body>")
 
 
-def _tendons_and_actuators(w, p: geo.TowerParams, topo: geo.Topology, ff: geo.FormFound) -> None:
+def _tendons_and_actuators(w, p: geo.TowerParams, topo: geo.Topology, ff: FormFound) -> None:
     """The 40 cylinders (limited to the stroke) and the cables as spatial tendons, and the cylinders' pressure
     actuators."""
     w("  <tendon>")
@@ -132,12 +133,12 @@ def _tendons_and_actuators(w, p: geo.TowerParams, topo: geo.Topology, ff: geo.Fo
 
 
 def build_mjcf(p: geo.TowerParams | None = None, sim: SimParams | None = None,
-               topo: geo.Topology | None = None, ff: geo.FormFound | None = None) -> str:
+               topo: geo.Topology | None = None, ff: FormFound | None = None) -> str:
     """Return the MJCF text of the tower."""
     p = p or geo.TowerParams()
     sim = sim or SimParams()
     topo = topo or geo.build_topology()
-    ff = ff or geo.form_find(p, topo)
+    ff = ff or form_find(p, topo)
     x = ff.nodes
     mnode = node_mass(p, topo)
     ctrl0 = np.repeat(p.nominal_pressure, 8)

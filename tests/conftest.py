@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from tensegrax import formfind
 from tensegrax import geometry as geo
 from tensegrax import robot
 from tensegrax.sim.mujoco_c import MujocoSettler
@@ -19,7 +20,7 @@ def topo():
 
 @pytest.fixture(scope="session")
 def formfound(params, topo):
-    return geo.form_find(params, topo)
+    return formfind.form_find(params, topo)
 
 
 @pytest.fixture(scope="session")

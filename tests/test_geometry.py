@@ -1,5 +1,6 @@
 import numpy as np
 
+from tensegrax import formfind
 from tensegrax import geometry as geo
 
 
@@ -23,7 +24,7 @@ def test_form_finding_is_an_exact_equilibrium(params, topo, formfound):
     assert ff.cable_tension.min() >= params.min_cable_tension * 0.99
     assert ff.strut_compression.min() > 0
     # recompute the net force independently of the solver
-    pr = geo._Problem(params, topo)
+    pr = formfind._Problem(params, topo)
     f = pr.net_force(ff.nodes, ff.cable_tension, ff.strut_compression)
     radial = np.sum(f[:4] * pr.base_dir, axis=1)
     assert np.abs(f[4:]).max() < 1e-8 and np.abs(radial).max() < 1e-8
@@ -31,15 +32,15 @@ def test_form_finding_is_an_exact_equilibrium(params, topo, formfound):
 
 
 def test_analytic_jacobian_matches_finite_differences(params, topo):
-    pr = geo._Problem(params, topo)
+    pr = formfind._Problem(params, topo)
     rng = np.random.default_rng(0)
     v = pr.pack(pr.target + 0.01 * rng.normal(size=(40, 3)), rng.uniform(10, 50, 40), rng.uniform(50, 100, 20))
-    np.testing.assert_allclose(pr.hard_jac(v), geo._jac(pr.hard, v), atol=1e-5)
-    np.testing.assert_allclose(pr.soft_jac(v), geo._jac(pr.soft, v), atol=1e-5)
+    np.testing.assert_allclose(pr.hard_jac(v), formfind._jac(pr.hard, v), atol=1e-5)
+    np.testing.assert_allclose(pr.soft_jac(v), formfind._jac(pr.soft, v), atol=1e-5)
 
 
 def test_reference_is_prestress_stable(params, topo, formfound):
-    ev = geo.tangent_stiffness(params, topo, formfound)
+    ev = formfind.tangent_stiffness(params, topo, formfound)
     assert ev[0] > 0.1, ev[:4]
 
 
@@ -48,7 +49,7 @@ def test_pure_constant_force_cylinders_would_sway(params, topo, formfound):
     import dataclasses
 
     p0 = dataclasses.replace(params, cylinder_stiffness=0.0)
-    assert geo.tangent_stiffness(p0, topo, formfound)[0] < 0
+    assert formfind.tangent_stiffness(p0, topo, formfound)[0] < 0
 
 
 def test_mass_budget(params):
