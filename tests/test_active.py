@@ -365,13 +365,22 @@ class TracedToy(ToyRobot):
         return tree
 
 
-def test_rounds_are_compiled_whole_for_a_traceable_robot_only(tmp_path):
-    """run_active_learning picks the round by protocol: traced for a TraceableRobot (unless traced=False), on
-    the host for a Robot; both keep every replaced row."""
+def test_the_round_runner_follows_the_robot_protocol(state0):
+    """A TraceableRobot's rounds are compiled whole (unless traced=False), a plain Robot's run on the host."""
     from tensegrax.protocols import Robot, TraceableRobot
 
     assert isinstance(TracedToy(), TraceableRobot) and isinstance(ToyRobot(), Robot)
     assert not isinstance(ToyRobot(), TraceableRobot)
+    p = pipeline.Preset(name="toy", n_initial=300, initial_epochs=2, max_rounds=1, adopt_total=10**9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    modes = [pipeline._round_runner(robot, p, AC, state0, traced)[1]
+             for robot, traced in ((TracedToy(), None), (TracedToy(), False), (ToyRobot(), None), (ToyRobot(), True))]
+    assert modes == ["traced", "host", "host", "host"]
+
+
+@pytest.mark.slow
+def test_rounds_are_compiled_whole_for_a_traceable_robot_only(tmp_path):
+    """The same through run_active_learning, one round each; both runners keep every replaced row."""
     p = pipeline.Preset(name="toy", n_initial=300, initial_epochs=2, max_rounds=1, adopt_total=10**9,
                         vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
     modes = {}
