@@ -38,6 +38,15 @@ def _data(al: pathlib.Path) -> dict:
     return {"D0": (d0["u"][ok], d0["y"][ok]), "DT": (dT["u"], dT["y"]), "all": (u_all, y_all), "missing": missing}
 
 
+def _tips_by_ring(sets: dict, edges) -> dict:
+    """Training tips a ring of D_0, D_T, all measured, and of D_0's rows that Algorithm 1 replaced."""
+    r = {k: evaluate.radial(sets[k][1]) for k in ("D0", "DT", "all")}
+    in_dt = {row.tobytes() for row in sets["DT"][0].astype(np.float32)}
+    gone = np.array([row.tobytes() not in in_dt for row in sets["D0"][0].astype(np.float32)])
+    r["D0_replaced"] = r["D0"][gone]
+    return {k: [int(np.sum((v >= lo) & (v < hi))) for lo, hi in edges] for k, v in r.items()}
+
+
 def _variant(name: str, P: presets.Preset):
     """(data key, VAEConfig, epochs, y normalised by D_0) of a variant name such as ``all+wide``."""
     data, *opts = name.split("+")
@@ -86,7 +95,8 @@ def main():
     out, rows = pathlib.Path(a.out), []
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {**run_meta(), "run": str(run), "preset": a.preset, "rings": rings[0].round(4).tolist(),
-            "all_measured_missing": sets["missing"]}
+            "all_measured_missing": sets["missing"], "tips_by_ring": _tips_by_ring(sets, rings[0])}
+    print("training tips by ring:", json.dumps(meta["tips_by_ring"]))
     print(f"{'variant':<18} {'n':>6} {'train s':>7} {'centre':>7} {'periph z':>8}  ring errors [mm] (mean over seeds)")
     for name in a.variants.split(","):
         data, cfg, epochs, ynorm = _variant(name, P)
