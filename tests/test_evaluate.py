@@ -224,6 +224,9 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert len(rep["u"]) == rows[-1]["adopted"] and res["all_measured_missing"] == 0
     assert res["models"]["all"]["n_train"] == int(d0["settled"].sum()) + rows[-1]["adopted"] > 300
     assert "the all-measured model trains on D0 and every adopted point" in (out / "report.md").read_text()
+    from tensegrax import ik
+    _, _, u_all = ik.load_model(out, "all")  # `tensegrax ik --which all`: that model, its z* prior on all its data
+    assert len(u_all) == res["models"]["all"]["n_train"]
     assert res["model_seeds"] == 2
     for m in ("random", "active"):  # seed 0 is the main table's model; seed 1 another model on the same data
         over = res["models"][m]["over_seeds"]

@@ -191,6 +191,7 @@ def test_reach_cli_refuses_bad_input(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # ~10 s (the IFT Jacobians compile): the everyday tier keeps under 5 minutes
 def test_refine_leaves_a_posture_whose_jacobian_is_not_finite_where_it_is():
     """A singular tangent stiffness gives dy/du of NaN: that posture takes no step (no NaN pressures reach the
     settle) while the others are refined as usual."""
@@ -213,3 +214,9 @@ def test_refine_leaves_a_posture_whose_jacobian_is_not_finite_where_it_is():
     np.testing.assert_array_equal(res["u"][0, 0], u0[0, 0])  # not moved
     assert res["iterations"][0, 0] == 0 and res["iterations"][1, 0] > 0
     assert res["error_mm"][1, 0] < res["error_mm_start"][1, 0]
+
+
+def test_the_cli_offers_the_models_ik_loads():
+    from tensegrax import cli_ik
+
+    assert cli_ik.MODELS == ik.MODELS

@@ -130,6 +130,7 @@ def test_closed_form_statics_match_mjx_including_end_stops(mjx_free):
         assert np.linalg.norm(Kcf - K) < 1e-5 * np.linalg.norm(K)
 
 
+@pytest.mark.slow  # 13-15 s on 2 cores: the everyday tier keeps under 5 minutes
 def test_chunked_jacobians_equal_one_vmap_and_trace_once(mjx_settler, monkeypatch):
     """In chunks (7 samples, jac_chunk 3: three chunks of 3, padded by 2 rows) the batched Jacobians
     equal one vmap, and the Jacobian is traced once (no remainder copy)."""
@@ -240,6 +241,7 @@ def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, mjx_settler, settle
     assert np.abs(eq.clearance - ec.clearance).max() < 2e-3  # a function of the nodes, computed by each backend
 
 
+@pytest.mark.slow  # 13-15 s on 2 cores: the everyday tier keeps under 5 minutes
 def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settler, coordinated, agree_inputs):
     """The one-sided bends need more chord iterations than random inputs (the budget of 40 that once
     was the default settled none of them) and reach C MuJoCo's equilibria. Padded with random inputs

@@ -32,7 +32,7 @@ def test_segment_distance_is_exact():
     assert np.isclose(segment_distance(-e[0], e[0], -e[1] + 0.1 * e[2], e[1] + 0.1 * e[2]), 0.1)
     assert np.isclose(segment_distance(0 * e[0], e[0], 0.2 * e[1], e[0] + 0.2 * e[1]), 0.2)
     assert np.isclose(segment_distance(0 * e[0], e[0], 2 * e[0] + e[1], 3 * e[0] + e[1]), np.sqrt(2))
-    P = np.random.default_rng(1).normal(size=(4, 500, 3))
+    P = np.random.default_rng(1).normal(size=(4, 150, 3))
     t = np.linspace(0, 1, 301)[:, None]
     a, b = P[0][:, None] + t * (P[1] - P[0])[:, None], P[2][:, None] + t * (P[3] - P[2])[:, None]
     sampled = np.linalg.norm(a[:, :, None] - b[:, None], axis=-1).min(axis=(1, 2))

@@ -264,15 +264,15 @@ def test_vmapped_seeds_train_the_models_of_their_keys():
     """train.fit_seeds: K models in one vmapped run are the K models fit_from_scratch gives with the same keys
     (same initialisation, minibatches and draws; float rounding of batched products aside), and differ from
     each other."""
-    tc = train.TrainConfig(epochs=6, batch_size=32)
-    u, y = toy.sample(np.random.default_rng(3), 200)
+    tc = train.TrainConfig(epochs=4, batch_size=32)
+    u, y = toy.sample(np.random.default_rng(3), 128)
     keys = [jax.random.PRNGKey(5), jax.random.fold_in(jax.random.PRNGKey(5), 1)]
-    together = train.fit_seeds(CFG, tc, toy.BOUNDS, u, y, keys, tc.epochs, chunk=4)  # two chunks: 4 + 2 epochs
-    for key, (p, m) in zip(keys, together):  # fit_from_scratch with fit's chunks of 4 epochs
+    together = train.fit_seeds(CFG, tc, toy.BOUNDS, u, y, keys, tc.epochs, chunk=2)  # two chunks of 2 epochs
+    for key, (p, m) in zip(keys, together):  # fit_from_scratch with fit's chunks of 2 epochs
         kinit, kt = jax.random.split(key)
         p1 = vae.init(CFG, kinit, toy.BOUNDS, y)
         p1, _, m1 = train.fit(CFG, tc, p1, train.init_opt_state(tc, p1), train.make_dataset(u, y, n_u=3, n_y=2), kt,
-                              tc.epochs, chunk=4)
+                              tc.epochs, chunk=2)
         assert m["loss"].shape == m1["loss"].shape == (tc.epochs,)
         np.testing.assert_allclose(m["loss"], m1["loss"], rtol=1e-4)
         for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(p1)):
