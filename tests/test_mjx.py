@@ -252,6 +252,7 @@ def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settl
     assert_agrees_with_c(jax.tree.map(lambda a: a[:8], eq), ec)
 
 
+@pytest.mark.slow  # ~10 s of compiles: the everyday tier keeps under 5 minutes (test_al_step_compiles_once_across_rounds stays in it)
 def test_compiles_once_per_batch_shape(mjx_settler, mjx_batch):
     before = mjx_settler._solve._cache_size()
     assert before >= 1
