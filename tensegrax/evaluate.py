@@ -6,6 +6,7 @@ Pure functions over numpy arrays, a model and a robot. Tip clouds are y [N, 3] m
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -165,23 +166,32 @@ def ring_targets(ref: ReferenceSet, rng, n_rings: int = 6, per_ring: int = 8):
 def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100):
     """The paper's feedforward IK: u = mu_u(y*, z*), z* ~ N(mean, cov) of the encoder means over a dataset.
 
-    Returns f(targets [T, 3] m, key) -> u [T, n_samples, 40] MPa.
+    Returns f(targets [T, 3] m, key) -> u [T, n_samples, 40] MPa. The decoding is compiled once per
+    (configuration, samples, target count) for every model: parameters and prior are arguments, not constants.
     """
-    import jax
     import jax.numpy as jnp
 
     from . import vae
 
     mean, cov = vae.fit_z_prior(cfg, params, jnp.asarray(u_data, jnp.float32), mask)
+    return lambda targets, key: _decoder()(cfg, int(n_samples), params, mean, cov,
+                                           jnp.asarray(targets, jnp.float32), key)
 
-    @jax.jit
-    def f(targets, key):
+
+@functools.cache
+def _decoder():
+    """The jitted decoding of :func:`vae_inverse_fn` (built on first use: this module imports JAX lazily)."""
+    import jax
+
+    from . import vae
+
+    def decode(cfg, n_samples, params, mean, cov, targets, key):
         T = targets.shape[0]
         z = vae.sample_z(key, mean, cov, T * n_samples)
-        y = jnp.repeat(jnp.asarray(targets, jnp.float32), n_samples, axis=0)
+        y = jax.numpy.repeat(targets, n_samples, axis=0)
         return vae.inverse(cfg, params, y, z)[0].reshape(T, n_samples, -1)
 
-    return f
+    return jax.jit(decode, static_argnums=(0, 1))
 
 
 def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:

@@ -104,23 +104,28 @@ def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) 
     return build_reference(robot, P, az, ev.seed, ev.out / "eval", key, progress)
 
 
-def _ik_of(ev: _Eval, params, u, targets) -> dict:
-    """Feedforward IK of a model trained on u: the same targets and z* draws for every model."""
-    inv = evaluate.vae_inverse_fn(ev.preset.vae, params, u, n_samples=ev.preset.ik_samples)
+def _inverse(ev: _Eval, params, u):
+    """The feedforward inverse of a model trained on u (its z* prior fitted once, on u)."""
+    return evaluate.vae_inverse_fn(ev.preset.vae, params, u, n_samples=ev.preset.ik_samples)
+
+
+def _ik_of(ev: _Eval, inv, targets) -> dict:
+    """Feedforward IK through ``inv``: the same targets and z* draws for every model."""
     return evaluate.feedforward_ik(inv, targets, ev.settler, ev.bounds, jax.random.PRNGKey(ev.seed + 11))
 
 
-def _ring_errors(ev: _Eval, params, u, rings) -> list:
+def _ring_errors(ev: _Eval, inv, rings) -> list:
     """Error [mm] of the mean reached tip a ring (mean over its targets); rings: (edges, targets, ring index)."""
     _, t, k = rings
-    e = _ik_of(ev, params, u, t)["error_mm"]
+    e = _ik_of(ev, inv, t)["error_mm"]
     return [float(np.nanmean(e[k == i])) if np.any(k == i) else float("nan") for i in range(len(rings[0]))]
 
 
 def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit, rings):
     """results.json's entry of one model (coverage, feedforward and refined IK, IK by ring, support,
     interference, units, null-space sweep), its feedforward IK and its sweep."""
-    ik = _ik_of(ev, params, u, targets)
+    inv = _inverse(ev, params, u)
+    ik = _ik_of(ev, inv, targets)
     kl = np.asarray(m["kl_units"])
     unit = int(np.argmax(kl[-1]))
     sw = evaluate.null_space_sweep(ev.preset.vae, params, targets[0], ev.settler, ev.bounds, unit, mid_nodes=mid_nodes)
@@ -130,7 +135,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
         "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
         **_ik_errors(ik, periph),
-        "ring_error_mm": _ring_errors(ev, params, u, rings),
+        "ring_error_mm": _ring_errors(ev, inv, rings),
         "ring_tips": [int(np.sum((r >= lo) & (r < hi))) for r in [evaluate.radial(y)] for lo, hi in rings[0]],
         "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
         "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
@@ -155,8 +160,8 @@ def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, seeds: list, ri
     per = [{**_ik_errors(ik, periph), "ring_error_mm": row["ring_error_mm"], "active_units": row["active_units"]}]
     for k, (params_k, m_k) in enumerate(seeds[1:], start=1):
         ev.say(f"IK of the {name} model, training seed {k}")
-        per.append({**_ik_errors(_ik_of(ev, params_k, sets[name][0], targets), periph),
-                    "ring_error_mm": _ring_errors(ev, params_k, sets[name][0], rings),
+        inv = _inverse(ev, params_k, sets[name][0])
+        per.append({**_ik_errors(_ik_of(ev, inv, targets), periph), "ring_error_mm": _ring_errors(ev, inv, rings),
                     "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
     return {"n": len(seeds), **{k: [p[k] for p in per] for k in per[0]}}
 

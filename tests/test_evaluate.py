@@ -335,3 +335,19 @@ def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
     np.testing.assert_array_equal(r2.y, ref.y)
     np.testing.assert_array_equal(r2.kind, ref.kind)
     assert store.load_reference(f, "b") is None
+
+
+def test_feedforward_decoding_compiles_once_for_every_model():
+    """vae_inverse_fn's decoding takes the model and its z* prior as arguments: two models of one configuration
+    share one compiled program a target count, and each still decodes its own pressures."""
+    from tensegrax import toy, vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
+    u, y = toy.sample(np.random.default_rng(0), 64)
+    models = [vae.init(cfg, jax.random.PRNGKey(k), toy.BOUNDS, y) for k in (0, 1)]
+    t, before = y[:5], ev._decoder()._cache_size()  # other tests' models compiled their own shapes
+    outs = [np.asarray(ev.vae_inverse_fn(cfg, p, u, n_samples=4)(t, jax.random.PRNGKey(3))) for p in models]
+    assert ev._decoder()._cache_size() == before + 1 and outs[0].shape == (5, 4, 3)
+    assert not np.allclose(outs[0], outs[1])
+    ev.vae_inverse_fn(cfg, models[0], u, n_samples=4)(y[:7], jax.random.PRNGKey(3))  # another target count
+    assert ev._decoder()._cache_size() == before + 2
