@@ -4,9 +4,12 @@ other ways, side by side, on a finished reproduce folder (its D_0, D_T, replaced
 Variants (``--variants``, comma list): the data (``DT``: Algorithm 1's online set; ``all``: D_0 and every
 adopted point; ``D0``: the random data), then options joined by ``+``: ``wide`` (hidden widths doubled),
 ``long`` (twice the epochs), ``ynormD0`` (y normalised by D_0's tips, not the training set's), ``cap``
-(widths x4). Each variant trains ``--seeds`` models in one vmapped run with reproduce's keys and is evaluated
-like the report: error of the mean reached tip at the report's 16 targets (centre, periphery z) and by ring,
-z* from the encoder-mean normal, ``--samples`` a target, settled by ``--backend``. Prints a table, writes JSON
+(widths x4), ``g<gamma>`` (the KL weight of eq. 7, e.g. ``g0.9``; the preset's is 1). Each variant trains
+``--seeds`` models in one vmapped run with reproduce's keys and is evaluated like the report: error of the
+mean reached tip at the report's 16 targets (centre, periphery z) and by ring, z* from the encoder-mean
+normal, ``--samples`` a target, settled by ``--backend``, for the paper's decoding and projected onto the
+learned forward model (``--project`` steps); active units, and the null-space sweep of the most active unit
+at the first centre target (projected decoding: tip drift and mid-body motion). Prints a table, writes JSON
 (after every variant: a run cut short keeps what it measured).
 
     python scripts/ablate_final_model.py --run runs/reproduce_paper --variants DT,all,all+wide,all+long
@@ -28,7 +31,7 @@ from tensegrax.data import measured
 from tensegrax.robot import SimRobot
 from tensegrax.store import load_reference
 
-OPTIONS = ("wide", "long", "ynormD0", "cap")
+OPTIONS = ("wide", "long", "ynormD0", "cap", "g<gamma>")
 
 
 def _data(al: pathlib.Path) -> dict:
@@ -48,26 +51,56 @@ def _tips_by_ring(sets: dict, edges) -> dict:
 
 
 def _variant(name: str, P: presets.Preset):
-    """(data key, VAEConfig, epochs, y normalised by D_0) of a variant name such as ``all+wide``."""
+    """(data key, VAEConfig, TrainConfig, epochs, y normalised by D_0) of a variant name such as ``all+wide``."""
     data, *opts = name.split("+")
-    bad = [o for o in opts if o not in OPTIONS]
-    if data not in ("D0", "DT", "all") or bad:
+    gammas = [o for o in opts if o.startswith("g") and _number(o[1:]) is not None]
+    bad = [o for o in opts if o not in OPTIONS and o not in gammas]
+    if data not in ("D0", "DT", "all") or bad or len(gammas) > 1:
         raise SystemExit(f"unknown variant {name!r}: data D0, DT or all, then +{'/+'.join(OPTIONS)}")
-    cfg = P.vae
+    cfg, tc = P.vae, P.train
     for o, k in (("wide", 2), ("cap", 4)):
         if o in opts:
             cfg = dataclasses.replace(cfg, hidden=tuple(k * h for h in cfg.hidden))
-    return data, cfg, P.initial_epochs * (2 if "long" in opts else 1), "ynormD0" in opts
+    if gammas:
+        tc = dataclasses.replace(tc, gamma=_number(gammas[0][1:]))
+    return data, cfg, tc, P.initial_epochs * (2 if "long" in opts else 1), "ynormD0" in opts
 
 
-def _errors(P, cfg, params, u, targets, periph, rings, settler, bounds, samples, seed):
-    inv = evaluate.vae_inverse_fn(cfg, params, u, n_samples=samples)
+def _number(s: str):
+    try:
+        v = float(s)
+    except ValueError:
+        return None
+    return v if v >= 0 else None
+
+
+def _errors(cfg, params, u, targets, periph, rings, settler, bounds, samples, seed, steps):
+    inv = evaluate.vae_inverse_fn(cfg, params, u, n_samples=samples, project_steps=steps)
     t = np.concatenate([targets, rings[1]])
     e = evaluate.feedforward_ik(inv, t, settler, bounds, jax.random.PRNGKey(seed + 11))
     rep, rk = e["error_mm"][: len(targets)], e["error_mm"][len(targets):]
     z = np.abs(e["error_xyz_mm"][: len(targets), 2])
     return {"centre_error_mm": float(np.nanmean(rep[~periph])), "periphery_z_error_mm": float(np.nanmean(z[periph])),
             "ring_error_mm": [float(np.nanmean(rk[rings[2] == i])) for i in range(len(rings[0]))]}
+
+
+def _evaluate(cfg, params, m, u, ev: dict, steps: int) -> dict:
+    """Both decodings' errors, the active units and the projected sweep of the most active unit."""
+    kl = np.asarray(m["kl_units"])[-1]
+    a = (ev["targets"], ev["periph"], ev["rings"], ev["settler"], ev["bounds"], ev["samples"], ev["seed"])
+    row = {**_errors(cfg, params, u, *a, 0), "active_units": evaluate.active_units(kl), "final_loss": float(m["loss"][-1])}
+    if steps:
+        row["projected"] = _errors(cfg, params, u, *a, steps)
+    sw = evaluate.null_space_sweep(cfg, params, ev["targets"][0], ev["settler"], ev["bounds"], int(np.argmax(kl)),
+                                   mid_nodes=ev["mid_nodes"], project_steps=steps)
+    row["sweep"] = {"unit": int(np.argmax(kl)), "kl": float(kl.max()), "tip_drift_mm": sw["tip_drift_mm"],
+                    "posture_change_mm": sw["posture_change_mm"]}
+    return row
+
+
+def _seedwise(per: list[dict]) -> dict:
+    """Per-seed rows -> one dict of lists (nested dicts alike)."""
+    return {k: (_seedwise([p[k] for p in per]) if isinstance(per[0][k], dict) else [p[k] for p in per]) for k in per[0]}
 
 
 def main():
@@ -79,6 +112,7 @@ def main():
     ap.add_argument("--samples", type=int, default=None, help="z* draws a target (default: the preset's)")
     ap.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
     ap.add_argument("--seed", type=int, default=0, help="the reproduction's seed (keys, ring draw)")
+    ap.add_argument("--project", type=int, default=None, help="projection steps (default: the preset's)")
     ap.add_argument("--out", default="results/bench/ablate_final_model.json")
     a = ap.parse_args()
     P = presets.get_preset(a.preset)
@@ -90,30 +124,34 @@ def main():
     rings = evaluate.ring_targets(ref, np.random.default_rng(a.seed + 17), P.rings, P.ring_targets)
     robot = SimRobot(a.backend)
     bounds = tuple(np.asarray(b, float) for b in robot.bounds)
+    steps = P.ik_projection if a.project is None else a.project
+    z_ref = np.asarray(robot.settler.settle(0.5 * (bounds[0] + bounds[1])[None]).nodes[0])[:, 2]
+    ev = {"targets": targets, "periph": periph, "rings": rings, "settler": robot.settler, "bounds": bounds,
+          "samples": a.samples or P.ik_samples, "seed": a.seed,
+          "mid_nodes": np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]}
     rng = jax.random.PRNGKey(a.seed + 101)
     keys = [rng if k == 0 else jax.random.fold_in(rng, k) for k in range(a.seeds)]
     out, rows = pathlib.Path(a.out), []
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {**run_meta(), "run": str(run), "preset": a.preset, "rings": rings[0].round(4).tolist(),
+    meta = {**run_meta(), "run": str(run), "preset": a.preset, "rings": rings[0].round(4).tolist(), "project": steps,
             "all_measured_missing": sets["missing"], "tips_by_ring": _tips_by_ring(sets, rings[0])}
     print("training tips by ring:", json.dumps(meta["tips_by_ring"]))
-    print(f"{'variant':<18} {'n':>6} {'train s':>7} {'centre':>7} {'periph z':>8}  ring errors [mm] (mean over seeds)")
+    print(f"{'variant':<18} {'n':>6} {'train s':>7} {'units':>5} {'centre':>7} {'periph z':>8}  ring errors [mm], "
+          "paper decoding | projected (mean over seeds); sweep drift / mid-body [mm]")
     for name in a.variants.split(","):
-        data, cfg, epochs, ynorm = _variant(name, P)
+        data, cfg, tc, epochs, ynorm = _variant(name, P)
         u, y = sets[data]
         t = time.perf_counter()
-        models = train.fit_seeds(cfg, P.train, bounds, u, y, keys, epochs, y_norm=sets["D0"][1] if ynorm else None)
+        models = train.fit_seeds(cfg, tc, bounds, u, y, keys, epochs, y_norm=sets["D0"][1] if ynorm else None)
         dt = time.perf_counter() - t
-        per = [_errors(P, cfg, p, u, targets, periph, rings, robot.settler, bounds, a.samples or P.ik_samples, a.seed)
-               for p, _ in models]
-        units = [evaluate.active_units(np.asarray(m["kl_units"])[-1]) for _, m in models]
-        row = {"variant": name, "n_train": int(len(u)), "epochs": epochs, "hidden": list(cfg.hidden), "train_s": dt,
-               "seeds": a.seeds, "active_units": units, "final_loss": [float(m["loss"][-1]) for _, m in models],
-               **{k: [p[k] for p in per] for k in per[0]}}
+        row = {"variant": name, "n_train": int(len(u)), "epochs": epochs, "hidden": list(cfg.hidden), "gamma": tc.gamma,
+               "train_s": dt, "seeds": a.seeds, **_seedwise([_evaluate(cfg, p, m, u, ev, steps) for p, m in models])}
         rows.append(row)
-        ring = np.nanmean(np.asarray(row["ring_error_mm"]), axis=0)
-        print(f"{name:<18} {len(u):>6} {dt:>7.1f} {np.mean(row['centre_error_mm']):>7.1f} "
-              f"{np.mean(row['periphery_z_error_mm']):>8.1f}  " + " ".join(f"{v:6.1f}" for v in ring), flush=True)
+        ring = lambda d: " ".join(f"{v:5.1f}" for v in np.nanmean(np.asarray(d["ring_error_mm"]), axis=0))
+        best = row.get("projected", row)
+        print(f"{name:<18} {len(u):>6} {dt:>7.1f} {np.mean(row['active_units']):>5.1f} {np.mean(best['centre_error_mm']):>7.1f} "
+              f"{np.mean(best['periphery_z_error_mm']):>8.1f}  {ring(row)} | {ring(best)}; "
+              f"{np.mean(row['sweep']['tip_drift_mm']):.0f} / {np.mean(row['sweep']['posture_change_mm']):.0f}", flush=True)
         out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 

@@ -48,6 +48,8 @@ def ik_command(a) -> int:
     targets = _read_targets(a)
     if a.postures < 1:
         raise SystemExit(f"--postures must be >= 1, got {a.postures}")
+    if a.project < 0:
+        raise SystemExit(f"--project must be >= 0, got {a.project}")
     try:
         rc = ik.RefineConfig(iterations=a.iterations, spread=a.spread) if a.refine else None
         ik.load_model(a.model, a.which)  # a missing or foreign folder is refused before any settle
@@ -56,7 +58,7 @@ def ik_command(a) -> int:
     from .sim import make_settler
 
     settler = make_settler(a.backend, xml=assets.sim_xml(a.strut_contact))
-    res = ik.solve(a.model, targets, a.postures, rc, settler=settler, which=a.which, seed=a.seed)
+    res = ik.solve(a.model, targets, a.postures, rc, settler=settler, which=a.which, seed=a.seed, project=a.project)
     out = []
     for t in range(len(targets)):
         sols = [{"u": [round(float(x), 6) for x in res["u"][t, k]], "tip": [round(float(x), 6) for x in res["tip"][t, k]],
@@ -82,6 +84,8 @@ def reach_command(a) -> int:
         raise SystemExit("tensegrax reach takes one target")
     if a.closed_loop < 0:
         raise SystemExit(f"--closed-loop must be >= 0, got {a.closed_loop}")
+    if a.project < 0:
+        raise SystemExit(f"--project must be >= 0, got {a.project}")
     try:
         ik.load_model(a.model, a.which)
     except ValueError as e:
@@ -91,7 +95,7 @@ def reach_command(a) -> int:
 
     settler = make_settler("mujoco", xml=assets.sim_xml(a.strut_contact))
     res = ik.solve(a.model, targets, a.postures, ik.RefineConfig() if a.refine else None, settler=settler,
-                   which=a.which, seed=a.seed)
+                   which=a.which, seed=a.seed, project=a.project)
     u0 = res["u"][0, 0]
     em = None
     if a.robot == "sim":
@@ -131,6 +135,11 @@ def reach_command(a) -> int:
     return 0
 
 
+#: ik.PROJECT_STEPS, repeated so the parser is built without importing JAX (a test holds them equal)
+PROJECT_STEPS = 5
+PROJECT_HELP = "steps of each decoded posture onto the learned forward model (0: the paper's decoding alone)"
+
+
 def add_parsers(sub) -> None:
     """The ``ik`` and ``reach`` subcommands."""
     k = sub.add_parser("ik", help="pressures for a tip target from a run's trained model (feedforward, or "
@@ -150,6 +159,7 @@ def add_parsers(sub) -> None:
     k.add_argument("--backend", default="mujoco", choices=["auto", "mjx", "mujoco"])
     k.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     k.add_argument("--seed", type=int, default=0, help="z* draws")
+    k.add_argument("--project", type=int, default=PROJECT_STEPS, help=PROJECT_HELP)
     k.add_argument("--json", action="store_true", help="one JSON object on stdout (a list for several targets)")
     k.set_defaults(func=ik_command)
     rc = sub.add_parser("reach", help="send a target's IK solution to a robot (sim, DDS emulator or hardware) and "
@@ -169,4 +179,5 @@ def add_parsers(sub) -> None:
     rc.add_argument("--domain", type=int, default=None, help="DDS domain (emulator default: one of 100-199)")
     rc.add_argument("--hw-log", default=None, help="hardware: command/pose/measurement logs")
     rc.add_argument("--seed", type=int, default=0)
+    rc.add_argument("--project", type=int, default=PROJECT_STEPS, help=PROJECT_HELP)
     rc.set_defaults(func=reach_command)

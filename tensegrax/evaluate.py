@@ -163,18 +163,23 @@ def ring_targets(ref: ReferenceSet, rng, n_rings: int = 6, per_ring: int = 8):
     return np.stack([edges[:-1], edges[1:]], axis=1), np.concatenate(ts), np.concatenate(ks)
 
 
-def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100):
-    """The paper's feedforward IK: u = mu_u(y*, z*), z* ~ N(mean, cov) of the encoder means over a dataset.
+def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100, project_steps: int = 0):
+    """Feedforward IK: u = mu_u(y*, z*), z* ~ N(mean, cov) of the encoder means over a dataset (the paper's
+    decoding), then ``project_steps`` steps onto the learned forward model's level set of y*
+    (:func:`vae.project`; 0: the paper's decoding alone).
 
     Returns f(targets [T, 3] m, key) -> u [T, n_samples, 40] MPa. The decoding is compiled once per
-    (configuration, samples, target count) for every model: parameters and prior are arguments, not constants.
+    (configuration, samples, steps, target count) for every model: parameters and prior are arguments,
+    not constants.
     """
     import jax.numpy as jnp
 
     from . import vae
 
+    if not (isinstance(project_steps, (int, np.integer)) and not isinstance(project_steps, bool) and project_steps >= 0):
+        raise ValueError(f"project_steps must be an integer >= 0, got {project_steps!r}")
     mean, cov = vae.fit_z_prior(cfg, params, jnp.asarray(u_data, jnp.float32), mask)
-    return lambda targets, key: _decoder()(cfg, int(n_samples), params, mean, cov,
+    return lambda targets, key: _decoder()(cfg, int(n_samples), int(project_steps), params, mean, cov,
                                            jnp.asarray(targets, jnp.float32), key)
 
 
@@ -185,13 +190,14 @@ def _decoder():
 
     from . import vae
 
-    def decode(cfg, n_samples, params, mean, cov, targets, key):
+    def decode(cfg, n_samples, steps, params, mean, cov, targets, key):
         T = targets.shape[0]
         z = vae.sample_z(key, mean, cov, T * n_samples)
         y = jax.numpy.repeat(targets, n_samples, axis=0)
-        return vae.inverse(cfg, params, y, z)[0].reshape(T, n_samples, -1)
+        u = vae.project(cfg, params, vae.inverse(cfg, params, y, z)[0], y, steps)
+        return u.reshape(T, n_samples, -1)
 
-    return jax.jit(decode, static_argnums=(0, 1))
+    return jax.jit(decode, static_argnums=(0, 1, 2))
 
 
 def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
@@ -252,8 +258,9 @@ def active_units(kl_units, threshold: float = ACTIVE_KL) -> int:
 
 
 def null_space_sweep(cfg, params, target, settler, bounds, unit: int, values=np.linspace(-3, 3, 13),
-                     mid_nodes=None) -> dict:
-    """Vary z[unit] over ``values`` with the other units at 0, decode at the fixed ``target`` [3] m, settle.
+                     mid_nodes=None, project_steps: int = 0) -> dict:
+    """Vary z[unit] over ``values`` with the other units at 0, decode at the fixed ``target`` [3] m (then
+    ``project_steps`` steps onto the learned forward model's level set, :func:`vae.project`), settle.
 
     Returns tips [V, 3], nodes [V, 40, 3], tip drift [mm] (largest distance of a tip from the v=0 one,
     and from the target) and posture change [mm] (largest motion of the mid-body nodes ``mid_nodes``
@@ -267,7 +274,8 @@ def null_space_sweep(cfg, params, target, settler, bounds, unit: int, values=np.
     z = np.zeros((len(values), cfg.n_z), np.float32)
     z[:, unit] = values
     y = np.broadcast_to(np.asarray(target, np.float32), (len(values), cfg.n_y))
-    u = np.asarray(vae.inverse(cfg, params, jnp.asarray(y), jnp.asarray(z))[0], float)
+    y = jnp.asarray(y)
+    u = np.asarray(vae.project(cfg, params, vae.inverse(cfg, params, y, jnp.asarray(z))[0], y, project_steps), float)
     lo, hi = (np.asarray(b, float) for b in bounds)
     u = np.clip(u, lo, hi)
     eq = settler.settle(u)

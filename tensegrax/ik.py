@@ -266,10 +266,16 @@ def load_model(run, which: str = "active"):
     return cfg, st["params"], np.asarray(d["u"])[np.asarray(d["mask"]) > 0]
 
 
+#: steps of a decoded posture onto the learned forward model before it is settled (as ``reproduce`` reports it)
+PROJECT_STEPS = 5
+
+
 def solve(run, targets, postures: int = 8, refine_cfg: RefineConfig | None = None, settler=None,
-          which: str = "active", seed: int = 0, progress=None, implicit: ImplicitEquilibrium | None = None) -> dict:
-    """Feedforward IK of ``run``'s model for targets [T, 3] m (``postures`` z* draws each), settled, and
-    refined when ``refine_cfg`` is given. Returns :func:`refine`'s dict (postures best first per target).
+          which: str = "active", seed: int = 0, progress=None, implicit: ImplicitEquilibrium | None = None,
+          project: int = PROJECT_STEPS) -> dict:
+    """Feedforward IK of ``run``'s model for targets [T, 3] m (``postures`` z* draws each, each then moved
+    ``project`` steps onto the learned forward model: :func:`vae.project`, 0 for the paper's decoding
+    alone), settled, and refined when ``refine_cfg`` is given. Returns :func:`refine`'s dict (postures best first per target).
     ``implicit``: an ImplicitEquilibrium of the settler to reuse (its Jacobians are compiled per instance)."""
     from . import evaluate, robot
     from .sim import make_settler
@@ -280,7 +286,7 @@ def solve(run, targets, postures: int = 8, refine_cfg: RefineConfig | None = Non
     cfg, params, u_data = load_model(run, which)
     settler = implicit.settler if implicit is not None else settler or make_settler("mujoco")
     bounds = robot.paper_bounds()
-    inv = evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=int(postures))
+    inv = evaluate.vae_inverse_fn(cfg, params, u_data, n_samples=int(postures), project_steps=int(project))
     import jax
 
     u0 = np.clip(np.asarray(inv(targets, jax.random.PRNGKey(seed)), float), *bounds)

@@ -86,25 +86,33 @@ MODEL_LABELS = {"random": "random model (D0)", "active": "active model (DT, Algo
 
 def ring_errors(res: dict, path):
     """IK error of the mean reached tip against the distance from the axis: each model's mean a ring, the
-    spread over training seeds (``over_seeds``) as a band where there is more than one."""
+    spread over training seeds (``over_seeds``) as a band where there is more than one; the decoding
+    projected onto the learned forward model (``projected``) solid, the paper's decoding dashed."""
     plt = _plt()
     rings = np.asarray(res["rings"])
     mid = rings.mean(1)
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
     colours = {"random": "tab:blue", "active": "tab:orange", "all": "tab:green"}
     for name, m in res["models"].items():
         c = colours.get(name, "0.3")
-        ax.plot(mid, m["ring_error_mm"], "o-", color=c, label=MODEL_LABELS.get(name, name))
-        over = np.asarray(m.get("over_seeds", {}).get("ring_error_mm", [m["ring_error_mm"]]), float)
-        if len(over) > 1:
-            with np.errstate(all="ignore"):
-                ax.fill_between(mid, np.nanmin(over, 0), np.nanmax(over, 0), color=c, alpha=0.2)
+        for d, style, tag in ((m, "o--", "paper decoding"), (m.get("projected"), "o-", "projected")):
+            if d is None:
+                continue
+            ax.plot(mid, d["ring_error_mm"], style, color=c, lw=1.0 if style == "o--" else 1.8,
+                    label=f"{MODEL_LABELS.get(name, name)}, {tag}")
+            seeds = m.get("over_seeds", {})
+            over = np.asarray((seeds.get("projected", {}) if d is not m else seeds).get("ring_error_mm",
+                                                                                        [d["ring_error_mm"]]), float)
+            if len(over) > 1:
+                with np.errstate(all="ignore"):
+                    ax.fill_between(mid, np.nanmin(over, 0), np.nanmax(over, 0), color=c, alpha=0.15)
     for lo, hi in rings:
         ax.axvspan(lo, hi, color="0.5", alpha=0.04)
+    ax.axhline(15.0, color="k", ls=":", lw=0.8)
     ax.set_xlabel("distance of the target from the axis [m] (ring centres)")
     ax.set_ylabel("error of the mean reached tip [mm]")
     ax.set_yscale("log")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     ax.set_title("feedforward IK by ring (targets from the reference reachable set)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -37,6 +37,7 @@ class Preset:
     ref_azimuths: int = 32  # coordinated bends: azimuths x amplitudes x 2 sharpnesses
     ref_amplitudes: int = 8
     ik_samples: int = 100  # z* samples per IK target (paper: 100)
+    ik_projection: int = 5  # steps of each decoded posture onto the learned forward model (vae.project; 0: none)
     interference_samples: int = 512  # training rows re-settled per model for the strut-clearance row
     rings: int = 6  # IK error by distance from the axis: rings from the axis to the reference set's rim
     ring_targets: int = 8  # reference tips per ring
@@ -44,7 +45,7 @@ class Preset:
     # the integer fields and their least values: |D_0| >= 2 (y's statistics need two rows), no rounds or
     # no adoption allowed (a run of model 0 alone)
     _LEAST = {"n_initial": 2, "initial_epochs": 1, "max_rounds": 0, "adopt_total": 0, "chunk": 1, "ref_random": 1,
-              "ref_azimuths": 1, "ref_amplitudes": 1, "ik_samples": 1, "interference_samples": 1,
+              "ref_azimuths": 1, "ref_amplitudes": 1, "ik_samples": 1, "ik_projection": 0, "interference_samples": 1,
               "rings": 1, "ring_targets": 1}
 
     def __post_init__(self):
@@ -58,8 +59,8 @@ class Preset:
             raise ValueError(f"preset {self.name!r}: " + ", ".join(bad))
 
     #: fields only ``tensegrax reproduce``'s evaluation reads: not part of an active-learning run's identity
-    EVALUATION_FIELDS = ("ref_random", "ref_azimuths", "ref_amplitudes", "ik_samples", "interference_samples",
-                         "rings", "ring_targets")
+    EVALUATION_FIELDS = ("ref_random", "ref_azimuths", "ref_amplitudes", "ik_samples", "ik_projection",
+                         "interference_samples", "rings", "ring_targets")
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

@@ -49,6 +49,8 @@ def _rows(ms: list[dict]) -> list:
         ("periphery error norm [mm]", None, None, col(lambda m: m["periphery_error_mm"])),
         ("centre error norm [mm]", None, None, col(lambda m: m["centre_error_mm"])),
         ("mean per-sample error [mm]", None, None, col(lambda m: m["sample_error_mm"])),
+        *[(f"projected decoding: {label}", None, None, col(lambda m, k=k: m.get("projected", {}).get(k)))
+          for k, label in _SEED_ROWS[:4] if "projected" in a],
         *[(f"training tips within {a['support_radius_m'] * 100:.0f} cm of a {w} target (mean)", None, None,
            col(lambda m, w=w: m[f"{w}_support"])) for w in ("centre", "periphery")],
         ("active units (KL > 0.1 nats)", *PAPER["active_units"], col(lambda m: m["active_units"])),
@@ -66,6 +68,10 @@ def _rows(ms: list[dict]) -> list:
         ("refined IK: postures within 1 mm", None, None, col(lambda m: m.get("refined_within_1mm"))),
         ("null-space sweep: tip drift [mm]", None, None, col(lambda m: m["sweep"]["tip_drift_mm"])),
         ("null-space sweep: mid-body motion [mm]", None, None, col(lambda m: m["sweep"]["posture_change_mm"])),
+        *[(f"null-space sweep, projected decoding: {label}", None, None,
+           col(lambda m, k=k: m.get("projected", {}).get("sweep", {}).get(k)))
+          for k, label in (("tip_drift_mm", "tip drift [mm]"), ("posture_change_mm", "mid-body motion [mm]"))
+          if "projected" in a],
     ]
 
 
@@ -116,6 +122,10 @@ def render(r: dict) -> str:
                   "| metric | " + " | ".join(_HEADS[n] for n in names) + " |", "|---|" + "---:|" * len(names)]
         for k, label in _SEED_ROWS:
             lines.append(f"| {label} | " + " | ".join(_seed_cell(m["over_seeds"][k]) for m in ms) + " |")
+        if all("projected" in m["over_seeds"] for m in ms):
+            for k, label in _SEED_ROWS[:4]:
+                lines.append(f"| projected decoding: {label} | "
+                             + " | ".join(_seed_cell(m["over_seeds"]["projected"][k]) for m in ms) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -129,21 +139,36 @@ def _all_note(r: dict) -> list[str]:
 
 
 def _ring_table(r: dict) -> list[str]:
-    """IK error of the mean reached tip by distance from the axis (results.json ``rings``), with the spread
-    over training seeds where there are several; [] for results made before rings were reported."""
+    """IK error of the mean reached tip by distance from the axis (results.json ``rings``), for the paper's
+    decoding and, where the models have it, the projected one, with the spread over training seeds where
+    there are several; [] for results made before rings were reported."""
     if "rings" not in r:
         return []
     names = [n for n in _HEADS if n in r["models"]]
+    ms = [r["models"][n] for n in names]
     k = np.asarray(r["ring_of_target"])
     out = ["IK error of the mean reached tip [mm] by the target's distance from the axis (targets drawn from the "
-           "reference reachable set, never from training data; over training seeds: mean (lowest to highest)).",
-           "", "| ring [m] | targets | " + " | ".join(_HEADS[n] for n in names) + " | training tips in the ring: "
-           + " / ".join(n for n in names) + " |", "|---|---:|" + "---:|" * (len(names) + 1)]
+           "reference reachable set, never from training data; over training seeds: mean (lowest to highest)). "
+           "Decodings: the paper's (z* decoded) and, where given, projected (each decoded posture then moved "
+           f"onto the learned forward model, {ms[0].get('projected', {}).get('steps', 0)} Gauss-Newton steps; "
+           "docs/learning.md, \"Learned IK\").", "",
+           "| ring [m] | targets | " + " | ".join(
+               f"{_HEADS[n]}, {dec}" for dec in _decodings(ms) for n in names)
+           + " | training tips in the ring: " + " / ".join(names) + " |",
+           "|---|---:|" + "---:|" * (len(names) * len(_decodings(ms)) + 1)]
     for i, (lo, hi) in enumerate(r["rings"]):
-        cells = []
-        for m in (r["models"][n] for n in names):
-            over = m.get("over_seeds", {}).get("ring_error_mm")
-            cells.append(_seed_cell([row[i] for row in over]) if over and len(over) > 1 else _fmt(m["ring_error_mm"][i]))
-        tips = " / ".join(str(r["models"][n]["ring_tips"][i]) if "ring_tips" in r["models"][n] else "-" for n in names)
+        cells = [_ring_cell(m, dec, i) for dec in _decodings(ms) for m in ms]
+        tips = " / ".join(str(m["ring_tips"][i]) if "ring_tips" in m else "-" for m in ms)
         out.append(f"| {lo:.2f}-{hi:.2f} | {int(np.sum(k == i))} | " + " | ".join(cells) + f" | {tips} |")
     return out + [""]
+
+
+def _decodings(ms: list[dict]) -> list[str]:
+    return ["paper", "projected"] if all("projected" in m for m in ms) else ["paper"]
+
+
+def _ring_cell(m: dict, decoding: str, i: int) -> str:
+    d, seeds = (m, m.get("over_seeds", {})) if decoding == "paper" else (m["projected"],
+                                                                          m.get("over_seeds", {}).get("projected", {}))
+    over = seeds.get("ring_error_mm")
+    return _seed_cell([row[i] for row in over]) if over and len(over) > 1 else _fmt(d["ring_error_mm"][i])

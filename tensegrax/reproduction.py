@@ -104,9 +104,12 @@ def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) 
     return build_reference(robot, P, az, ev.seed, ev.out / "eval", key, progress)
 
 
-def _inverse(ev: _Eval, params, u):
-    """The feedforward inverse of a model trained on u (its z* prior fitted once, on u)."""
-    return evaluate.vae_inverse_fn(ev.preset.vae, params, u, n_samples=ev.preset.ik_samples)
+def _inverse(ev: _Eval, params, u, projected: bool = False):
+    """The feedforward inverse of a model trained on u (its z* prior fitted once, on u): the paper's decoding,
+    or with ``projected`` each decoded posture moved onto the learned forward model (``preset.ik_projection``
+    steps of :func:`vae.project`)."""
+    return evaluate.vae_inverse_fn(ev.preset.vae, params, u, n_samples=ev.preset.ik_samples,
+                                   project_steps=ev.preset.ik_projection if projected else 0)
 
 
 def _ik_of(ev: _Eval, inv, targets) -> dict:
@@ -121,21 +124,37 @@ def _ring_errors(ev: _Eval, inv, rings) -> list:
     return [float(np.nanmean(e[k == i])) if np.any(k == i) else float("nan") for i in range(len(rings[0]))]
 
 
-def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit, rings):
-    """results.json's entry of one model (coverage, feedforward and refined IK, IK by ring, support,
-    interference, units, null-space sweep), its feedforward IK and its sweep."""
-    inv = _inverse(ev, params, u)
+def _ik_block(ev: _Eval, params, u, targets, periph, rings, projected: bool):
+    """One decoding's IK numbers (the report's targets and by ring) and its IK at the report's targets."""
+    inv = _inverse(ev, params, u, projected)
     ik = _ik_of(ev, inv, targets)
+    return {**_ik_errors(ik, periph), "ring_error_mm": _ring_errors(ev, inv, rings)}, ik
+
+
+def _sweep(ev: _Eval, params, target, unit: int, mid_nodes, projected: bool):
+    """The null-space sweep of ``unit`` at ``target``: results.json's entry and the sweep itself."""
+    sw = evaluate.null_space_sweep(ev.preset.vae, params, target, ev.settler, ev.bounds, unit, mid_nodes=mid_nodes,
+                                   project_steps=ev.preset.ik_projection if projected else 0)
+    return {"unit": unit, "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
+            "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
+            "target_error_mm": sw["target_error_mm"].round(2).tolist()}, sw
+
+
+def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit, rings):
+    """results.json's entry of one model (coverage, feedforward IK of both decodings and refined IK, IK by
+    ring, support, interference, units, null-space sweeps), its feedforward IK and its sweep (the projected
+    decoding's where the preset projects: what ``tensegrax ik`` gives and refines from). Returns (row,
+    the paper decoding's IK at the report's targets (Fig. 5), the IK refined from, the sweep drawn)."""
     kl = np.asarray(m["kl_units"])
     unit = int(np.argmax(kl[-1]))
-    sw = evaluate.null_space_sweep(ev.preset.vae, params, targets[0], ev.settler, ev.bounds, unit, mid_nodes=mid_nodes)
+    nums, ik = _ik_block(ev, params, u, targets, periph, rings, projected=False)
+    ik_paper = ik
+    sweep, sw = _sweep(ev, params, targets[0], unit, mid_nodes, projected=False)
     support = evaluate.target_support(y, targets)
     row = {
         "n_train": int(len(u)),
         "coverage": evaluate.coverage(y, ref.y), "coverage_shell": evaluate.coverage(y, ref.y, ref_mask=ref.shell),
-        "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)),
-        **_ik_errors(ik, periph),
-        "ring_error_mm": _ring_errors(ev, inv, rings),
+        "radius_p90_m": float(np.percentile(evaluate.radial(y), 90)), **nums,
         "ring_tips": [int(np.sum((r >= lo) & (r < hi))) for r in [evaluate.radial(y)] for lo, hi in rings[0]],
         "target_support": support.tolist(), "support_radius_m": evaluate.SUPPORT_RADIUS,
         "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
@@ -145,28 +164,41 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
                                                           ev.preset.interference_samples),
         "error_xyz_mm": ik["error_xyz_mm"].tolist(), "error_mm": ik["error_mm"].tolist(),
         "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
-        "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]),
-        "sweep": {"unit": unit, "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
-                  "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
-                  "target_error_mm": sw["target_error_mm"].round(2).tolist()},
+        "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]), "sweep": sweep,
     }
+    if ev.preset.ik_projection > 0:
+        nums_p, ik = _ik_block(ev, params, u, targets, periph, rings, projected=True)
+        sweep_p, sw = _sweep(ev, params, targets[0], unit, mid_nodes, projected=True)
+        row["projected"] = {"steps": ev.preset.ik_projection, **nums_p, "error_xyz_mm": ik["error_xyz_mm"].tolist(),
+                            "error_mm": ik["error_mm"].tolist(),
+                            "ik_interference_fraction": float(np.mean(ik["interference_fraction"])), "sweep": sweep_p}
     row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
-    return row, ik, sw
+    return row, ik_paper, ik, sw
 
 
-def _over_seeds(ev: _Eval, sets, name, row, ik, periph, targets, seeds: list, rings) -> dict:
-    """IK errors (the report's targets and by ring) and active units of the training seeds' models ``seeds``
-    (seed 0's evaluated already: ``row``, ``ik``) on the same data, targets and z* draws."""
-    per = [{**_ik_errors(ik, periph), "ring_error_mm": row["ring_error_mm"], "active_units": row["active_units"]}]
+def _over_seeds(ev: _Eval, sets, name, row, periph, targets, seeds: list, rings) -> dict:
+    """IK errors (the report's targets and by ring, both decodings) and active units of the training seeds'
+    models ``seeds`` (seed 0's evaluated already: ``row``) on the same data, targets and z* draws."""
+    keys = ("periphery_z_error_mm", "periphery_error_mm", "centre_error_mm", "centre_z_error_mm", "sample_error_mm",
+            "ring_error_mm")
+    pick = lambda d: {k: d[k] for k in keys}
+    per = [{**pick(row), "active_units": row["active_units"],
+            **({"projected": pick(row["projected"])} if "projected" in row else {})}]
     for k, (params_k, m_k) in enumerate(seeds[1:], start=1):
         ev.say(f"IK of the {name} model, training seed {k}")
-        inv = _inverse(ev, params_k, sets[name][0])
-        per.append({**_ik_errors(_ik_of(ev, inv, targets), periph), "ring_error_mm": _ring_errors(ev, inv, rings),
-                    "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])})
-    return {"n": len(seeds), **{k: [p[k] for p in per] for k in per[0]}}
+        u = sets[name][0]
+        p = {**_ik_block(ev, params_k, u, targets, periph, rings, projected=False)[0],
+             "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])}
+        if "projected" in row:
+            p["projected"] = _ik_block(ev, params_k, u, targets, periph, rings, projected=True)[0]
+        per.append(p)
+    out = {"n": len(seeds), **{k: [p[k] for p in per] for k in per[0] if k != "projected"}}
+    if "projected" in row:
+        out["projected"] = {k: [p["projected"][k] for p in per] for k in keys}
+    return out
 
 
-def _figures(ev: _Eval, res: dict, sets, models, ref, iks, sweeps, targets, periph, implicit, xml: str) -> dict:
+def _figures(ev: _Eval, res: dict, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml: str) -> dict:
     """Figs. 4-7, the refined postures at one periphery target and the rounds; results.json's "figures"."""
     from . import plots
 
@@ -183,7 +215,7 @@ def _figures(ev: _Eval, res: dict, sets, models, ref, iks, sweeps, targets, peri
                               [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
     # the paper's Fig. 6 claim made exact: several refined postures at one periphery target
     i = int(np.flatnonzero(periph)[0])
-    sp = iklib.spread_postures(implicit, targets[i], iks["active"]["u"][i], ev.bounds)
+    sp = iklib.spread_postures(implicit, targets[i], starts["active"]["u"][i], ev.bounds)
     res["refined_postures"] = {"target": targets[i].tolist(), "n": int(len(sp["u"])), "spread_mm": sp["spread_mm"],
                                "error_mm": sp["error_mm"].round(4).tolist(), "u": sp["u"].round(5).tolist()}
     plots.posture_overlay(sp["nodes"], targets[i], sp["error_mm"], out / "fig6b_refined_postures.png", sp["spread_mm"])
@@ -251,16 +283,16 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
            "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),
            "ring_targets": rings[1].tolist(), "ring_of_target": rings[2].tolist(), "models": {}, "cached": ev.cached}
     implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
-    iks, sweeps = {}, {}
+    iks, starts, sweeps = {}, {}, {}
     for name, (params, m) in models.items():
         say(f"evaluating the {name} model (feedforward and refined IK)")
-        row, iks[name], sweeps[name] = _evaluate_model(ev, params, m, *sets[name], targets, periph, ref, mid_nodes,
+        row, iks[name], starts[name], sweeps[name] = _evaluate_model(ev, params, m, *sets[name], targets, periph, ref, mid_nodes,
                                                        implicit, rings)
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
-            row["over_seeds"] = _over_seeds(ev, sets, name, row, iks[name], periph, targets, seeds[name], rings)
+            row["over_seeds"] = _over_seeds(ev, sets, name, row, periph, targets, seeds[name], rings)
         res["models"][name] = row
     say("figures")
-    res["figures"] = _figures(ev, res, sets, models, ref, iks, sweeps, targets, periph, implicit, xml)
+    res["figures"] = _figures(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
     say("done")
     res["timing"] = timing
     res["seconds"] = round(time.time() - t0, 1)

@@ -170,6 +170,33 @@ def inverse(cfg, params, y, z):
     return denorm_u(params, mu, su)
 
 
+# ------------------------------------------------------------------------------ forward projection
+PROJECT_DAMPING = 1e-4  # Levenberg damping of a projection step, normalised y units squared
+
+
+def project(cfg, params, u, y, steps: int, damping: float = PROJECT_DAMPING):
+    """Decoded pressures moved onto the learned forward model's level set of their targets.
+
+    u: [B, n] MPa (e.g. :func:`inverse`'s mu_u), y: [B, m] m. ``steps`` damped Gauss-Newton steps on
+    mu_y(u) = y in normalised units, each the least-norm one (no component in the null space of the
+    forward Jacobian, so the posture the decoder chose is kept as far as the target allows), clipped to
+    the control box. Both halves of the model act: the decoder picks a posture, the forward model,
+    which is the more accurate half, corrects its tip. ``steps`` = 0 returns u (the paper's decoding).
+    """
+    if int(steps) == 0:
+        return u
+    un, yn = norm_u(params, u), norm_y(params, y)
+    f = lambda x: encode_n(cfg, params, x[None])[0][0]  # one row: normalised u [n] -> mu_y [m]
+
+    def step(x, t):
+        J = jax.jacrev(f)(x)  # [m, n]: m backward passes
+        dx = J.T @ jnp.linalg.solve(J @ J.T + damping * jnp.eye(J.shape[0]), f(x) - t)
+        return jnp.clip(x - dx, -1.0, 1.0)
+
+    un = jax.lax.fori_loop(0, int(steps), lambda _, x: jax.vmap(step)(x, yn), un)
+    return denorm_u(params, un)[0]
+
+
 # ------------------------------------------------------------------------------ z* sampler (section V-B)
 def fit_z_prior(cfg, params, u, mask=None):
     """Mean [d] and covariance [d, d] of the encoder means mu_z over a dataset u [N, n] MPa (masked)."""

@@ -255,8 +255,20 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     for m in ("random", "active", "all"):
         assert len(res["models"][m]["ring_error_mm"]) == 6 and len(res["models"][m]["over_seeds"]["ring_error_mm"]) == 2
         assert sum(res["models"][m]["ring_tips"]) <= res["models"][m]["n_train"]
-    assert ("| ring [m] | targets | ours, random (D0) | ours, active (DT) | ours, all measured (D0 + adopted) | "
-            "training tips in the ring: random / active / all |") in report
+    heads = [f"ours, {m}, {d}" for d in ("paper", "projected")
+             for m in ("random (D0)", "active (DT)", "all measured (D0 + adopted)")]
+    assert ("| ring [m] | targets | " + " | ".join(heads) + " | training tips in the ring: random / active / all |") in report
+    # the projected decoding (each decoded posture moved onto the learned forward model) beside the paper's
+    for m in ("random", "active", "all"):
+        pr, over = res["models"][m]["projected"], res["models"][m]["over_seeds"]["projected"]
+        assert pr["steps"] == 5 and len(pr["ring_error_mm"]) == 6 and len(pr["error_mm"]) == 16
+        assert len(over["ring_error_mm"]) == 2 and over["ring_error_mm"][0] == pr["ring_error_mm"]
+        assert over["periphery_z_error_mm"][0] == pr["periphery_z_error_mm"]
+        assert pr["ring_error_mm"] != res["models"][m]["ring_error_mm"]
+        assert np.isfinite(pr["sweep"]["tip_drift_mm"]) and pr["ik_interference_fraction"] == 0
+    assert "| projected decoding: periphery z error of mean tip [mm] | - | - |" in report
+    assert "| null-space sweep, projected decoding: tip drift [mm] | - | - |" in report
+    assert "| projected decoding: centre error norm [mm] |" in report.split("Over 2 training seeds")[1]
     assert (out / "fig5b_ik_by_ring.png").exists()
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "
@@ -351,3 +363,9 @@ def test_feedforward_decoding_compiles_once_for_every_model():
     assert not np.allclose(outs[0], outs[1])
     ev.vae_inverse_fn(cfg, models[0], u, n_samples=4)(y[:7], jax.random.PRNGKey(3))  # another target count
     assert ev._decoder()._cache_size() == before + 2
+    proj = [np.asarray(ev.vae_inverse_fn(cfg, p, u, n_samples=4, project_steps=2)(t, jax.random.PRNGKey(3)))
+            for p in models]  # the projected decoding: one more program, shared by both models
+    assert ev._decoder()._cache_size() == before + 3 and not np.allclose(proj[0], outs[0])
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="project_steps must be an integer >= 0"):
+            ev.vae_inverse_fn(cfg, models[0], u, project_steps=bad)

@@ -104,6 +104,7 @@ def _cli(*args):
     (["--model", "."], "one of --target"),
     (["--model", ".", "--targets", "/nonexistent.csv"], "no such file"),
     (["--model", ".", "--target", "0", "0", "1", "--postures", "0"], "--postures"),
+    (["--model", ".", "--target", "0", "0", "1", "--project", "-1"], "--project must be >= 0"),
 ])
 def test_ik_cli_refuses_bad_input_in_one_line(tmp_path, args, msg):
     r = _cli("ik", *args)
@@ -220,3 +221,4 @@ def test_the_cli_offers_the_models_ik_loads():
     from tensegrax import cli_ik
 
     assert cli_ik.MODELS == ik.MODELS
+    assert cli_ik.PROJECT_STEPS == ik.PROJECT_STEPS

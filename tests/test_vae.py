@@ -183,6 +183,24 @@ def test_toy_arm_forward_inverse_and_null_space(toy_model):
     assert kl[0] > 0.5 and np.all(kl[1:] < 0.05), kl  # the one null unit is active, the rest collapse
 
 
+def test_projection_onto_the_forward_model_corrects_the_decoded_tip(toy_model):
+    """vae.project: the decoded postures moved onto the learned forward model's level set of their targets
+    re-simulate much closer to them, inside the control box; 0 steps is the paper's decoding unchanged.
+    Measured (dev box, 2026-12-20, training keys 1-3): the arm's re-simulated error 0.21-0.24 m decoded,
+    0.051-0.068 m after 5 steps (the forward model's own error is ~0.02 m)."""
+    p, _, u, _ = toy_model
+    ut, yt = toy.sample(np.random.default_rng(99), 500)
+    mean, cov = vae.fit_z_prior(CFG, p, jnp.asarray(u, jnp.float32))
+    y = jnp.asarray(yt, jnp.float32)
+    u0 = vae.inverse(CFG, p, y, vae.sample_z(jax.random.PRNGKey(2), mean, cov, 500))[0]
+    np.testing.assert_array_equal(np.asarray(vae.project(CFG, p, u0, y, 0)), np.asarray(u0))
+    u5 = np.asarray(vae.project(CFG, p, u0, y, 5))
+    lo, hi = toy.BOUNDS
+    assert np.all(u5 >= np.asarray(lo) - 1e-5) and np.all(u5 <= np.asarray(hi) + 1e-5)
+    resim = lambda uu: np.linalg.norm(toy.fk(np.clip(np.asarray(uu, float), lo, hi)) - yt, axis=1).mean()
+    assert resim(u5) < 0.1 and resim(u5) < 0.4 * resim(u0), (resim(u5), resim(u0))
+
+
 def test_checkpoint_roundtrip(toy_model, tmp_path):
     p, _, _, _ = toy_model
     tc = train.TrainConfig(epochs=3)
