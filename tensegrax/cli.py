@@ -16,7 +16,6 @@ from . import assets, cli_ik, snapshot
 from .cli_ik import CONTACT_HELP
 
 
-
 @contextlib.contextmanager
 def log_above_bars():
     """Console log records (JAX_LOG_COMPILES's compile lines among them) on lines of their own above
@@ -178,15 +177,15 @@ def _train(a) -> int:
     return 0
 
 
-def _robot(a):
-    """The robot named by --robot (sim: C MuJoCo or MJX by --backend) and its name for the run's
-    metadata, which a resume must match. ``--backend auto`` is named by the backend it resolved to
-    here, so a run begun on a GPU (MJX) is not resumed on a CPU (C MuJoCo) without notice."""
+def _robot(a, backend: str | None = None):
+    """The robot named by --robot (sim: C MuJoCo or MJX by --backend, or by ``backend``) and its name for
+    the run's metadata, which a resume must match. ``--backend auto`` is named by the backend it resolved
+    to here, so a run begun on a GPU (MJX) is not resumed on a CPU (C MuJoCo) without notice."""
     from . import robot
     from .sim import resolve_backend
 
     if a.robot == "sim":
-        backend = resolve_backend(a.backend)
+        backend = resolve_backend(backend or a.backend)
         rob = robot.SimRobot(backend=backend, xml=assets.sim_xml(a.strut_contact))
         return rob, f"sim:{backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
@@ -302,12 +301,13 @@ def _reproduce(a) -> int:
     _run_args(a)
     preset = _preset(a)
     rob, name = _robot(a)
+    ev_rob, ev_name = (rob, name) if a.eval_backend == "same" else _robot(a, a.eval_backend)
     from . import reproduction
 
     try:
         res = reproduction.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
-                                 time_budget_s=_budget(a), traced=_traced(a), command=a.command,
-                                 model_seeds=a.model_seeds)
+                                     time_budget_s=_budget(a), traced=_traced(a), command=a.command,
+                                     model_seeds=a.model_seeds, eval_robot=ev_rob, eval_robot_name=ev_name)
     except ValueError as e:
         if "another configuration" not in str(e):
             raise
@@ -358,8 +358,9 @@ def main(argv=None) -> int:
     r.add_argument("--no-strut-contact", dest="strut_contact", action="store_false", help=CONTACT_HELP)
     r.add_argument("--model-seeds", type=int, default=1,
                    help="train each evaluated model with this many seeds and report the IK errors over them")
-    r.set_defaults(robot="sim")
-    r.set_defaults(func=_reproduce)
+    r.add_argument("--eval-backend", default="same", choices=["same", "mjx", "mujoco"], help="the simulator the "
+                   "evaluation settles on (e.g. mujoco: a GPU run evaluated on a CPU; its own reference set)")
+    r.set_defaults(robot="sim", func=_reproduce)
     em = sub.add_parser("emulate", help="serve the simulated tower behind the hardware's DDS topics (until SIGINT)")
     em.add_argument("--hw-config", default=None)
     em.add_argument("--domain", type=int, default=None)

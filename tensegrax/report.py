@@ -83,7 +83,9 @@ def render(r: dict) -> str:
     m, s = r["meta"], r["active_learning"]
     lines = [f"# tensegrax reproduce: preset `{r['preset']}`", "",
              f"{m.get('date', '')}, {m.get('device', '')}, jax {m.get('jax', '')}, commit {m.get('commit', '')}; "
-             f"seed {r['seed']}, robot {r['robot']}; {r['seconds']} s in all.", "",
+             f"seed {r['seed']}, robot {r['robot']}"
+             + (f", evaluated on {r['eval_robot']}" if r.get("eval_robot", r["robot"]) != r["robot"] else "")
+             + f"; {r['seconds']} s in all.", "",
              *([f"Command: `{r['command']}` (a rerun into the same folder resumes an interrupted run).", ""]
                if r.get("command") else []),
              f"Active learning: {s['rounds']} rounds, {s['adopted']} points adopted "

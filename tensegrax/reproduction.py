@@ -62,6 +62,7 @@ class _Eval:
     bounds: tuple
     say: object
     cached: dict
+    progress: bool = True
 
 
 def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
@@ -82,8 +83,13 @@ def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
                "(same data, configuration and seed)")
     if todo:
         ev.say(f"training the {name} model from scratch on {len(u)} points, training seeds {todo}")
-        fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k) for k in todo],
-                                ev.preset.initial_epochs)
+        from tqdm import tqdm
+
+        with tqdm(total=ev.preset.initial_epochs, unit="epoch", desc=f"train the {name} model",
+                  disable=not ev.progress) as bar:
+            tick = lambda done, m: (bar.update(done - bar.n), bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}"))
+            fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k)
+                                                               for k in todo], ev.preset.initial_epochs, on_chunk=tick)
         for k, hit in zip(todo, fresh):
             save_model(ev.out / "eval" / f"{tags[k]}_model", keys[k], *hit)
             got[k] = hit
@@ -231,14 +237,16 @@ def _figures(ev: _Eval, res: dict, sets, models, ref, iks, starts, sweeps, targe
 
 def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
               time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None,
-              model_seeds: int = 1) -> dict:
+              model_seeds: int = 1, eval_robot=None, eval_robot_name: str | None = None) -> dict:
     """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
     trained from scratch alike, both evaluated (coverage, feedforward and refined IK, null space); figures,
     ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``);
     ``traced`` and ``time_budget_s`` go to :func:`run_active_learning`; ``command`` (the command line
     that ran it) goes into the report. ``model_seeds`` > 1 trains each model that many times (training
     seeds 0..N-1 on the same data) and reports the IK errors and active units over them: the figures
-    and the main table are training seed 0's."""
+    and the main table are training seed 0's. ``eval_robot`` (named ``eval_robot_name``), where given, is
+    the simulator the evaluation settles on instead of ``robot`` (a GPU run evaluated with C MuJoCo on a
+    CPU): the models are the same, the reference set is its own."""
     from . import assets
     from . import geometry as geo
     from .benchmeta import run_meta
@@ -263,8 +271,9 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     dT = dict(np.load(out / "active" / "final.npz"))
     u_all, y_all, missing = measured(out / "active")
     sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"]), "all": (u_all, y_all)}
+    robot, robot_name, run_robot = (eval_robot or robot), (eval_robot_name or robot_name), robot_name
     settler = robot.settler
-    ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, say=say, cached={},
+    ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, say=say, cached={}, progress=progress,
                bounds=tuple(np.asarray(b, float) for b in robot.bounds))
     seeds = {name: _models(ev, sets, name, model_seeds) for name in sets}  # same seeds and epochs: only the data differ
     models = {name: s[0] for name, s in seeds.items()}
@@ -277,7 +286,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     rings = evaluate.ring_targets(ref, np.random.default_rng(seed + 17), preset.rings, preset.ring_targets)
     z_ref = np.asarray(mid.nodes[0])[:, 2]
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
-    res = {"preset": preset.name, "seed": seed, "robot": robot_name, "command": command, "active_learning": al_sum,
+    res = {"preset": preset.name, "seed": seed, "robot": run_robot, "eval_robot": robot_name, "command": command,
+           "active_learning": al_sum,
            "model_seeds": model_seeds, "all_measured_missing": missing, "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),

@@ -208,11 +208,12 @@ def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epo
 
 
 def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: int, chunk: int = 50,
-              y_norm=None, _cache: dict = {}) -> list:  # noqa: B006 - compiled-function cache
+              y_norm=None, on_chunk=None, _cache: dict = {}) -> list:  # noqa: B006 - compiled-function cache
     """K fresh models, one a key of ``keys``, trained together in one vmapped run on the same data: a model is
     the one :func:`fit_from_scratch` gives with its key (the same initialisation, minibatch orders and draws),
     up to the float rounding of batched matrix products. On a GPU, at the paper's batch of 100, K models take
     little more time than one. ``y_norm``: the tips whose mean and spread normalise y (default ``y``).
+    on_chunk(epochs_done, metrics_of_chunk [K, epochs, ...]) after every chunk, as :func:`fit`'s.
     Returns [(params, per-epoch metrics)] in the keys' order."""
     inits, kts = [], []
     for key in keys:
@@ -233,6 +234,8 @@ def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: i
         params, opt_state, m = _cache[(cfg, tc, e)](params, opt_state, ds, ks[:, 1])
         parts.append(jax.tree_util.tree_map(np.asarray, m))
         done += e
+        if on_chunk is not None:
+            on_chunk(done, parts[-1])
     metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *parts)
     pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
     return [(pick(params, i), pick(metrics, i)) for i in range(len(inits))]

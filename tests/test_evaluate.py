@@ -187,7 +187,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     rises above the equal-size random D0."""
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--n-initial", "300", "--backend", "mujoco",
-                     "--model-seeds", "2", "--quiet", "--out", str(out)]) == 0
+                     "--model-seeds", "2", "--eval-backend", "mujoco", "--quiet", "--out", str(out)]) == 0
     rows = [json.loads(x) for x in (out / "active" / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3]
     vox = [r["voxels"] for r in rows]
@@ -272,7 +272,8 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert (out / "fig5b_ik_by_ring.png").exists()
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
     assert ("Command: `tensegrax reproduce --preset small --rounds 3 --n-initial 300 --backend mujoco --model-seeds 2 "
-            f"--quiet --out {out}`") in report
+            f"--eval-backend mujoco --quiet --out {out}`") in report
+    assert res["robot"] == res["eval_robot"] == "sim:mujoco+strut-contact"  # its own settler, the same backend
     over = res["models"]["random"]["over_seeds"]["periphery_error_mm"]
     assert "Over 2 training seeds" in report
     assert f"| periphery error norm [mm] | {np.mean(over):.1f} ({min(over):.1f} to {max(over):.1f}) |" in report

@@ -285,7 +285,10 @@ def test_vmapped_seeds_train_the_models_of_their_keys():
     tc = train.TrainConfig(epochs=4, batch_size=32)
     u, y = toy.sample(np.random.default_rng(3), 128)
     keys = [jax.random.PRNGKey(5), jax.random.fold_in(jax.random.PRNGKey(5), 1)]
-    together = train.fit_seeds(CFG, tc, toy.BOUNDS, u, y, keys, tc.epochs, chunk=2)  # two chunks of 2 epochs
+    calls = []
+    together = train.fit_seeds(CFG, tc, toy.BOUNDS, u, y, keys, tc.epochs, chunk=2,  # two chunks of 2 epochs
+                               on_chunk=lambda done, m: calls.append((done, m["loss"].shape)))
+    assert calls == [(2, (2, 2)), (4, (2, 2))]  # progress after each chunk: [models, epochs of the chunk]
     for key, (p, m) in zip(keys, together):  # fit_from_scratch with fit's chunks of 2 epochs
         kinit, kt = jax.random.split(key)
         p1 = vae.init(CFG, kinit, toy.BOUNDS, y)
