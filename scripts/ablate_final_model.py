@@ -113,9 +113,12 @@ def main():
     ap.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"])
     ap.add_argument("--seed", type=int, default=0, help="the reproduction's seed (keys, ring draw)")
     ap.add_argument("--project", type=int, default=None, help="projection steps (default: the preset's)")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's; x2 for +long)")
     ap.add_argument("--out", default="results/bench/ablate_final_model.json")
     a = ap.parse_args()
     P = presets.get_preset(a.preset)
+    if a.epochs is not None:
+        P = dataclasses.replace(P, initial_epochs=a.epochs)
     run = pathlib.Path(a.run)
     sets = _data(run / "active")
     with np.load(run / "eval" / "reference.npz") as d:  # built by the reproduction (any key)
