@@ -176,7 +176,7 @@ def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100, project
 
     from . import vae
 
-    if not (isinstance(project_steps, (int, np.integer)) and not isinstance(project_steps, bool) and project_steps >= 0):
+    if isinstance(project_steps, bool) or not isinstance(project_steps, (int, np.integer)) or project_steps < 0:
         raise ValueError(f"project_steps must be an integer >= 0, got {project_steps!r}")
     mean, cov = vae.fit_z_prior(cfg, params, jnp.asarray(u_data, jnp.float32), mask)
     return lambda targets, key: _decoder()(cfg, int(n_samples), int(project_steps), params, mean, cov,

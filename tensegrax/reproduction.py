@@ -87,7 +87,10 @@ def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
 
         with tqdm(total=ev.preset.initial_epochs, unit="epoch", desc=f"train the {name} model",
                   disable=not ev.progress) as bar:
-            tick = lambda done, m: (bar.update(done - bar.n), bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}"))
+            def tick(done, m):
+                bar.update(done - bar.n)
+                bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}")
+
             fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k)
                                                                for k in todo], ev.preset.initial_epochs, on_chunk=tick)
         for k, hit in zip(todo, fresh):
@@ -153,8 +156,8 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     the paper decoding's IK at the report's targets (Fig. 5), the IK refined from, the sweep drawn)."""
     kl = np.asarray(m["kl_units"])
     unit = int(np.argmax(kl[-1]))
-    nums, ik = _ik_block(ev, params, u, targets, periph, rings, projected=False)
-    ik_paper = ik
+    nums, ik_paper = _ik_block(ev, params, u, targets, periph, rings, projected=False)
+    ik = ik_paper  # the IK refined from: the projected decoding's below, where the preset projects
     sweep, sw = _sweep(ev, params, targets[0], unit, mid_nodes, projected=False)
     support = evaluate.target_support(y, targets)
     row = {
