@@ -143,14 +143,20 @@ def test_sigint_says_how_to_resume_in_one_line(tmp_path):
     import time
 
     out = tmp_path / "d.npz"
+    # SIGINT's default action in the child: a runner started as a background job of a non-interactive shell
+    # ignores SIGINT, and a child inherits that (it would then never stop)
     p = subprocess.Popen([sys.executable, "-m", "tensegrax.cli", "collect", "--n", "100000", "--quiet", "--out", str(out),
-                          "--backend", "mujoco"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--backend", "mujoco"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     partial = tmp_path / "d.npz.partial.npz"
     t0 = time.time()
     while not partial.exists() and time.time() - t0 < 120:
         time.sleep(0.2)
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
+    try:
+        _, err = p.communicate(timeout=60)
+    finally:
+        p.kill()  # no orphan left running if it did not stop
     assert p.returncode == 130
     assert err.strip().splitlines() == ["tensegrax collect: interrupted; rerun the same command to resume"]
     assert partial.exists() and not out.exists()  # the settled chunks are kept for the rerun
