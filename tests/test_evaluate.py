@@ -230,10 +230,11 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     assert res["model_seeds"] == 2
     for m in ("random", "active"):  # seed 0 is the main table's model; seed 1 another model on the same data
         over = res["models"][m]["over_seeds"]
-        assert over["n"] == 2 and all(len(over[k]) == 2 for k in over if k != "n")
+        assert over["n"] == 2 and all(len(over[k]) == 2 for k in over if k not in ("n", "projected"))
         for k in ("periphery_z_error_mm", "periphery_error_mm", "centre_error_mm", "sample_error_mm", "active_units"):
             assert over[k][0] == res["models"][m][k]
-        assert all(np.all(np.isfinite(over[k][1])) for k in over if k != "n")
+        assert all(np.all(np.isfinite(over[k][1])) for k in over if k not in ("n", "projected"))
+        assert all(np.all(np.isfinite(v[1])) for v in over["projected"].values())
         assert over["sample_error_mm"][1] != over["sample_error_mm"][0]
         p0, p1 = (jax.tree_util.tree_leaves(_saved_params(out / "eval" / f"{tag}_model"))
                   for tag in (m, f"{m}_seed1"))
