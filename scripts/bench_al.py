@@ -6,6 +6,9 @@ Runs the real driver (``pipeline.run_active_learning``: D0 through the robot, mo
 checkpoints) into a scratch folder and reads its per-round log. The first round includes compiling
 the round; the projection is collect + initial training + first round + (rounds_full - 1) x the mean
 of the later rounds. Prints a table and writes JSON.
+
+``--warm-start on,off`` runs the same benchmark with the simulated robot's warm starts on and off, one after
+the other in one process (C MuJoCo only; :mod:`tensegrax.sim.warm`): round and measurement times side by side.
 """
 from __future__ import annotations
 
@@ -32,32 +35,50 @@ def main():
                          "host measure / compiled update; auto: traced where the robot allows it")
     ap.add_argument("--full-rounds", type=int, default=176, help="rounds of the full run to project to")
     ap.add_argument("--out", default="runs/bench_al.json")
+    ap.add_argument("--warm-start", default="default",
+                    help="comma list of on / off / default (the robot's default: on for C MuJoCo, off for MJX)")
     a = ap.parse_args()
     over = {"max_rounds": a.rounds, **({"n_initial": a.n_initial} if a.n_initial else {})}
     preset = pipeline.get_preset(a.preset, **over)
+    warms = a.warm_start.split(",")
+    if not warms or any(w not in WARM for w in warms):
+        raise SystemExit(f"--warm-start: comma list of {sorted(WARM)}; got {a.warm_start!r}")
+    runs = [_run(a, preset, w) for w in warms]
+    print(f"{'preset':<7} {'mode':<7} {'warm':<7} {'collect s':>9} {'train0 s':>8} {'round1 s':>8} {'round s':>8} "
+          f"{'measure s':>9} {'added/rd':>8} {'full run (proj) s':>17}")
+    for r in runs:
+        s = r["summary"]
+        print(f"{a.preset:<7} {s['mode']:<7} {r['warm_start']:<7} {s['collect_s']:>9.1f} {s['initial_train_s']:>8.1f} "
+              f"{r['round_s'][0]:>8.2f} {r['later_round_mean_s']:>8.3f} {r['later_measure_mean_s']:>9.3f} "
+              f"{np.mean(r['added']):>8.1f} {r['projected_full_run_s']:>17.1f}")
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    res = {**run_meta(), "preset": a.preset, "n_initial": preset.n_initial, "new_per_round": preset.al.new_per_round,
+           "epochs_per_round": preset.al.epochs_per_round, "full_rounds": a.full_rounds, "runs": runs}
+    out.write_text(json.dumps(res, indent=2))
+
+
+WARM = {"default": None, "on": True, "off": False}
+
+
+def _run(a, preset, warm: str) -> dict:
+    """One benchmark run in a scratch folder: its summary, per-round times and the projection."""
     scratch = pathlib.Path(tempfile.mkdtemp(prefix="bench_al_"))
     try:
-        rob = robot.SimRobot(backend=a.backend)
+        rob = robot.SimRobot(backend=a.backend, warm_start=WARM[warm])
         s = pipeline.run_active_learning(scratch / "run", preset, rob, robot_name=f"sim:{a.backend}", progress=True,
-                                     traced={"auto": None, "traced": True, "host": False}[a.rounds_mode])
+                                         traced={"auto": None, "traced": True, "host": False}[a.rounds_mode])
         rows = [json.loads(x) for x in (scratch / "run" / "rounds.jsonl").read_text().splitlines()]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     rt = np.array([r["round_s"] for r in rows])
+    mt = np.array([r.get("measure_s", np.nan) for r in rows])
     later = float(rt[1:].mean()) if len(rt) > 1 else float(rt[0])
     proj = s["collect_s"] + s["initial_train_s"] + float(rt[0]) + (a.full_rounds - 1) * later
-    res = {**run_meta(), "preset": a.preset, "n_initial": preset.n_initial, "new_per_round": preset.al.new_per_round,
-           "epochs_per_round": preset.al.epochs_per_round, "summary": s, "round_s": rt.tolist(),
-           "added": [r["added"] for r in rows], "later_round_mean_s": later, "full_rounds": a.full_rounds,
-           "projected_full_run_s": proj}
-    print(f"{'preset':<7} {'mode':<7} {'collect s':>9} {'train0 s':>8} {'round1 s':>8} {'round s':>8} "
-          f"{'added/rd':>8} {'full run (proj) s':>17}")
-    print(f"{a.preset:<7} {s['mode']:<7} {s['collect_s']:>9.1f} {s['initial_train_s']:>8.1f} {rt[0]:>8.2f} "
-          f"{later:>8.3f} {np.mean(res['added']):>8.1f} {proj:>17.1f}")
-    out = pathlib.Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-
+    return {"warm_start": "on" if rob.warm is not None else "off", "summary": s, "round_s": rt.tolist(),
+            "measure_s": mt.tolist(), "added": [r["added"] for r in rows], "later_round_mean_s": later,
+            "later_measure_mean_s": float(mt[1:].mean()) if len(mt) > 1 else float(mt[0]),
+            "projected_full_run_s": proj}
 
 if __name__ == "__main__":
     main()

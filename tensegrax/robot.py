@@ -6,11 +6,14 @@ pairs ``8k + 2i`` / ``8k + 2i + 1`` are the two cylinders leaving bottom node ``
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from . import geometry as geo
 from .protocols import Measurement, Robot, TraceableRobot
-from .sim.common import Equilibrium
+from .sim.common import Equilibrium, validate_pressures
+from .sim.warm import WarmStarts
 
 __all__ = ["Measurement", "Robot", "TraceableRobot", "SimRobot", "paper_bounds", "sample_uniform"]
 
@@ -37,20 +40,61 @@ class SimRobot:
 
     Args:
       backend: "mujoco" (C MuJoCo, CPU threads), "mjx" (JAX, sharded over devices) or "auto".
+      warm_start: keep the equilibria this robot has settled and start each new settle from the nearest
+        one's pose (:mod:`tensegrax.sim.warm`); a sample the warm start leaves unconverged is settled again
+        from the reference pose. None (default): on for a settler that takes starts (C MuJoCo), off for MJX.
+        The equilibria are the same within the settle's tolerance, not the same bits, so a run's numbers
+        depend slightly on what this robot settled before (a resumed run starts with none kept).
+      warm_capacity: equilibria kept (the newest; 65,536 poses are ~70 MB).
     """
 
-    def __init__(self, backend: str = "mujoco", **kw):
-        from .sim import make_settler
+    #: no warm starts unless ``__init__`` sets them up (subclasses that bring their own settler)
+    warm: WarmStarts | None = None
 
+    def __init__(self, backend: str = "mujoco", warm_start: bool | None = None, warm_capacity: int = 65536, **kw):
+        from .sim import make_settler, resolve_backend
+
+        if warm_start and resolve_backend(backend) != "mujoco":
+            raise ValueError(f"warm_start needs a settler that takes starts (C MuJoCo); {backend!r} does not")
         self.settler = make_settler(backend, **kw)
         self.bounds = paper_bounds()
         if hasattr(self.settler, "measure_fn"):  # MJX: traceable, so active learning compiles the round whole
             self.measure_fn, self.replicate = self.settler.measure_fn, self.settler.replicate
+        if getattr(self.settler, "warm_starts", False) and warm_start is not False:
+            s = self.settler
+            self.warm = WarmStarts(s.ctrl_lo, s.ctrl_hi, s.model.nq, warm_capacity)
 
     def settle(self, u: np.ndarray, clip: bool = False) -> Equilibrium:
-        return self.settler.settle(u, clip=clip)
+        if self.warm is None:
+            return self.settler.settle(u, clip=clip)
+        s = self.settler
+        u = validate_pressures(u, s.ctrl_lo, s.ctrl_hi, clip=clip)
+        near = self.warm.nearest(u)
+        if near is None:
+            eq, q = s.settle(u, return_qpos=True)
+        else:
+            eq, q = s.settle(u, qpos0=near[0], return_qpos=True)
+            again = ~eq.converged
+            if again.any():  # from the reference pose, as without warm starts
+                tried = eq.iterations[again]
+                eq2, q2 = s.settle(u[again], return_qpos=True)
+                eq = _replace_rows(eq, eq2, again)
+                eq.iterations[again] += tried  # both attempts count
+                q[again] = q2
+        self.warm.add(u[eq.converged], q[eq.converged])
+        return eq
 
     def measure(self, u: np.ndarray) -> Measurement:
         eq = self.settle(u)
         y = np.where(eq.converged[:, None], eq.tip, np.nan)
         return Measurement(y=y, settled=np.asarray(eq.converged), info={"equilibrium": eq})
+
+
+def _replace_rows(eq: Equilibrium, other: Equilibrium, rows: np.ndarray) -> Equilibrium:
+    """eq with its ``rows`` (a boolean mask) taken from ``other`` (one row a True of the mask)."""
+    out = {}
+    for f in dataclasses.fields(eq):
+        a = np.array(getattr(eq, f.name), copy=True)
+        a[rows] = getattr(other, f.name)
+        out[f.name] = a
+    return type(eq)(**out)
