@@ -53,12 +53,15 @@ def _ik_errors(ik: dict, periph: np.ndarray) -> dict:
 @dataclasses.dataclass
 class _Eval:
     """What the stages of :func:`reproduce` share: the run folder, its preset and seed, the simulator, the
-    valve box, the progress/timing line and the record of what was read back from ``eval/``."""
+    valve box, the progress/timing line and the record of what was read back from ``eval/``. ``settle_with``
+    takes the evaluation's bulk settles (IK postures, sweeps, re-settled training rows): the robot where it
+    warm-starts them from the equilibria it has kept (:class:`~tensegrax.robot.SimRobot`), else ``settler``."""
 
     out: pathlib.Path
     preset: Preset
     seed: int
     settler: object
+    settle_with: object
     bounds: tuple
     say: object
     cached: dict
@@ -123,7 +126,7 @@ def _inverse(ev: _Eval, params, u, projected: bool = False):
 
 def _ik_of(ev: _Eval, inv, targets) -> dict:
     """Feedforward IK through ``inv``: the same targets and z* draws for every model."""
-    return evaluate.feedforward_ik(inv, targets, ev.settler, ev.bounds, jax.random.PRNGKey(ev.seed + 11))
+    return evaluate.feedforward_ik(inv, targets, ev.settle_with, ev.bounds, jax.random.PRNGKey(ev.seed + 11))
 
 
 def _ring_errors(ev: _Eval, inv, rings) -> list:
@@ -142,7 +145,7 @@ def _ik_block(ev: _Eval, params, u, targets, periph, rings, projected: bool):
 
 def _sweep(ev: _Eval, params, target, unit: int, mid_nodes, projected: bool):
     """The null-space sweep of ``unit`` at ``target``: results.json's entry and the sweep itself."""
-    sw = evaluate.null_space_sweep(ev.preset.vae, params, target, ev.settler, ev.bounds, unit, mid_nodes=mid_nodes,
+    sw = evaluate.null_space_sweep(ev.preset.vae, params, target, ev.settle_with, ev.bounds, unit, mid_nodes=mid_nodes,
                                    project_steps=ev.preset.ik_projection if projected else 0)
     return {"unit": unit, "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
             "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
@@ -169,7 +172,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         "centre_support": float(support[~periph].mean()), "periphery_support": float(support[periph].mean()),
         "ik_settled_fraction": float(np.mean(ik["settled_fraction"])),
         "ik_interference_fraction": float(np.mean(ik["interference_fraction"])),
-        "data_interference": evaluate.strut_interference(ev.settler, u, np.random.default_rng(ev.seed + 13),
+        "data_interference": evaluate.strut_interference(ev.settle_with, u, np.random.default_rng(ev.seed + 13),
                                                           ev.preset.interference_samples),
         "error_xyz_mm": ik["error_xyz_mm"].tolist(), "error_mm": ik["error_mm"].tolist(),
         "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
@@ -276,7 +279,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"]), "all": (u_all, y_all)}
     robot, robot_name, run_robot = (eval_robot or robot), (eval_robot_name or robot_name), robot_name
     settler = robot.settler
-    ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, say=say, cached={}, progress=progress,
+    warm = robot if getattr(robot, "warm", None) is not None else settler
+    ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, settle_with=warm, say=say, cached={}, progress=progress,
                bounds=tuple(np.asarray(b, float) for b in robot.bounds))
     seeds = {name: _models(ev, sets, name, model_seeds) for name in sets}  # same seeds and epochs: only the data differ
     models = {name: s[0] for name, s in seeds.items()}

@@ -13,7 +13,7 @@ import numpy as np
 from . import geometry as geo
 from .protocols import Measurement, Robot, TraceableRobot
 from .sim.common import Equilibrium, validate_pressures
-from .sim.warm import WarmStarts
+from .sim.warm import WARM_DISTANCE, WARM_RADIUS, WarmStarts
 
 __all__ = ["Measurement", "Robot", "TraceableRobot", "SimRobot", "paper_bounds", "sample_uniform"]
 
@@ -40,9 +40,9 @@ class SimRobot:
 
     Args:
       backend: "mujoco" (C MuJoCo, CPU threads), "mjx" (JAX, sharded over devices) or "auto".
-      warm_start: keep the equilibria this robot has settled and start each new settle from the nearest
-        one's pose (:mod:`tensegrax.sim.warm`); a sample the warm start leaves unconverged is settled again
-        from the reference pose. None (default): on for a settler that takes starts (C MuJoCo), off for MJX.
+      warm_start: keep the equilibria this robot has settled and start a new settle from the nearest one's
+        pose where that one is near and its tip off the axis (:mod:`tensegrax.sim.warm`); a sample the warm start
+        leaves unconverged is settled again from the reference pose. None (default): on for a settler that takes starts (C MuJoCo), off for MJX.
         The equilibria are the same within the settle's tolerance, not the same bits, so a run's numbers
         depend slightly on what this robot settled before (a resumed run starts with none kept).
       warm_capacity: equilibria kept (the newest; 65,536 poses are ~70 MB).
@@ -62,7 +62,7 @@ class SimRobot:
             self.measure_fn, self.replicate = self.settler.measure_fn, self.settler.replicate
         if getattr(self.settler, "warm_starts", False) and warm_start is not False:
             s = self.settler
-            self.warm = WarmStarts(s.ctrl_lo, s.ctrl_hi, s.model.nq, warm_capacity)
+            self.warm = WarmStarts(*self.bounds, s.model.nq, warm_capacity)
 
     def settle(self, u: np.ndarray, clip: bool = False) -> Equilibrium:
         if self.warm is None:
@@ -70,18 +70,20 @@ class SimRobot:
         s = self.settler
         u = validate_pressures(u, s.ctrl_lo, s.ctrl_hi, clip=clip)
         near = self.warm.nearest(u)
-        if near is None:
-            eq, q = s.settle(u, return_qpos=True)
-        else:
-            eq, q = s.settle(u, qpos0=near[0], return_qpos=True)
-            again = ~eq.converged
-            if again.any():  # from the reference pose, as without warm starts
-                tried = eq.iterations[again]
-                eq2, q2 = s.settle(u[again], return_qpos=True)
-                eq = _replace_rows(eq, eq2, again)
-                eq.iterations[again] += tried  # both attempts count
-                q[again] = q2
-        self.warm.add(u[eq.converged], q[eq.converged])
+        q0 = np.broadcast_to(s.qpos_ref, (len(u), len(s.qpos_ref))).copy()
+        warm = np.zeros(len(u), bool) if near is None else \
+            (np.linalg.norm(near[1][:, :2], axis=1) > WARM_RADIUS) & (near[2] < WARM_DISTANCE)
+        if near is not None:
+            q0[warm] = near[0][warm]
+        eq, q = s.settle(u, qpos0=q0, return_qpos=True)
+        again = warm & ~eq.converged
+        if again.any():  # from the reference pose, as without warm starts
+            tried = eq.iterations[again]
+            eq2, q2 = s.settle(u[again], return_qpos=True)
+            eq = _replace_rows(eq, eq2, again)
+            eq.iterations[again] += tried  # both attempts count
+            q[again] = q2
+        self.warm.add(u[eq.converged], q[eq.converged], eq.tip[eq.converged])
         return eq
 
     def measure(self, u: np.ndarray) -> Measurement:

@@ -11,17 +11,18 @@ def test_nearest_returns_the_kept_pose_of_the_closest_pressure_and_forgets_the_o
     w = WarmStarts(lo, hi, nq=2, capacity=3)
     assert len(w) == 0 and w.nearest(np.ones((1, 3))) is None
     u = np.array([[0.1, 0.2, 0.4], [0.9, 1.8, 3.6], [0.5, 1.0, 2.0]])
-    w.add(u, np.arange(6.0).reshape(3, 2))
-    q, d = w.nearest(u[[2, 0]] + [0.01, 0.0, 0.0])
+    w.add(u, np.arange(6.0).reshape(3, 2), np.arange(9.0).reshape(3, 3))
+    q, tip, d = w.nearest(u[[2, 0]] + [0.01, 0.0, 0.0])
     np.testing.assert_array_equal(q, [[4.0, 5.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(tip, [[6.0, 7.0, 8.0], [0.0, 1.0, 2.0]])
     np.testing.assert_allclose(d, 0.01, rtol=1e-5)  # in the box's unit cube
     # distances are in the unit cube: 0.3 along the 4-wide axis is nearer than 0.2 along the 1-wide one
     w2 = WarmStarts(lo, hi, nq=1)
-    w2.add(np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.3]]), np.array([[1.0], [2.0]]))
+    w2.add(np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.3]]), np.array([[1.0], [2.0]]), np.zeros((2, 3)))
     assert w2.nearest(np.zeros((1, 3)))[0][0, 0] == 2.0
-    w.add(np.array([[1.0, 2.0, 4.0], [0.0, 0.0, 0.0]]), np.array([[6.0, 7.0], [8.0, 9.0]]))  # over capacity
-    assert len(w) == 3
-    q, d = w.nearest(np.array([[0.1, 0.2, 0.4], [0.5, 1.0, 2.0]]))
+    w.add(np.array([[1.0, 2.0, 4.0], [0.0, 0.0, 0.0]]), np.array([[6.0, 7.0], [8.0, 9.0]]), np.zeros((2, 3)))
+    assert len(w) == 3  # over capacity: the oldest row went
+    q, _, d = w.nearest(np.array([[0.1, 0.2, 0.4], [0.5, 1.0, 2.0]]))
     assert q[0, 0] == 8.0 and d[0] > 0  # the first row was overwritten: its nearest is now [0, 0, 0]
     np.testing.assert_array_equal(q[1], [4.0, 5.0])
 
@@ -33,13 +34,17 @@ def test_bad_warm_start_stores_are_refused(kw):
     with pytest.raises(ValueError):
         WarmStarts(**args)
     w = WarmStarts(np.zeros(3), np.ones(3), 2)
-    with pytest.raises(ValueError, match="must be"):
-        w.add(np.zeros((2, 3)), np.zeros((3, 2)))
+    for u, q, tip in ((np.zeros((2, 3)), np.zeros((3, 2)), np.zeros((2, 3))),
+                      (np.zeros((2, 3)), np.zeros((2, 2)), np.zeros((2, 2))),
+                      (np.zeros((2, 4)), np.zeros((2, 2)), np.zeros((2, 3)))):
+        with pytest.raises(ValueError, match="must be"):
+            w.add(u, q, tip)
 
 
 def test_warm_starts_find_the_same_equilibria_in_fewer_iterations(coordinated):
     """One-sided bends (what active learning asks for) and their neighbours: from the neighbours' kept poses
-    the settle finds the cold start's equilibria in well under half the iterations."""
+    the settle finds the cold start's equilibria in well under half the iterations. Near the axis the
+    reference pose stays the start."""
     lo, hi = robot.paper_bounds()
     bends = coordinated[:4]
     near = np.clip(bends + np.random.default_rng(0).normal(0.0, 0.02, bends.shape), lo, hi)
@@ -55,6 +60,13 @@ def test_warm_starts_find_the_same_equilibria_in_fewer_iterations(coordinated):
     assert ew.iterations.sum() < 0.5 * ec.iterations.sum(), (ew.iterations, ec.iterations)
     m = warm.measure(near[:2])  # measure goes through the same path
     np.testing.assert_allclose(m.y, ec.tip[:2], atol=1e-6)
+    calls = []
+    inner = warm.settler.settle
+    warm.settler.settle = lambda u, **kw: calls.append(kw["qpos0"]) or inner(u, **kw)
+    lo_, hi_ = robot.paper_bounds()
+    mid = 0.5 * (lo_ + hi_)
+    warm.settle(mid[None])  # upright: its nearest kept pose is a bend, the reference pose is the better start
+    np.testing.assert_array_equal(calls[-1][0], warm.settler.qpos_ref)
 
 
 def test_a_sample_the_warm_start_leaves_unconverged_is_settled_from_the_reference_pose(coordinated):
@@ -62,19 +74,22 @@ def test_a_sample_the_warm_start_leaves_unconverged_is_settled_from_the_referenc
     inner, calls = warm.settler, []
 
     class FailsWarm:  # the settler, but every warm-started sample comes back unconverged
-        ctrl_lo, ctrl_hi = inner.ctrl_lo, inner.ctrl_hi
+        ctrl_lo, ctrl_hi, qpos_ref = inner.ctrl_lo, inner.ctrl_hi, inner.qpos_ref
 
         def settle(self, u, qpos0=None, return_qpos=False):
-            calls.append(qpos0 is not None)
+            warm = qpos0 is not None and not np.array_equal(qpos0, np.broadcast_to(inner.qpos_ref, qpos0.shape))
+            calls.append(warm)
             eq, q = inner.settle(u, qpos0=qpos0, return_qpos=True)
-            if qpos0 is not None:
+            if warm:
                 eq = eq.replace(converged=np.zeros(len(u), bool))
             return eq, q
 
+    lo, hi = robot.paper_bounds()
+    near = np.clip(coordinated[:2] + 0.02, lo, hi)
     warm.settle(coordinated[:2])
     warm.settler = FailsWarm()
-    eq = warm.settle(coordinated[2:4])
-    cold = inner.settle(coordinated[2:4])
+    eq = warm.settle(near)
+    cold = inner.settle(near)
     assert calls == [True, False] and eq.converged.all()
     np.testing.assert_allclose(eq.tip, cold.tip, atol=1e-9)
     assert np.all(eq.iterations > cold.iterations)  # both attempts are counted

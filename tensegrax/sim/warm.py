@@ -1,8 +1,11 @@
 """Warm starts: the equilibria a settler has found, kept so that a new settle starts from the pose of the
 nearest one (in pressure space) instead of the straight reference pose.
 
-The strongly bent postures active learning asks for take the C-MuJoCo Newton settle ~33 iterations from the
-reference pose and ~14 from the equilibrium of a neighbouring pressure vector. Static equilibrium does not
+The strongly bent postures active learning asks for (tips 0.5-0.76 m from the axis) take the C-MuJoCo Newton
+settle 35-41 iterations from the reference pose and 13-14 from the equilibrium of a neighbouring pressure
+vector; near the axis the reference pose is as good a start and its first Jacobian is free, so
+:class:`~tensegrax.robot.SimRobot` warm-starts only where the neighbour's tip is off the axis
+(``WARM_RADIUS``) and the neighbour is near (``WARM_DISTANCE``). Static equilibrium does not
 depend on the path to it, so the settle finds the same equilibrium from either start wherever it is unique
 (measured: tips identical to 1e-4 mm on 200 active-learning inputs, BENCHMARKS.md "Warm starts");
 :class:`~tensegrax.robot.SimRobot` settles again from the reference pose any sample a warm start left
@@ -12,15 +15,24 @@ from __future__ import annotations
 
 import numpy as np
 
+#: a neighbour whose tip lies farther than this from the axis [m] is a better start than the reference pose
+#: (measured, 200 inputs: tips within 0.2 m took 12.3 -> 14.5 iterations warm, 0.31-0.49 m 19.9 -> 19.7,
+#: 0.50-0.69 m 35.2 -> 14.3)
+WARM_RADIUS = 0.4
+#: ... and nearer than this in the sampling box's unit cube (whose diagonal is 6.3 for 40 channels): bends
+#: started from neighbours at a median 2.0 still took 23.7 iterations against 33.5 cold
+WARM_DISTANCE = 2.5
+
 #: rows of the distance matrix computed at once (B x capacity float32 blocks of at most ~256 MB)
 _BLOCK = 1024
 
 
 class WarmStarts:
-    """A bounded store of (pressure, pose) pairs with nearest-neighbour lookup.
+    """A bounded store of (pressure, pose, tip) triples with nearest-neighbour lookup.
 
     Args:
-      lo, hi: the pressure box [n]; distances are taken in the box's unit cube.
+      lo, hi: the pressure box [n] (the robot's: the paper's sampling box); distances are taken in its unit
+        cube.
       nq: the pose length (``MjModel.nq``).
       capacity: rows kept; once full, the oldest are overwritten (the newest equilibria are the ones nearest
         to what is asked next: active learning's rounds move outward together).
@@ -36,30 +48,34 @@ class WarmStarts:
         self.x = np.zeros((int(capacity), lo.shape[0]), np.float32)  # pressures in the unit cube
         self.sq = np.zeros(int(capacity), np.float32)  # their squared norms
         self.q = np.zeros((int(capacity), int(nq)))
+        self.tip = np.zeros((int(capacity), 3))
         self.size, self._head = 0, 0
 
     def __len__(self) -> int:
         return self.size
 
     def _unit(self, u) -> np.ndarray:
-        return ((np.asarray(u, float) - self.lo) * self.scale).astype(np.float32)
+        u = np.asarray(u, float)
+        if u.ndim != 2 or u.shape[1] != len(self.lo):
+            raise ValueError(f"pressures must be [k, {len(self.lo)}]; got {u.shape}")
+        return ((u - self.lo) * self.scale).astype(np.float32)
 
-    def add(self, u, q) -> None:
-        """Keep the equilibria q [k, nq] of pressures u [k, n] (the newest ``capacity`` are kept)."""
-        x, q = self._unit(u), np.asarray(q, float)
-        if x.ndim != 2 or q.shape != (len(x), self.q.shape[1]):
-            raise ValueError(f"u and q must be [k, {self.x.shape[1]}] and [k, {self.q.shape[1]}]; "
-                             f"got {x.shape}, {q.shape}")
+    def add(self, u, q, tip) -> None:
+        """Keep the equilibria q [k, nq] (tips [k, 3]) of pressures u [k, n]; the newest ``capacity`` stay."""
+        x, q, tip = self._unit(u), np.asarray(q, float), np.asarray(tip, float)
+        if q.shape != (len(x), self.q.shape[1]) or tip.shape != (len(x), 3):
+            raise ValueError(f"u, q and tip must be [k, {self.x.shape[1]}], [k, {self.q.shape[1]}] and [k, 3]; "
+                             f"got {x.shape}, {q.shape}, {tip.shape}")
         cap = len(self.x)
-        x, q = x[-cap:], q[-cap:]
+        x, q, tip = x[-cap:], q[-cap:], tip[-cap:]
         idx = (self._head + np.arange(len(x))) % cap
-        self.x[idx], self.sq[idx], self.q[idx] = x, np.einsum("ij,ij->i", x, x), q
+        self.x[idx], self.sq[idx], self.q[idx], self.tip[idx] = x, np.einsum("ij,ij->i", x, x), q, tip
         self._head = int((self._head + len(x)) % cap)
         self.size = min(cap, self.size + len(x))
 
-    def nearest(self, u) -> tuple[np.ndarray, np.ndarray] | None:
-        """The kept poses nearest to each row of u [B, n] and their distances in the unit cube [B];
-        None while nothing is kept."""
+    def nearest(self, u) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """For each row of u [B, n]: the nearest kept pose [B, nq], its tip [B, 3] and its distance in the unit
+        cube [B]; None while nothing is kept."""
         if self.size == 0:
             return None
         x = self._unit(u)
@@ -69,4 +85,4 @@ class WarmStarts:
             b = x[s:s + _BLOCK]
             idx[s:s + _BLOCK] = np.argmin(sq[None, :] - 2.0 * (b @ X.T), axis=1)  # |b|^2 does not change argmin
         dist = np.linalg.norm(x - X[idx], axis=1)
-        return self.q[idx].copy(), dist
+        return self.q[idx].copy(), self.tip[idx].copy(), dist
