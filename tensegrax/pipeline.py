@@ -92,7 +92,9 @@ def round_log(state: active.ALState, metrics: dict, timing: dict, y0: np.ndarray
 
 
 class _Replaced:
-    """``replaced.npz``: the rows each round took out of D_t (u, y, round), kept through round ``step``."""
+    """``replaced.npz``: the rows each round took out of D_t (u, y, round), kept through round ``step``.
+    Rows are added each round and written with each checkpoint (:meth:`save`, before the checkpoint: a
+    resume keeps the rows of the rounds it does not redo)."""
 
     def __init__(self, path: pathlib.Path, step: int | None, n_u: int, n_y: int):
         self.path = path
@@ -101,21 +103,24 @@ class _Replaced:
             with np.load(path) as d:
                 keep = d["round"] <= step
                 self.u, self.y, self.round = [d["u"][keep]], [d["y"][keep]], [d["round"][keep]]
-        self._save()
+        self.save()
 
     def add(self, t: int, rep: dict) -> None:
         k = np.asarray(rep["mask"], bool)
         self.u.append(np.asarray(rep["u"])[k])
         self.y.append(np.asarray(rep["y"])[k])
         self.round.append(np.full(int(k.sum()), t, np.int32))
-        self._save()
 
-    def _save(self):
+    def save(self):
         save_npz_atomic(self.path, u=np.concatenate(self.u), y=np.concatenate(self.y),
                         round=np.concatenate([np.zeros(0, np.int32), *self.round]))
 
 
 # ------------------------------------------------------------------------------ the driver
+#: seconds between round checkpoints (:func:`run_active_learning`): a paper-preset checkpoint costs ~0.2-0.3 s
+#: on the 2-core box, a GPU round ~0.5 s
+CHECKPOINT_S = 30.0
+
 def _log_lines_through(log_path: pathlib.Path, step: int) -> list[str]:
     """The lines of ``rounds.jsonl`` for rounds 1..``step`` (the checkpoint's), for a resume to keep.
 
@@ -239,15 +244,76 @@ def _round_runner(robot, P: Preset, ac, state, traced: bool | None):
     return run_round, "traced", state
 
 
+class _Saver:
+    """Round checkpoints: ``replaced.npz`` first (a checkpoint's rounds always have their rows), then the state."""
+
+    def __init__(self, ck, meta: dict, replaced: _Replaced, state: active.ALState):
+        self.ck, self.meta, self.replaced = ck, meta, replaced
+        self.saved, self.t = int(state.t), time.perf_counter()
+
+    def __call__(self, state: active.ALState) -> None:
+        if int(state.t) > self.saved:
+            self.replaced.save()
+            train.save_tree(self.ck, int(state.t), _to_tree(state), self.meta)
+            self.saved, self.t = int(state.t), time.perf_counter()
+
+
+def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, log_path, time_budget_s,
+            checkpoint_s: float, progress: bool, phases: _Phases):
+    """Rounds until a limit (:func:`run_active_learning`): each logged as it ends, checkpointed every
+    ``checkpoint_s`` and at the end. Returns (state, the stop reason, this call's round times [s])."""
+    from tqdm import tqdm
+
+    t_rounds, took = time.perf_counter(), []
+
+    def stop_reason(s):
+        if int(s.t) >= P.max_rounds:
+            return "rounds"
+        if int(s.adopted) >= P.adopt_total:
+            return "adopted"
+        slowest = max(took[1:] or took or [0.0])
+        if time_budget_s is not None and time.perf_counter() - t_rounds + slowest > time_budget_s:
+            return "time"
+        return None
+
+    with tqdm(total=P.max_rounds, initial=int(state.t), unit="round", desc="active learning",
+              disable=not progress) as bar, log_path.open("a") as lf:
+        try:
+            while (stopped := stop_reason(state)) is None:
+                t_r = time.perf_counter()
+                new, m, timing = run_round(state)
+                took.append(time.perf_counter() - t_r)
+                m = dict(m)
+                rep = jax.device_get(m.pop("replaced"))
+                if len(took) == 1:  # this call's first round compiles its programs
+                    phases.mark("first_round_s", time.time() - took[0])
+                row = round_log(new, m, timing, y0)
+                lf.write(json.dumps(row) + "\n")  # log first: a kill before the checkpoint redoes this round
+                lf.flush()
+                replaced.add(int(new.t), rep)
+                state = new  # logged and its rows kept: the state a checkpoint may save
+                if time.perf_counter() - save.t >= checkpoint_s:
+                    save(state)
+                bar.update(1)
+                bar.set_postfix(added=row["added"], voxels=row["voxels"], loss=f"{row['train_loss']:.3f}")
+        finally:  # the rounds ended, or an exception (Ctrl-C, a robot's error) stopped them: keep what is done
+            save(state)
+    return state, stopped, took
+
+
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
                         traced: bool | None = None, progress: bool = True,
-                        time_budget_s: float | None = None) -> dict:
+                        time_budget_s: float | None = None, checkpoint_s: float = CHECKPOINT_S) -> dict:
     """Run (or resume) active learning into ``out``; returns a summary dict.
 
     time_budget_s: wall-clock budget of this call's rounds [s]; no round is started that would end
     after it (predicted from the slowest round so far, leaving out this call's first round, which
     compiles, once there are others). The summary's ``stopped`` says which limit
     ended the rounds: "rounds", "adopted" or "time". A later call resumes where this one stopped.
+    checkpoint_s: a round is checkpointed once this many seconds have passed since the last checkpoint, and
+    the last round a call completes always is (its rounds ended, or an exception such as Ctrl-C stopped
+    it); 0: every round. A kill (SIGKILL, a lost machine) loses at most the rounds since the last
+    checkpoint, which the resume redoes exactly. Every round's line is in ``rounds.jsonl`` as it ends.
     ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
     this call's rounds ran, None if it ran none (a resume after the last round).
 
@@ -255,10 +321,10 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     :class:`~tensegrax.protocols.TraceableRobot` (the MJX simulator) and ``traced`` is not False, rounds run as one compiled ``al_step`` with
     the settle inside, else as :class:`~tensegrax.active.HostRound`.
     """
-    from tqdm import tqdm
-
     if time_budget_s is not None and not time_budget_s >= 0:  # before any measurement or training
         raise ValueError(f"time_budget_s must be >= 0 seconds, got {time_budget_s}")
+    if not (isinstance(checkpoint_s, (int, float)) and not isinstance(checkpoint_s, bool) and checkpoint_s >= 0):
+        raise ValueError(f"checkpoint_s must be >= 0 seconds, got {checkpoint_s!r}")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     P = preset
@@ -281,35 +347,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     ac = _calibrated(out, P, state, phases)
     run_round, mode, state = _round_runner(robot, P, ac, state, traced)
     replaced = _Replaced(out / "replaced.npz", step, P.vae.n_u, P.vae.n_y)
-    t_rounds, took = time.perf_counter(), []  # this call's round times [s]
-
-    def stop_reason(s):
-        if int(s.t) >= P.max_rounds:
-            return "rounds"
-        if int(s.adopted) >= P.adopt_total:
-            return "adopted"
-        slowest = max(took[1:] or took or [0.0])
-        if time_budget_s is not None and time.perf_counter() - t_rounds + slowest > time_budget_s:
-            return "time"
-        return None
-
-    with tqdm(total=P.max_rounds, initial=int(state.t), unit="round", desc="active learning",
-              disable=not progress) as bar, log_path.open("a") as lf:
-        while (stopped := stop_reason(state)) is None:
-            t_r = time.perf_counter()
-            state, m, timing = run_round(state)
-            took.append(time.perf_counter() - t_r)
-            m = dict(m)
-            rep = jax.device_get(m.pop("replaced"))
-            if len(took) == 1:  # this call's first round compiles its programs
-                phases.mark("first_round_s", time.time() - took[0])
-            row = round_log(state, m, timing, y0)
-            lf.write(json.dumps(row) + "\n")  # log first: a kill before the save redoes this round
-            lf.flush()
-            replaced.add(int(state.t), rep)
-            train.save_tree(ck, int(state.t), _to_tree(state), meta)
-            bar.update(1)
-            bar.set_postfix(added=row["added"], voxels=row["voxels"], loss=f"{row['train_loss']:.3f}")
+    state, stopped, took = _rounds(P, state, run_round, replaced, y0, _Saver(ck, meta, replaced, state), log_path,
+                                   time_budget_s, checkpoint_s, progress, phases)
     u, y, mask = (np.asarray(a) for a in (state.data.u, state.data.y, state.data.mask))
     save_npz_atomic(out / "final.npz", u=u[mask], y=y[mask])
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),

@@ -163,7 +163,7 @@ from tensegrax import pipeline
 p = pipeline.Preset(name="toy", n_initial=300, initial_epochs=10, max_rounds=5, adopt_total=10**9,
                     vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
 print(pipeline.run_active_learning(sys.argv[1], p, ToyRobot(delay=float(sys.argv[2])), seed=3, robot_name="toy",
-                                   progress=False), flush=True)
+                                   progress=False, checkpoint_s=0), flush=True)
 """
 
 
@@ -221,6 +221,52 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
     assert missing == 0 and len(u_all) == int(d0["settled"].sum()) + rb[-1]["adopted"] > len(b["u"])
     assert len(kb["u"]) == rb[-1]["adopted"] and set(kb["round"]) <= {1, 2, 3, 4, 5}
     np.testing.assert_allclose(y_all, toy.fk(u_all), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_rounds_between_checkpoints_are_redone_exactly_and_an_error_keeps_the_rounds_done(tmp_path):
+    """Checkpoints every ``checkpoint_s``: a kill loses the rounds since the last one (their log lines and
+    replaced rows are dropped and redone, with the same result); an exception checkpoints the last round done."""
+    from tensegrax import pipeline
+
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=4, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    with pytest.raises(ValueError, match="checkpoint_s"):
+        pipeline.run_active_learning(tmp_path / "bad", p, ToyRobot(), progress=False, checkpoint_s=-1)
+    run = lambda out, rob, **kw: pipeline.run_active_learning(out, p, rob, seed=1, progress=False, **kw)
+    run(tmp_path / "a", ToyRobot(), checkpoint_s=0)
+    assert train.complete_steps(tmp_path / "a" / "ckpt") == [2, 3, 4]  # every round (orbax keeps 3)
+
+    class Fails(ToyRobot):  # the robot fails in round 3's measurement
+        calls = 0
+
+        def measure(self, u):
+            Fails.calls += 1
+            if Fails.calls == 2 + 3:  # D_0's two chunks, then rounds 1, 2, 3
+                raise RuntimeError("the robot stopped")
+            return super().measure(u)
+
+    b = tmp_path / "b"
+    with pytest.raises(RuntimeError, match="robot stopped"):
+        run(b, Fails(), checkpoint_s=1e9)
+    assert train.complete_steps(b / "ckpt") == [0, 2]  # model 0, and the last round done
+    assert len((b / "rounds.jsonl").read_text().splitlines()) == 2
+    assert set(np.load(b / "replaced.npz")["round"]) <= {1, 2}
+    run(b, ToyRobot(), checkpoint_s=1e9)
+    assert train.complete_steps(b / "ckpt") == [0, 2, 4]  # a checkpoint when the rounds end
+    # a kill after round 4's line and rows but before its checkpoint: the resume redoes rounds 3 and 4
+    import shutil
+
+    shutil.rmtree(b / "ckpt" / "4")
+    (b / "final.npz").unlink()
+    run(b, ToyRobot(), checkpoint_s=1e9)
+    for f in ("final.npz", "replaced.npz"):
+        fa, fb = np.load(tmp_path / "a" / f), np.load(b / f)
+        for k in fa.files:
+            np.testing.assert_array_equal(fa[k], fb[k])
+    ra, rb = ((tmp_path / x / "rounds.jsonl").read_text().splitlines() for x in "ab")
+    assert [json.loads(r)["round"] for r in rb] == [1, 2, 3, 4]
+    assert [json.loads(r)["added"] for r in ra] == [json.loads(r)["added"] for r in rb]
 
 
 def test_a_resume_keeps_the_checkpointed_rounds_lines(tmp_path):
@@ -340,7 +386,7 @@ def test_a_damaged_newest_round_checkpoint_resumes_from_the_one_before(tmp_path,
 
     p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=3, adopt_total=10 ** 9,
                         vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
-    assert pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False)["rounds"] == 3
+    assert pipeline.run_active_learning(tmp_path, p, ToyRobot(), progress=False, checkpoint_s=0)["rounds"] == 3
     ck = tmp_path / "ckpt"
     for f in (ck / "3" / "state").rglob("*"):
         if f.is_file() and f.stat().st_size:
