@@ -345,7 +345,7 @@ def main(argv=None) -> int:
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_train)
     al = sub.add_parser("active-learn", help="active learning (Algorithms 1-2): D0, model 0, T rounds; "
-                        "checkpoints every round and resumes")
+                        "checkpoints every 30 s and resumes")
     _add_experiment_args(al, "runs/active")
     _add_robot_args(al)
     al.add_argument("--no-traced", dest="traced", action="store_false",

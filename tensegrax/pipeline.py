@@ -7,11 +7,12 @@
 * ``initial.npz``: D_0 (u, y, settled), collected through ``robot.measure`` in chunks, each chunk
   saved as it arrives (``initial.partial.npz``) so an interrupted collection resumes;
 * ``ckpt/<t>``: orbax checkpoint of the whole active-learning state after round t (t = 0: after the
-  initial training), plus the run's configuration; a rerun with the same arguments resumes from the
-  newest complete round and reproduces the uninterrupted run (same keys, same data);
+  initial training), plus the run's configuration: a round every ``checkpoint_s`` (30 s) and the last
+  round of a call; a rerun with the same arguments resumes from the newest complete one, redoes the
+  rounds after it and reproduces the uninterrupted run (same keys, same data);
 * ``rounds.jsonl``: one line a round (acceptance, F statistics, training loss terms, coverage, timing),
-  written before the round's checkpoint; a resume keeps the lines of the checkpointed rounds;
-* ``replaced.npz``: the rows of D_t each round replaced (u, y, round), written with the round's log line:
+  written as the round ends; a resume keeps the lines of the checkpointed rounds;
+* ``replaced.npz``: the rows of D_t each round replaced (u, y, round), written with each checkpoint:
   Algorithm 1 bounds the online training set, not what the robot measured, so D_0 and every adopted point
   stay on disk (D_T and ``replaced.npz`` together);
 * ``final.npz``: the final dataset D_T (u, y).
