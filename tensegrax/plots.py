@@ -95,14 +95,15 @@ def ring_errors(res: dict, path):
     colours = {"random": "tab:blue", "active": "tab:orange", "all": "tab:green"}
     for name, m in res["models"].items():
         c = colours.get(name, "0.3")
-        for d, style, tag in ((m, "o--", "paper decoding"), (m.get("projected"), "o-", "projected")):
+        seeds = m.get("over_seeds", {})
+        # (a decoding's row, its spread over training seeds, line style, lines width, label)
+        lines = ((m, seeds, "o--", 1.0, "paper decoding"),
+                 (m.get("projected"), seeds.get("projected", {}), "o-", 1.8, "projected"))
+        for d, spread, style, lw, tag in lines:
             if d is None:
                 continue
-            ax.plot(mid, d["ring_error_mm"], style, color=c, lw=1.0 if style == "o--" else 1.8,
-                    label=f"{MODEL_LABELS.get(name, name)}, {tag}")
-            seeds = m.get("over_seeds", {})
-            over = np.asarray((seeds.get("projected", {}) if d is not m else seeds).get("ring_error_mm",
-                                                                                        [d["ring_error_mm"]]), float)
+            ax.plot(mid, d["ring_error_mm"], style, color=c, lw=lw, label=f"{MODEL_LABELS.get(name, name)}, {tag}")
+            over = np.asarray(spread.get("ring_error_mm", [d["ring_error_mm"]]), float)
             if len(over) > 1:
                 with np.errstate(all="ignore"):
                     ax.fill_between(mid, np.nanmin(over, 0), np.nanmax(over, 0), color=c, alpha=0.15)
