@@ -1,13 +1,13 @@
 """Warm starts: the equilibria a settler has found, kept so that a new settle starts from the pose of the
 nearest one (in pressure space) instead of the straight reference pose.
 
-The strongly bent postures active learning asks for (tips 0.5-0.76 m from the axis) take the C-MuJoCo Newton
-settle 35-41 iterations from the reference pose and 13-14 from the equilibrium of a neighbouring pressure
-vector; near the axis the reference pose is as good a start and its first Jacobian is free, so
+The strongly bent postures active learning asks for (tips 0.66-0.78 m from the axis) take the C-MuJoCo Newton
+settle 39-42 iterations from the reference pose and 12 from the equilibrium of a neighbouring pressure
+vector (``scripts/bench_warm.py``); near the axis the reference pose is as good a start and its first Jacobian is free, so
 :class:`~tensegrax.robot.SimRobot` warm-starts only where the neighbour's tip is off the axis
 (``WARM_RADIUS``) and the neighbour is near (``WARM_DISTANCE``). Static equilibrium does not
 depend on the path to it, so the settle finds the same equilibrium from either start wherever it is unique
-(measured: tips identical to 1e-4 mm on 200 active-learning inputs, BENCHMARKS.md "Warm starts");
+(measured: tips within 2.5e-5 mm on 200 inputs, half of them active learning's, BENCHMARKS.md "Warm starts");
 :class:`~tensegrax.robot.SimRobot` settles again from the reference pose any sample a warm start left
 unconverged, so the warm start never loses a point the cold start settles.
 """
@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 #: a neighbour whose tip lies farther than this from the axis [m] is a better start than the reference pose
-#: (measured, 200 inputs: tips within 0.2 m took 12.3 -> 14.5 iterations warm, 0.31-0.49 m 19.9 -> 19.7,
-#: 0.50-0.69 m 35.2 -> 14.3)
+#: (``scripts/bench_warm.py``, 200 inputs: tips within 0.19 m took 12.9-13.8 iterations cold and 13.4-14.3
+#: warm, 0.30-0.38 m 21.1 and 18.0, 0.38-0.65 m 27.9 and 15.7, 0.66-0.78 m 39-42 and 12)
 WARM_RADIUS = 0.4
 #: ... and nearer than this in the sampling box's unit cube (whose diagonal is 6.3 for 40 channels): bends
 #: started from neighbours at a median 2.0 still took 23.7 iterations against 33.5 cold
