@@ -49,8 +49,12 @@ def test_refined_ik_reaches_reachable_targets_within_a_millimetre(run):
     best = np.nanmin(res["error_mm"], axis=1)
     assert np.mean(best < 1.0) >= 0.99, np.sort(best)[-5:]
     assert np.all((res["u"] >= LO - 1e-9) & (res["u"] <= HI + 1e-9))  # inside the valve box
-    # the reported tips are the simulator's: re-settling the returned pressures gives them back
-    eq = s.settle(res["u"][:, 0])
+    # the reported tips are the simulator's: re-settling the returned pressures gives them back. From the
+    # reference pose a bend with struts pressing hard on each other can take 139 Newton iterations (measured,
+    # 2026-12-20: one of these 50, with 26.6 N of contact force, did not converge within the default 60 and
+    # converged in 139 to the refined tip, within 1e-6 mm), so the re-settle gets a budget of 150
+    eq = MujocoSettler(nthread=2, max_iter=150).settle(res["u"][:, 0])
+    assert eq.converged.all()
     np.testing.assert_allclose(eq.tip, res["tip"][:, 0], atol=1e-5)
 
 
