@@ -23,7 +23,7 @@ from tensegrax import evaluate
 from tensegrax.benchmeta import run_meta
 from tensegrax.robot import paper_bounds, sample_uniform
 from tensegrax.sim.mujoco_c import MujocoSettler
-from tensegrax.sim.warm import WARM_DISTANCE, WARM_RADIUS, WarmStarts
+from tensegrax.sim.warm import WARM_DISTANCE, WARM_RADIUS, WarmStarts, use_warm
 
 
 def main():
@@ -66,7 +66,7 @@ def main():
                      "run_inputs": int(kind[b].sum()), "cold_iterations": float(cold.iterations[b].mean()),
                      "warm_iterations": float(warm.iterations[b].mean()),
                      "neighbour_distance_median": float(np.median(dist[b]))})
-    use = (evaluate.radial(tip_nn) > WARM_RADIUS) & (dist < WARM_DISTANCE)
+    use = use_warm(tip_nn, dist)
     res = {**run_meta(), "run": str(a.run), "bank": int(len(bank)), "test": int(len(test)),
            "cold_s": t_cold, "warm_s": t_warm, "cold_converged": float(cold.converged.mean()),
            "warm_converged": float(warm.converged.mean()), "tip_difference_mm_max": float(diff_mm.max()),

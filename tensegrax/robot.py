@@ -13,7 +13,7 @@ import numpy as np
 from . import geometry as geo
 from .protocols import Measurement, Robot, TraceableRobot
 from .sim.common import Equilibrium, validate_pressures
-from .sim.warm import WARM_DISTANCE, WARM_RADIUS, WarmStarts
+from .sim.warm import WarmStarts
 
 __all__ = ["Measurement", "Robot", "TraceableRobot", "SimRobot", "paper_bounds", "sample_uniform"]
 
@@ -69,12 +69,7 @@ class SimRobot:
             return self.settler.settle(u, clip=clip)
         s = self.settler
         u = validate_pressures(u, s.ctrl_lo, s.ctrl_hi, clip=clip)
-        near = self.warm.nearest(u)
-        q0 = np.broadcast_to(s.qpos_ref, (len(u), len(s.qpos_ref))).copy()
-        warm = np.zeros(len(u), bool) if near is None else \
-            (np.linalg.norm(near[1][:, :2], axis=1) > WARM_RADIUS) & (near[2] < WARM_DISTANCE)
-        if near is not None:
-            q0[warm] = near[0][warm]
+        q0, warm = self.warm.starts(u, s.qpos_ref)
         eq, q = s.settle(u, qpos0=q0, return_qpos=True)
         again = warm & ~eq.converged
         if again.any():  # from the reference pose, as without warm starts

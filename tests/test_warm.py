@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from tensegrax import robot
-from tensegrax.sim.warm import WarmStarts
+from tensegrax.sim.warm import WARM_DISTANCE, WARM_RADIUS, WarmStarts, use_warm
 
 
 def test_nearest_returns_the_kept_pose_of_the_closest_pressure_and_forgets_the_oldest():
@@ -25,6 +25,20 @@ def test_nearest_returns_the_kept_pose_of_the_closest_pressure_and_forgets_the_o
     q, _, d = w.nearest(np.array([[0.1, 0.2, 0.4], [0.5, 1.0, 2.0]]))
     assert q[0, 0] == 8.0 and d[0] > 0  # the first row was overwritten: its nearest is now [0, 0, 0]
     np.testing.assert_array_equal(q[1], [4.0, 5.0])
+
+
+def test_starts_are_the_neighbours_pose_only_where_it_is_near_and_its_tip_off_the_axis():
+    w = WarmStarts(np.zeros(2), np.ones(2), nq=2)
+    q_ref = np.array([-1.0, -1.0])
+    q0, warm = w.starts(np.full((2, 2), 0.5), q_ref)
+    assert not warm.any() and (q0 == q_ref).all()  # nothing kept yet
+    off, on = [WARM_RADIUS + 0.01, 0.0, 1.0], [0.0, WARM_RADIUS - 0.01, 1.0]
+    w.add(np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([[1.0, 1.0], [2.0, 2.0]]), np.array([off, on]))
+    q0, warm = w.starts(np.array([[0.1, 0.0], [0.9, 1.0]]), q_ref)
+    np.testing.assert_array_equal(warm, [True, False])  # the second neighbour's tip is near the axis
+    np.testing.assert_array_equal(q0, [[1.0, 1.0], q_ref])
+    np.testing.assert_array_equal(use_warm(np.array([off, off]), np.array([WARM_DISTANCE - 0.1, WARM_DISTANCE])),
+                                  [True, False])  # too far in pressure space
 
 
 @pytest.mark.parametrize("kw", [dict(lo=np.ones(3), hi=np.ones(3)), dict(lo=np.zeros(3), hi=np.ones(2)),

@@ -86,3 +86,23 @@ class WarmStarts:
             idx[s:s + _BLOCK] = np.argmin(sq[None, :] - 2.0 * (b @ X.T), axis=1)  # |b|^2 does not change argmin
         dist = np.linalg.norm(x - X[idx], axis=1)
         return self.q[idx].copy(), self.tip[idx].copy(), dist
+
+    def starts(self, u, qpos_ref) -> tuple[np.ndarray, np.ndarray]:
+        """Starts [B, nq] for pressures u [B, n] and which of them are warm [B]: the nearest kept pose where
+        that neighbour is nearer than ``WARM_DISTANCE`` and its tip farther than ``WARM_RADIUS`` from the
+        axis (:func:`use_warm`), ``qpos_ref`` elsewhere."""
+        u = np.asarray(u, float)
+        q0 = np.broadcast_to(np.asarray(qpos_ref, float), (len(u), self.q.shape[1])).copy()
+        near = self.nearest(u)
+        if near is None:
+            return q0, np.zeros(len(u), bool)
+        warm = use_warm(near[1], near[2])
+        q0[warm] = near[0][warm]
+        return q0, warm
+
+
+def use_warm(tip_nn, dist) -> np.ndarray:
+    """[B]: whether a neighbour with tip ``tip_nn`` [B, 3] at unit-cube distance ``dist`` [B] is the better
+    start (the measured rule of ``WARM_RADIUS`` and ``WARM_DISTANCE``)."""
+    tip_nn = np.asarray(tip_nn, float)
+    return (np.linalg.norm(tip_nn[:, :2], axis=1) > WARM_RADIUS) & (np.asarray(dist) < WARM_DISTANCE)
