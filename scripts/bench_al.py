@@ -8,7 +8,8 @@ the round; the projection is collect + initial training + first round + (rounds_
 of the later rounds. Prints a table and writes JSON.
 
 ``--warm-start on,off`` runs the same benchmark with the simulated robot's warm starts on and off, one after
-the other in one process (C MuJoCo only; :mod:`tensegrax.sim.warm`): round and measurement times side by side.
+the other in one process (:mod:`tensegrax.sim.warm`; with MJX, warm starts make the rounds host rounds):
+round and measurement times side by side.
 """
 from __future__ import annotations
 

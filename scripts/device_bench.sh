@@ -3,6 +3,7 @@
 # mujoco / mujoco-mjx come as cp312 wheels carried in .whl/ (scripts/fetch_device_wheels.sh). Results land in $OUT.
 #   JOBS="train train_flags settle conv al compile scale alrun reproduce ik grad" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
 # compile: the traced round's compile time vs its parts' (scripts/bench_compile.py).
+# AL_WARM (al): on,off runs bench_al with the robot's warm starts on and off (MJX: host rounds); warm: bench_warm.py.
 # train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
 # reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
@@ -85,7 +86,11 @@ for job in ${JOBS:-train settle}; do
     conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx --rounds-mode "${AL_MODE:-auto}" \
-              --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
+              --warm-start "${AL_WARM:-default}" --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
+    # warm: MJX and C MuJoCo (the machine's threads) from the reference pose and from kept equilibria, on the
+    # inputs of an active-learning run (after reproduce or alrun: its final.npz)
+    warm) timeout ${WARM_TIMEOUT:-300} python3 scripts/bench_warm.py --run "${WARM_RUN:-$REPRO/active}" --backend mujoco,mjx \
+              --test "${WARM_TEST:-2048}" --out "$OUT/bench_warm_gpu.json" 2>&1 | quiet | tail -n 24 ;;
     # ik / grad: refined IK of 100 targets x 8 postures and the derivatives' timings; IK_MODEL: a run folder
     # with eval/active_model, active/run.json and active/final.npz (e.g. the H200 state pack's, carried in .ikmodel)
     ik) timeout ${IK_TIMEOUT:-400} python3 scripts/bench_ik.py --model "${IK_MODEL:-.ikmodel/paper}" --backend mjx --warmup 100 \

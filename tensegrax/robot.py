@@ -7,6 +7,7 @@ pairs ``8k + 2i`` / ``8k + 2i + 1`` are the two cylinders leaving bottom node ``
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 import numpy as np
 
@@ -35,14 +36,16 @@ def sample_uniform(rng: np.random.Generator, n: int, bounds=None) -> np.ndarray:
 
 
 class SimRobot:
-    """The simulated tower behind the :class:`~tensegrax.protocols.Robot` interface; with the MJX backend a
-    :class:`~tensegrax.protocols.TraceableRobot` too (``measure_fn``, ``replicate``: the settler's).
+    """The simulated tower behind the :class:`~tensegrax.protocols.Robot` interface; with the MJX backend and
+    no warm starts a :class:`~tensegrax.protocols.TraceableRobot` too (``measure_fn``, ``replicate``: the
+    settler's; the warm starts' store lives on the host, so a warm-starting robot runs host rounds).
 
     Args:
       backend: "mujoco" (C MuJoCo, CPU threads), "mjx" (JAX, sharded over devices) or "auto".
       warm_start: keep the equilibria this robot has settled and start a new settle from the nearest one's
         pose where that one is near and its tip off the axis (:mod:`tensegrax.sim.warm`); a sample the warm start
-        leaves unconverged is settled again from the reference pose. None (default): on for a settler that takes starts (C MuJoCo), off for MJX.
+        leaves unconverged is settled again from the reference pose. None (default): on for C MuJoCo; off for MJX,
+        whose settle takes starts too but compiles a program of its own for them (``True`` turns it on).
         The equilibria are the same within the settle's tolerance, not the same bits, so a run's numbers
         depend slightly on what this robot settled before (a resumed run starts with none kept).
       warm_capacity: equilibria kept (the newest; 65,536 poses are ~70 MB).
@@ -52,17 +55,16 @@ class SimRobot:
     warm: WarmStarts | None = None
 
     def __init__(self, backend: str = "mujoco", warm_start: bool | None = None, warm_capacity: int = 65536, **kw):
-        from .sim import make_settler, resolve_backend
+        from .sim import make_settler
 
-        if warm_start and resolve_backend(backend) != "mujoco":
-            raise ValueError(f"warm_start needs a settler that takes starts (C MuJoCo); {backend!r} does not")
         self.settler = make_settler(backend, **kw)
         self.bounds = paper_bounds()
-        if hasattr(self.settler, "measure_fn"):  # MJX: traceable, so active learning compiles the round whole
+        if warm_start and "qpos0" not in inspect.signature(self.settler.settle).parameters:
+            raise ValueError(f"warm_start needs a settler that takes starts; {backend!r} does not")
+        if warm_start or (warm_start is None and getattr(self.settler, "warm_starts", False)):
+            self.warm = WarmStarts(*self.bounds, self.settler.model.nq, warm_capacity)
+        elif hasattr(self.settler, "measure_fn"):  # MJX: traceable, so active learning compiles the round whole
             self.measure_fn, self.replicate = self.settler.measure_fn, self.settler.replicate
-        if getattr(self.settler, "warm_starts", False) and warm_start is not False:
-            s = self.settler
-            self.warm = WarmStarts(*self.bounds, s.model.nq, warm_capacity)
 
     def settle(self, u: np.ndarray, clip: bool = False) -> Equilibrium:
         if self.warm is None:

@@ -109,6 +109,60 @@ def test_a_sample_the_warm_start_leaves_unconverged_is_settled_from_the_referenc
     assert np.all(eq.iterations > cold.iterations)  # both attempts are counted
 
 
-def test_warm_starts_are_refused_for_a_settler_without_starts():
+def test_warm_starts_are_refused_for_a_settler_without_starts(monkeypatch):
+    from tensegrax import sim
+
+    class NoStarts:
+        def settle(self, u, clip=False):
+            raise AssertionError("not called")
+
+    monkeypatch.setattr(sim, "make_settler", lambda backend, **kw: NoStarts())
     with pytest.raises(ValueError, match="warm_start needs"):
-        robot.SimRobot("mjx", warm_start=True)
+        robot.SimRobot("mujoco", warm_start=True)
+    assert robot.SimRobot("mujoco").warm is None  # the default asks for none
+
+
+def _near(bends, seed=0):
+    lo, hi = robot.paper_bounds()
+    return np.clip(bends + np.random.default_rng(seed).normal(0.0, 0.02, bends.shape), lo, hi)
+
+
+@pytest.mark.slow  # three MJX programs of 8 rows (~30 s of compiles on 2 cores)
+def test_mjx_settles_from_given_starts_to_the_same_equilibria_in_fewer_iterations(coordinated, settler):
+    """Measured: 4-7 iterations warm against 64-122 cold; tips within 0.05 mm of C MuJoCo's warm, 0.17 mm
+    cold (a float32 settle to 3e-2 N leaves the softest sway that much)."""
+    from tensegrax.sim.mjx import MjxSettler
+
+    s = MjxSettler()
+    near = _near(coordinated)
+    _, q_bends = s.settle(coordinated, return_qpos=True)
+    cold = s.settle(near)
+    warm = s.settle(near, qpos0=q_bends)
+    ec = settler.settle(near)
+    assert cold.converged.all() and warm.converged.all()
+    for eq in (cold, warm):
+        np.testing.assert_allclose(eq.tip, ec.tip, atol=5e-4)
+    assert warm.iterations.sum() < 0.25 * cold.iterations.sum(), (warm.iterations, cold.iterations)
+    # rows whose start is the reference pose begin as without starts
+    ref = s.settle(near, qpos0=s.qpos_ref)
+    np.testing.assert_array_equal(ref.iterations, cold.iterations)
+    np.testing.assert_allclose(ref.tip, cold.tip, atol=1e-6)
+    with pytest.raises(ValueError, match="qpos0 must be"):
+        s.settle(near, qpos0=q_bends[:3])
+    assert s._solve_from._cache_size() == 1
+
+
+@pytest.mark.slow  # two streamed MJX programs (~30 s of compiles on 2 cores)
+def test_mjx_robot_warm_starts_through_the_work_queue(coordinated):
+    """SimRobot(warm_start=True) over MJX: batches above the pool stream, with starts too."""
+    r = robot.SimRobot("mjx", warm_start=True, pool=4)
+    assert r.settler.streams(8)
+    first = r.settle(coordinated)  # nothing kept: every row from the reference pose
+    near = _near(coordinated)
+    eq = r.settle(near)
+    assert first.converged.all() and eq.converged.all() and len(r.warm) == 16
+    # both calls carried starts (the first all the reference pose): one program, and none without starts
+    assert r.settler._stream_from._cache_size() == 1 and r.settler._stream._cache_size() == 0
+    assert eq.iterations.sum() < 0.5 * first.iterations.sum(), (eq.iterations, first.iterations)
+    ec = robot.SimRobot("mujoco", warm_start=False, nthread=2).settle(near)
+    np.testing.assert_allclose(eq.tip, ec.tip, atol=1e-3)  # C MuJoCo's equilibria (the backends' 1 mm)

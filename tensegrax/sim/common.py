@@ -101,6 +101,14 @@ def actuator_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.nd
 RANGE_TOL = 1e-6
 
 
+def validate_starts(qpos0, B: int, nq: int) -> np.ndarray:
+    """A settle's starts: [nq] for every sample or [B, nq] one a sample, finite; returns float64 [B, nq]."""
+    q0 = np.asarray(qpos0, float)
+    if q0.shape not in ((nq,), (B, nq)) or not np.all(np.isfinite(q0)):
+        raise ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {q0.shape}")
+    return np.broadcast_to(q0, (B, nq))
+
+
 def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) -> np.ndarray:
     """Check a pressure batch; returns float64 [B, 40] (a single [40] vector becomes [1, 40]).
 

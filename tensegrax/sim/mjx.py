@@ -1,45 +1,45 @@
 """MJX settle: batched static equilibria as one jit-compiled, vmapped, device-sharded Newton solve.
 
-The same root as the C backend (:mod:`tensegrax.sim.mujoco_c`): the generalised force needed to hold
-the tower at rest, ``r(q, u) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``, evaluated by MJX
-itself (kinematics, tendons, tendon springs, gravity via RNE, the soft end-stop constraints through
-MJX's inverse constraint model, cylinder pulls through the actuator model, and the strut
-contacts of the committed asset: MJX's capsule collision of its explicit pairs and their frictionless contact rows). Why Newton and not damped
-time stepping: measured on the C backend, time stepping needs 10-20k steps of 0.5 ms (1 ms is unstable
-with the cable stiffness) because the sway modes are ~10^5 times softer than the cables; Newton needs
-~10.
+The same root as the C backend (:mod:`tensegrax.sim.mujoco_c`): the generalised force needed to hold the
+tower at rest, ``r(q, u) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``, evaluated by MJX itself
+(kinematics, tendons, tendon springs, gravity via RNE, the soft end-stop constraints through MJX's inverse
+constraint model, cylinder pulls through the actuator model, and the strut contacts of the committed
+asset: MJX's capsule collision of its explicit pairs and their frictionless contact rows). Why Newton and
+not damped time stepping: measured on the C backend, time stepping needs 10-20k steps of 0.5 ms (1 ms is
+unstable with the cable stiffness) because the sway modes are ~10^5 times softer than the cables; Newton
+needs ~10.
 
-* Coordinates: Newton works in the tangent space of qpos without the 20 strut-spin dofs (no
-  stiffness): slides move additively, ball joints by a right-multiplied exponential map (the body-frame
-  convention of ``mj_integratePos``), written here with a series-safe sinc so ``jax.jacfwd`` through it
-  is exact at zero.
+* Coordinates: Newton works in the tangent space of qpos without the 20 strut-spin dofs (no stiffness):
+  slides move additively, ball joints by a right-multiplied exponential map (the body-frame convention of
+  ``mj_integratePos``), written here with a series-safe sinc so ``jax.jacfwd`` through it is exact at zero.
 * Jacobian: forward mode (40 coloured tangent directions) of the tower's closed-form rest force
-  (:mod:`tensegrax.sim.statics`, read from the same MjModel; a test holds it and its Jacobian to
-  MJX's), 9-15x cheaper per sample than the same forward mode through MJX's pipeline on CPU
-  (``stiffness="mjx"`` keeps that). Every residual, step acceptance and convergence verdict is
-  MJX's own; the Jacobian only shapes the steps and decides stability. The first
-  Jacobian of every sample is affine in the pressures at the reference pose, ``K0 + sum_c u_c K_c``,
-  precomputed once, and so is the residual there (``r0 + sum_c u_c R_c``, u clamped to the control
-  range as MuJoCo clamps ctrl); afterwards a chord scheme re-linearises only when a step fails or
-  converges slowly.
-  The re-linearisation decision is made for the whole local batch (``lax.cond`` on a scalar), so its
-  cost is paid only on iterations that need it; in a large batch some sample needs one on nearly
-  every iteration, so a fixed number of Jacobian slots (``relin_frac`` of the batch) serves the
-  longest-waiting samples and the rest keep stepping with their old stiffness until a slot is free.
+  (:mod:`tensegrax.sim.statics`, read from the same MjModel; a test holds it and its Jacobian to MJX's),
+  9-15x cheaper per sample than the same forward mode through MJX's pipeline on CPU (``stiffness="mjx"``
+  keeps that). Every residual, step acceptance and convergence verdict is MJX's own; the Jacobian only
+  shapes the steps and decides stability. The first Jacobian of every sample is affine in the pressures
+  at the reference pose, ``K0 + sum_c u_c K_c``, precomputed once, and so is the residual there
+  (``r0 + sum_c u_c R_c``, u clamped to the control range as MuJoCo clamps ctrl); afterwards a chord
+  scheme re-linearises only when a step fails or converges slowly. The re-linearisation decision is made
+  for the whole local batch (``lax.cond`` on a scalar), so its cost is paid only on iterations that need
+  it; in a large batch some sample needs one on nearly every iteration, so a fixed number of Jacobian
+  slots (``relin_frac`` of the batch) serves the longest-waiting samples and the rest keep stepping with
+  their old stiffness until a slot is free.
+* Starts: the reference pose, or per sample a given pose (``settle(qpos0=...)``, a warm start from a nearby
+  equilibrium, :mod:`tensegrax.sim.warm`), which begins with MJX's residual there and a Jacobian slot.
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
-  iteration budget is spent; converged samples are frozen (masks, fixed shapes). Opt-in
-  (``pool=P``): a work queue of P slots per device that take the next inputs as samples finish, so
-  a large batch does not run as long as its slowest member (:meth:`MjxSettler.solve_stream`).
+  iteration budget is spent; converged samples are frozen (masks, fixed shapes). Opt-in (``pool=P``): a
+  work queue of P slots per device that take the next inputs as samples finish, so a large batch does not
+  run as long as its slowest member (:meth:`MjxSettler.solve_stream`).
 * Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
 * Convergence: max |r| < ``tol`` (float32 floor measured at ~5e-3 N at a float64 solution, hence the
-  default 1e-2 N) AND a positive-definite tangent stiffness at the returned state (Cholesky of a
-  fresh Jacobian), so unstable equilibria are flagged, never returned as good. That Jacobian is
-  taken inside the loop: a converged sample waits for a Jacobian slot like a stale one and is
-  checked there, so the program traces the Jacobian once (a separate check after the loop was a
-  second copy of the 40 JVPs: ~30 % of the settle's lowering and compile time).
-* Devices: the batch axis is split over all local devices with ``jax.shard_map``; each device runs its
-  own loop (no cross-device synchronisation per iteration). Batches are padded to a multiple of the
-  device count with mid-range pressures and the padding is dropped from the result.
+  default 1e-2 N) AND a positive-definite tangent stiffness at the returned state (Cholesky of a fresh
+  Jacobian), so unstable equilibria are flagged, never returned as good. That Jacobian is taken inside the
+  loop: a converged sample waits for a Jacobian slot like a stale one and is checked there, so the program
+  traces the Jacobian once (a separate check after the loop was a second copy of the 40 JVPs: ~30 % of the
+  settle's lowering and compile time).
+* Devices: the batch axis is split over all local devices with ``jax.shard_map``; each device runs its own
+  loop (no cross-device synchronisation per iteration). Batches are padded to a multiple of the device
+  count with mid-range pressures and the padding is dropped from the result.
 """
 from __future__ import annotations
 
@@ -54,7 +54,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from .. import assets
-from .common import Equilibrium, strut_clearance, tip_of, validate_pressures
+from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
 from .mjx_physics import MjxPhysics
 from .newton import Const, MjxOptions, after, broyden_inverse_update, inv_gauss_jordan, is_pd_elimination
 
@@ -97,23 +97,29 @@ class MjxSettler(MjxPhysics):
         lin = {k: jnp.asarray(v, jnp.float32) for k, v in ref.reference_linearisation().items()}
         self.const = Const(qpos_ref=jnp.asarray(d.qpos, jnp.float32), **lin,
                            ctrl_lo=jnp.asarray(self.ctrl_lo, jnp.float32), ctrl_hi=jnp.asarray(self.ctrl_hi, jnp.float32))
+        self.qpos_ref = d.qpos.copy()
         spec = P("batch")
-        per_device = lambda f: _shard_map(f, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
+        per_device = lambda f, n=1: _shard_map(f, mesh=self.mesh, in_specs=(spec,) * n, out_specs=spec,
+                                               check_vma=False)
         self._solve_sharded = per_device(lambda u: self.solve_batch(self.const, u))
         self._solve = jax.jit(self._solve_sharded)
+        # warm starts (settle's qpos0): programs of their own, compiled on first use
+        self._solve_from = jax.jit(per_device(lambda u, q0: self.solve_batch(self.const, u, q0), 2))
         self._in_sharding = NamedSharding(self.mesh, spec)
         if self.pool is not None:
             self._stream = jax.jit(per_device(lambda u: self.solve_stream(self.const, u, self.pool)))
+            self._stream_from = jax.jit(per_device(lambda u, q0: self.solve_stream(self.const, u, self.pool, q0), 2))
 
     # ----------------------------------------------------------------------------- solver (pure)
-    def solve_batch(self, const: Const, u: jax.Array):
-        """Pure batched settle of u [B, 40] MPa on the current device(s); traceable (no checks).
+    def solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None = None):
+        """Pure batched settle of u [B, 40] MPa on the current device(s) from the reference pose, or from
+        starts q0 [B, nq] (see :meth:`_start`); traceable (no checks).
 
         Returns (Equilibrium of jax arrays, qpos [B, nq], re-linearisation count [1]).
         Matrix products are traced at full float32 precision (no TF32 on GPUs).
         """
         with jax.default_matmul_precision("highest"):
-            return self._solve_batch(const, u)
+            return self._solve_batch(const, u, q0)
 
     def _jac_batched(self, q, u):
         """Jacobians [B, nk, nk], in sequential chunks of at most ``jac_chunk`` samples to bound memory.
@@ -150,19 +156,24 @@ class MjxSettler(MjxPhysics):
         pressures, from C MuJoCo's float64 r0 + u.Rc, so the settle traces no residual for it."""
         return const.r0 + jnp.clip(u, const.ctrl_lo, const.ctrl_hi) @ const.Rc
 
-    def _start(self, const: Const, u: jax.Array):
-        """Solver state of a batch u [B, 40] MPa at the reference pose."""
+    def _start(self, const: Const, u: jax.Array, q0: jax.Array | None = None):
+        """Solver state of a batch u [B, 40] MPa at the reference pose, or at starts q0 [B, nq]: a sample
+        whose start is not the reference pose (a warm start) begins with MJX's residual there and asks
+        for a Jacobian in its first iteration (it queues for a slot like any stale sample). Pressures are
+        clamped as MuJoCo clamps ctrl, so the residual and the first stiffness see the same uc."""
         B = u.shape[0]
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
-        # ctrl clamped as MuJoCo clamps it; the residual and the inverse tangent stiffness used for the
-        # steps (the first step is exact at the reference pose) see the same pressures uc
-        # (start_residual clips again for callers with raw u: a no-op on uc).
         uc = jnp.clip(u, const.ctrl_lo, const.ctrl_hi)
         r = self.start_residual(const, uc)
         Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
+        stale = jnp.full(B, self.jacobian_mode == "newton")
+        if q0 is not None:
+            warm = jnp.any(q0 != const.qpos_ref, axis=-1)
+            q = jnp.where(warm[:, None], q0, q)
+            r = jnp.where(warm[:, None], jax.vmap(self.residual)(q, u), r)
+            stale = stale | warm
         # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv,
-                    stale=jnp.full(B, self.jacobian_mode == "newton"), scale=jnp.ones(B),
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, scale=jnp.ones(B),
                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
                     chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
 
@@ -236,7 +247,7 @@ class MjxSettler(MjxPhysics):
                            clearance=strut_clearance(nodes, self.strut_radius, xp=jnp),
                            contact_force=jax.vmap(self.contact_force)(q))
 
-    def _solve_batch(self, const: Const, u: jax.Array):
+    def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
         B = u.shape[0]
         n_slots = self._n_slots(B)
         k_max = self.max_iter + -(-B // n_slots) + 1  # a guard only: the checks after the last step
@@ -254,12 +265,13 @@ class MjxSettler(MjxPhysics):
             c, asked = self._iterate(s["c"], u, active, n_slots, check)
             return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
-        s = jax.lax.while_loop(cond, body, dict(c=self._start(const, u), nj=jnp.int32(0), k=jnp.int32(0)))
+        s = jax.lax.while_loop(cond, body, dict(c=self._start(const, u, q0), nj=jnp.int32(0), k=jnp.int32(0)))
         c = s["c"]
         return self._result(c["q"], c["rmax"], c["it"], c["stable"]), c["q"], s["nj"][None]
 
-    def solve_stream(self, const: Const, U: jax.Array, pool: int):
-        """Pure streamed settle of U [N, 40] MPa through ``pool`` slots (N >= pool); traceable.
+    def solve_stream(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None = None):
+        """Pure streamed settle of U [N, 40] MPa (from starts Q0 [N, nq] if given, as :meth:`solve_batch`)
+        through ``pool`` slots (N >= pool); traceable.
 
         A work queue: the slots iterate together; a sample leaves its slot when it has converged or
         spent ``max_iter`` iterations, and up to ceil(pool / 8) empty slots per iteration take the
@@ -271,9 +283,9 @@ class MjxSettler(MjxPhysics):
         re-linearisation [1]).
         """
         with jax.default_matmul_precision("highest"):
-            return self._solve_stream(const, U, pool)
+            return self._solve_stream(const, U, pool, Q0)
 
-    def _solve_stream(self, const: Const, U: jax.Array, pool: int):
+    def _solve_stream(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None):
         N, B = U.shape[0], int(pool)
         if N < B:
             raise ValueError(f"stream of {N} inputs is shorter than its pool of {B}")
@@ -281,7 +293,8 @@ class MjxSettler(MjxPhysics):
         q_ref = const.qpos_ref
         out = dict(q=jnp.broadcast_to(q_ref, (N,) + q_ref.shape), rmax=jnp.full(N, jnp.inf, jnp.float32),
                    it=jnp.zeros(N, jnp.int32), stable=jnp.zeros(N, bool))
-        state = dict(c=self._start(const, U[:B]), idx=jnp.arange(B, dtype=jnp.int32),
+        starts = (lambda i: None) if Q0 is None else (lambda i: Q0[i])
+        state = dict(c=self._start(const, U[:B], starts(jnp.arange(B))), idx=jnp.arange(B, dtype=jnp.int32),
                      nxt=jnp.int32(B), out=out, nj=jnp.int32(0), k=jnp.int32(0))
         # a guard only: every input needs <= max_iter iterations plus <= ceil(B / n_fill) waiting for a slot
         # and <= ceil(B / n_slots) waiting for its stability check
@@ -312,7 +325,7 @@ class MjxSettler(MjxPhysics):
             newc = jnp.minimum(new, N - 1)
 
             def fill():
-                fresh = self._start(const, U[newc])
+                fresh = self._start(const, U[newc], starts(newc))
                 put = lambda a, b: a.at[p].set(jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a[p]))
                 return {k: put(c[k], fresh[k]) for k in c}
 
@@ -360,16 +373,22 @@ class MjxSettler(MjxPhysics):
         n = len(self.devices)
         return -(-max(int(2 ** np.ceil(np.log2(max(B, 1)))), n) // n) * n
 
-    def settle(self, u, clip: bool = False, return_qpos: bool = False):
-        """Settle pressures u: [B, 40] MPa from the reference pose. Returns :class:`Equilibrium` (numpy);
-        with ``return_qpos`` also the equilibrium qpos [B, nq].
+    def settle(self, u, clip: bool = False, return_qpos: bool = False, qpos0=None):
+        """Settle pressures u: [B, 40] MPa. Returns :class:`Equilibrium` (numpy); with ``return_qpos``
+        also the equilibrium qpos [B, nq].
+
+        qpos0: the start, [nq] for every sample or [B, nq] one a sample (a warm start from a nearby
+        equilibrium; rows equal to the reference pose start there as without it); default the reference
+        pose. Calls with starts run programs of their own (one more compile each shape).
 
         Validates u (shape, NaN, range; see :func:`validate_pressures`) before anything is compiled.
         Batches above the largest of ``batch_sizes`` are settled that many at a time.
         """
         u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
+        q0 = None if qpos0 is None else validate_starts(qpos0, len(u), self.model.nq)
         cap = self.batch_sizes[-1] if self.batch_sizes is not None else u.shape[0]
-        parts = [self._settle_part(u[i:i + cap]) for i in range(0, u.shape[0], cap)]
+        parts = [self._settle_part(u[i:i + cap], None if q0 is None else q0[i:i + cap])
+                 for i in range(0, u.shape[0], cap)]
         self.last_jacobians = sum(p[2] for p in parts)  # re-linearisations per device in the last call
         eq = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *(p[0] for p in parts))
         eq = eq.replace(tip=eq.tip.astype(float), nodes=eq.nodes.astype(float),
@@ -378,14 +397,21 @@ class MjxSettler(MjxPhysics):
             return eq, np.concatenate([p[1] for p in parts]).astype(float)
         return eq
 
-    def _settle_part(self, u: np.ndarray):
-        """One compiled call on validated u [B, 40]: (Equilibrium, qpos [B, nq], Jacobians per device)."""
+    def _settle_part(self, u: np.ndarray, q0: np.ndarray | None):
+        """One compiled call on validated u [B, 40] (and starts q0 [B, nq]): (Equilibrium, qpos [B, nq],
+        Jacobians per device)."""
         B = u.shape[0]
-        # Padding rows are mid-range pressures; a stream of odd batch sizes compiles a few shapes.
+        # Padding rows are mid-range pressures from the reference pose; a stream of odd batch sizes
+        # compiles a few shapes.
         pad = self.padded_size(B) - B
         if pad:
             u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
-        uj = jax.device_put(jnp.asarray(u, jnp.float32), self._in_sharding)
-        eq, q, nj = (self._stream if self.streams(u.shape[0]) else self._solve)(uj)
+        put = lambda a: jax.device_put(jnp.asarray(a, jnp.float32), self._in_sharding)
+        stream = self.streams(u.shape[0])
+        if q0 is None:
+            eq, q, nj = (self._stream if stream else self._solve)(put(u))
+        else:
+            q0 = np.concatenate([q0, np.broadcast_to(self.qpos_ref, (pad, q0.shape[1]))])
+            eq, q, nj = (self._stream_from if stream else self._solve_from)(put(u), put(q0))
         eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
         return eq, np.asarray(q)[:B], np.asarray(nj)

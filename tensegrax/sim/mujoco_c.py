@@ -23,7 +23,7 @@ import scipy.linalg
 
 from .. import assets
 from .. import geometry as geo
-from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures
+from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures, validate_starts
 
 
 class MujocoSettler:
@@ -200,11 +200,7 @@ class MujocoSettler:
         """
         u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
         B = u.shape[0]
-        q0 = self.qpos_ref if qpos0 is None else np.asarray(qpos0, float)
-        if q0.shape not in ((self.model.nq,), (B, self.model.nq)) or not np.all(np.isfinite(q0)):
-            raise ValueError(f"qpos0 must be finite, of shape [{self.model.nq}] or [{B}, {self.model.nq}]; "
-                             f"got shape {q0.shape}")
-        q0 = np.broadcast_to(q0, (B, self.model.nq))
+        q0 = validate_starts(self.qpos_ref if qpos0 is None else qpos0, B, self.model.nq)
         if self.nthread == 1 or B == 1:
             outs = [self._solve_one(u[i], q0[i]) for i in range(B)]
         else:
