@@ -41,6 +41,8 @@ def main():
                     "of the stored inverses between Jacobians (MjxSettler.broyden)")
     ap.add_argument("--stiffness", default="closed_form", help="comma list: mjx (Jacobians through MJX's pipeline) "
                     "and/or closed_form (tensegrax.sim.statics; MjxSettler.stiffness)")
+    ap.add_argument("--step-residual", default="mjx", help="comma list: mjx (steps on MJX's residual) and/or "
+                    "closed_form (steps on the closed form, MJX's residual decides at the end; MjxSettler.step_residual)")
     ap.add_argument("--contact", default="on", help="comma list of on/off: the committed asset (strut contact) "
                     "and/or the contact-free model (--no-strut-contact)")
     ap.add_argument("--seed", type=int, default=0)
@@ -51,7 +53,7 @@ def main():
     print(meta, flush=True)
     t0 = time.perf_counter()
     fracs = [float(f) for f in a.relin_frac.split(",")]
-    stiff = a.stiffness.split(",")
+    stiff = [(st, sr) for st in a.stiffness.split(",") for sr in a.step_residual.split(",")]
     rows = []
     agree = {}
     out = pathlib.Path(a.out)
@@ -86,7 +88,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
         key = (st, frac, pool, br)
         if key not in settlers:
             settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=a.jac_chunk, relin_frac=frac,
-                                       pool=pool or None, broyden=br, stiffness=st)
+                                       pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1])
         return settlers[key]
 
     settler(stiff[0], fracs[0])
@@ -109,13 +111,14 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     # agreement on the accelerator, per stiffness mode
     ua = robot.sample_uniform(rng, a.agree)
     ecc = c.settle(ua)
+    tag = lambda st: f"{st[0]}" + (", closed-form steps" if st[1] == "closed_form" else "")
     for st in stiff:
         em = settler(st, fracs[0]).settle(ua)
         both = em.converged & ecc.converged
-        agree[f"{model}, {st}"] = {"n": a.agree, "both_converged": int(both.sum()),
+        agree[f"{model}, {tag(st)}"] = {"n": a.agree, "both_converged": int(both.sum()),
                      "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
                      "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
-        print("agreement", model, st, agree[f"{model}, {st}"], flush=True)
+        print("agreement", model, tag(st), agree[f"{model}, {tag(st)}"], flush=True)
         dump()
 
     pools = [int(p) for p in a.pools.split(",")]
@@ -127,7 +130,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
         name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "")
-                + (", closed-form K)" if st == "closed_form" else ")"))
+                + (", closed-form K" if st[0] == "closed_form" else "")
+                + (", closed-form steps)" if st[1] == "closed_form" else ")"))
         try:
             t = time.perf_counter()
             jax.block_until_ready(mj.settle(np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))).tip)
@@ -141,7 +145,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "stiffness": st,
+        rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "stiffness": st[0],
+                     "step_residual": st[1],
                      "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),

@@ -10,6 +10,7 @@
 # ablate: the final model trained on other data or in other ways (scripts/ablate_final_model.py) on that folder.
 # STIFFNESS (settle): comma list of closed_form (default) and mjx, the Jacobians MjxSettler takes.
 # CONTACT (settle): on,off (default): the committed asset (strut contact) and the contact-free model, one run.
+# STEP_RESIDUAL (settle): mjx,closed_form (default): steps on MJX's residual, or on the closed form with MJX's deciding at the end.
 # Measured on one H100 (2026-12-15): train ~35 s; settle BATCHES=8192,32768 RELIN=0.5,0.375 POOLS=0,8192
 # made 4 MJX rows (first calls 41-70 s, ~35 s of it compile) before its 420 s limit;
 # conv ~40 s; al (paper preset) spends ~100 s on D0 + model 0, and its traced round's first compile
@@ -82,7 +83,7 @@ for job in ${JOBS:-train settle}; do
     train_flags) XLA_FLAGS="${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
               timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
-              --c-samples "${C_SAMPLES:-2000}" --agree 64 --contact "${CONTACT:-on,off}" --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --stiffness "${STIFFNESS:-closed_form}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
+              --c-samples "${C_SAMPLES:-2000}" --agree 64 --contact "${CONTACT:-on,off}" --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --stiffness "${STIFFNESS:-closed_form}" --step-residual "${STEP_RESIDUAL:-mjx,closed_form}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
     conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx --rounds-mode "${AL_MODE:-auto}" \

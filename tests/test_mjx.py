@@ -564,3 +564,25 @@ def test_options_come_as_one_dataclass_with_keyword_overrides():
         MjxSettler(bogus=1)
     with pytest.raises(ValueError, match="max_iter"):
         MjxOptions(max_iter=0)
+    with pytest.raises(ValueError, match="step_residual"):
+        MjxOptions(step_residual="closed-form")
+
+
+@pytest.mark.slow  # two MJX programs (~2 min of compiles on 2 cores)
+def test_steps_on_the_closed_form_residual_end_with_mjx_deciding(agree_inputs, coordinated, settler):
+    """step_residual="closed_form": the iterations step on the closed-form rest force and MJX's residual
+    decides at the end, in the batch path and the work queue: every converged sample has MJX's residual
+    below tol (the reported residual is MJX's) and agrees with C MuJoCo within the backends' bounds."""
+    u = np.r_[coordinated, agree_inputs[:56]]
+    ec = settler.settle(u)
+    for s in (MjxSettler(step_residual="closed_form"), MjxSettler(step_residual="closed_form", pool=16)):
+        assert s.streams(64) == (s.pool is not None)
+        eq, q = s.settle(u, return_qpos=True)
+        r = jax.jit(jax.vmap(s.residual))(jnp.asarray(q, jnp.float32), jnp.asarray(u, jnp.float32))
+        r = np.abs(np.asarray(r)).max(axis=1)
+        assert eq.converged.mean() >= 62 / 64 and eq.converged[:8].all()
+        # the reported residual is MJX's, evaluated inside the settle's program; evaluated again in a program
+        # of its own it differs by up to ~3e-3 N (float32 round-off, magnified by the stiff contact rows)
+        np.testing.assert_allclose(eq.residual, r, atol=5e-3)
+        assert np.all(eq.residual[eq.converged] < s.tol) and np.all(r[eq.converged] < s.tol + 5e-3)
+        assert_agrees_with_c(eq, ec, eq.converged & ec.converged)

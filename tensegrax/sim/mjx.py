@@ -56,6 +56,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import assets
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
 from .mjx_physics import MjxPhysics
+from .mjx_stream import work_queue
 from .newton import Const, MjxOptions, after, broyden_inverse_update, inv_gauss_jordan, is_pd_elimination
 
 try:  # jax >= 0.7
@@ -98,6 +99,7 @@ class MjxSettler(MjxPhysics):
         self.const = Const(qpos_ref=jnp.asarray(d.qpos, jnp.float32), **lin,
                            ctrl_lo=jnp.asarray(self.ctrl_lo, jnp.float32), ctrl_hi=jnp.asarray(self.ctrl_hi, jnp.float32))
         self.qpos_ref = d.qpos.copy()
+        self._step_residual = self.residual if self.step_residual == "mjx" else self.statics.residual
         spec = P("batch")
         per_device = lambda f, n=1: _shard_map(f, mesh=self.mesh, in_specs=(spec,) * n, out_specs=spec,
                                                check_vma=False)
@@ -170,7 +172,7 @@ class MjxSettler(MjxPhysics):
         if q0 is not None:
             warm = jnp.any(q0 != const.qpos_ref, axis=-1)
             q = jnp.where(warm[:, None], q0, q)
-            r = jnp.where(warm[:, None], jax.vmap(self.residual)(q, u), r)
+            r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), r)
             stale = stale | warm
         # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, scale=jnp.ones(B),
@@ -181,7 +183,7 @@ class MjxSettler(MjxPhysics):
         """[B] converged samples of solver state c whose stability is not known yet."""
         return (c["rmax"] < self.tol) & ~c["chk"]
 
-    def _iterate(self, s, u, active, n_slots, check):
+    def _iterate(self, s, u, active, n_slots, check, resid):
         """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
 
         ``check`` [B] (converged, frozen samples whose stability is not known yet) take Jacobian slots
@@ -220,7 +222,7 @@ class MjxSettler(MjxPhysics):
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
         dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
         q_new = jax.vmap(self.integrate)(s["q"], dx)
-        r_new = jax.vmap(self.residual)(q_new, u)
+        r_new = jax.vmap(resid)(q_new, u)
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)
         finite = jnp.all(jnp.isfinite(r_new), axis=-1)
@@ -247,7 +249,9 @@ class MjxSettler(MjxPhysics):
                            clearance=strut_clearance(nodes, self.strut_radius, xp=jnp),
                            contact_force=jax.vmap(self.contact_force)(q))
 
-    def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
+    def _loop(self, u: jax.Array, c, resid):
+        """Iterate solver state c of pressures u [B] on ``resid`` until every sample has converged (and its
+        stability is known) or spent ``max_iter``; returns (state, iterations with a re-linearisation)."""
         B = u.shape[0]
         n_slots = self._n_slots(B)
         k_max = self.max_iter + -(-B // n_slots) + 1  # a guard only: the checks after the last step
@@ -262,81 +266,55 @@ class MjxSettler(MjxPhysics):
 
         def body(s):
             active, check = masks(s)
-            c, asked = self._iterate(s["c"], u, active, n_slots, check)
+            c, asked = self._iterate(s["c"], u, active, n_slots, check, resid)
             return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
-        s = jax.lax.while_loop(cond, body, dict(c=self._start(const, u, q0), nj=jnp.int32(0), k=jnp.int32(0)))
-        c = s["c"]
-        return self._result(c["q"], c["rmax"], c["it"], c["stable"]), c["q"], s["nj"][None]
+        s = jax.lax.while_loop(cond, body, dict(c=c, nj=jnp.int32(0), k=jnp.int32(0)))
+        return s["c"], s["nj"]
+
+    def _verify(self, u: jax.Array, out, Kinv, F: int):
+        """MJX's residual at results ``out`` (q, rmax, it, stable of pressures u [N]) of steps on the closed
+        form: the F worst samples at or above ``tol`` iterate on MJX's residual from where they are (with
+        their stiffness inverses Kinv [N], else a fresh Jacobian); returns (out with MJX's max |r|, iterations
+        with a re-linearisation)."""
+        N = u.shape[0]
+        r = jax.vmap(self.residual)(out["q"], u)
+        rmax = jnp.max(jnp.abs(r), axis=-1)
+        bad = rmax >= self.tol
+        idx = jnp.arange(N) if F >= N else jax.lax.top_k(jnp.where(bad, rmax, -1.0), F)[1]
+        b = bad[idx]
+        nk = r.shape[-1]
+        c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
+                 Kinv=jnp.zeros((len(idx), nk, nk), r.dtype) if Kinv is None else Kinv[idx],
+                 stale=b if Kinv is None else jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
+                 chk=~b | (not self.check_stability), stable=out["stable"][idx])
+        c, nj = self._loop(u[idx], c, self.residual)
+        put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))
+        return dict(q=put(out["q"], c["q"]), rmax=put(rmax, c["rmax"]), it=put(out["it"], c["it"]),
+                    stable=put(out["stable"], c["stable"])), nj
+
+    def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
+        c, nj = self._loop(u, self._start(const, u, q0), self._step_residual)
+        out = {k: c[k] for k in ("q", "rmax", "it", "stable")}
+        if self.step_residual == "closed_form":  # MJX's residual decides, for every sample of the batch
+            out, nj2 = self._verify(u, out, c["Kinv"], u.shape[0])
+            nj = nj + nj2
+        return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], nj[None]
 
     def solve_stream(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None = None):
         """Pure streamed settle of U [N, 40] MPa (from starts Q0 [N, nq] if given, as :meth:`solve_batch`)
-        through ``pool`` slots (N >= pool); traceable.
+        through ``pool`` slots (N >= pool; :mod:`tensegrax.sim.mjx_stream`); traceable.
 
-        A work queue: the slots iterate together; a sample leaves its slot when it has converged or
-        spent ``max_iter`` iterations, and up to ceil(pool / 8) empty slots per iteration take the
-        next inputs (inverse stiffness K0 + u.Kc as in the batch path). So a batch no longer runs
-        as long as its slowest sample: each iteration's residuals and Jacobians go to samples that
-        still need them. Per sample the iteration is the batch path's (same budget, tolerance,
-        stability check); which samples share an iteration differs, so with ``relin_frac < 1`` the
-        Jacobian queue differs too. Returns (Equilibrium [N], qpos [N, nq], iterations with a
-        re-linearisation [1]).
+        Per sample the iteration is the batch path's (same budget, tolerance, stability check); which
+        samples share an iteration differs, so with ``relin_frac < 1`` the Jacobian queue differs too.
+        Returns (Equilibrium [N], qpos [N, nq], iterations with a re-linearisation [1]).
         """
         with jax.default_matmul_precision("highest"):
-            return self._solve_stream(const, U, pool, Q0)
-
-    def _solve_stream(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None):
-        N, B = U.shape[0], int(pool)
-        if N < B:
-            raise ValueError(f"stream of {N} inputs is shorter than its pool of {B}")
-        n_slots, n_fill = self._n_slots(B), max(1, -(-B // 8))
-        q_ref = const.qpos_ref
-        out = dict(q=jnp.broadcast_to(q_ref, (N,) + q_ref.shape), rmax=jnp.full(N, jnp.inf, jnp.float32),
-                   it=jnp.zeros(N, jnp.int32), stable=jnp.zeros(N, bool))
-        starts = (lambda i: None) if Q0 is None else (lambda i: Q0[i])
-        state = dict(c=self._start(const, U[:B], starts(jnp.arange(B))), idx=jnp.arange(B, dtype=jnp.int32),
-                     nxt=jnp.int32(B), out=out, nj=jnp.int32(0), k=jnp.int32(0))
-        # a guard only: every input needs <= max_iter iterations plus <= ceil(B / n_fill) waiting for a slot
-        # and <= ceil(B / n_slots) waiting for its stability check
-        k_max = (self.max_iter + -(-B // n_fill) + -(-B // n_slots) + 1) * -(-N // B)
-
-        def write(out, c, mask, idx):
-            w = jnp.where(mask, idx, N)  # out-of-range rows are dropped
-            return {k: out[k].at[w].set(c[k], mode="drop") for k in out}
-
-        def cond(s):
-            return (s["k"] < k_max) & (jnp.any(s["idx"] < N) | (s["nxt"] < N))
-
-        def body(s):
-            c, idx = s["c"], s["idx"]
-            live = idx < N
-            u = U[jnp.minimum(idx, N - 1)]
-            active = live & (c["rmax"] >= self.tol)  # a slot that spent max_iter was emptied last iteration
-            c, asked = self._iterate(c, u, active, n_slots, live & self._unchecked(c))
-            conv = c["rmax"] < self.tol
-            done = live & ((conv & c["chk"]) | (~conv & (c["it"] >= self.max_iter)))
-            out = write(s["out"], c, done, idx)
-            idx = jnp.where(done, N, idx)
-            # refill: the first n_fill empty slots (top_k keeps index order among ties) take the next inputs
-            empty = idx >= N
-            _, p = jax.lax.top_k(empty.astype(jnp.float32), n_fill)
-            new = s["nxt"] + jnp.arange(n_fill, dtype=jnp.int32)
-            take = empty[p] & (new < N)
-            newc = jnp.minimum(new, N - 1)
-
-            def fill():
-                fresh = self._start(const, U[newc], starts(newc))
-                put = lambda a, b: a.at[p].set(jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a[p]))
-                return {k: put(c[k], fresh[k]) for k in c}
-
-            c = jax.lax.cond(jnp.any(take), fill, lambda: c)
-            idx = idx.at[p].set(jnp.where(take, new, idx[p]))
-            return dict(c=c, idx=idx, nxt=s["nxt"] + jnp.sum(take, dtype=jnp.int32), out=out,
-                        nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
-
-        s = jax.lax.while_loop(cond, body, state)
-        out = write(s["out"], s["c"], s["idx"] < N, s["idx"])  # only if the guard stopped the loop
-        return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], s["nj"][None]
+            out, nj = work_queue(self, const, U, pool, Q0, self._step_residual)
+            if self.step_residual == "closed_form":  # MJX decides; the worst quarter may iterate on
+                out, nj2 = self._verify(U, out, None, -(-U.shape[0] // 4))
+                nj = nj + nj2
+            return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], nj[None]
 
     def replicate(self, tree):
         """Place a pytree replicated on the settler's mesh, as a compiled round that traces

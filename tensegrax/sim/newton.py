@@ -82,6 +82,12 @@ class MjxOptions:
       their sign (at the reference pose under mid pressures -0.14 N/m, where C MuJoCo's float64
       finite differences give +0.34 and the closed form +0.30 / +0.33), so its stability check
       flags the standing tower as unstable.
+    step_residual: the residual the iterations step on and accept steps by. "mjx" (default): MJX's.
+      "closed_form": the closed-form rest force (5.9x cheaper per sample than MJX's on CPU); MJX's
+      residual then decides once at the end: every sample's is evaluated at its result, and those at
+      or above ``tol`` (7 % of 128 inputs on CPU: the two residuals differ by ~0.01-0.02 N of float32
+      round-off with contact) iterate on MJX's residual until it is below ``tol`` (a streamed call
+      takes the worst quarter of its batch that far; any beyond it are reported unconverged).
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
@@ -101,9 +107,10 @@ class MjxOptions:
     broyden: bool = False
     batch_sizes: tuple[int, ...] | None = None
     stiffness: str = "closed_form"
+    step_residual: str = "mjx"
 
     def __post_init__(self):
-        for name, modes in (("stiffness", STIFFNESS_MODES), ("linalg", LINALG_MODES),
+        for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", STIFFNESS_MODES), ("linalg", LINALG_MODES),
                             ("jacobian_mode", JACOBIAN_MODES)):
             if getattr(self, name) not in modes:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
