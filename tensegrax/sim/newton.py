@@ -87,7 +87,9 @@ class MjxOptions:
       residual then decides once at the end: every sample's is evaluated at its result, and those at
       or above ``tol`` (7 % of 128 inputs on CPU: the two residuals differ by ~0.01-0.02 N of float32
       round-off with contact) iterate on MJX's residual until it is below ``tol`` (a streamed call
-      takes the worst quarter of its batch that far; any beyond it are reported unconverged).
+      takes the worst quarter of its batch that far; any beyond it are reported unconverged). Measured
+      on CPU it can cost more than it saves: a sample the closed form's steps do not settle spends
+      both budgets (docs/model.md), so it is off by default.
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
