@@ -15,23 +15,23 @@ import jax.numpy as jnp
 from .newton import Const
 
 
-def work_queue(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None, resid):
-    """The work queue of :meth:`MjxSettler.solve_stream` (``self``: the settler) stepping on ``resid``;
+def work_queue(solver, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None, resid):
+    """The work queue of :meth:`MjxSettler.solve_stream` (``solver``: the settler) stepping on ``resid``;
     returns the final (q [N, nq], max |r| [N], iterations [N], stable [N]) and the iterations with a
     re-linearisation."""
     N, B = U.shape[0], int(pool)
     if N < B:
         raise ValueError(f"stream of {N} inputs is shorter than its pool of {B}")
-    n_slots, n_fill = self._n_slots(B), max(1, -(-B // 8))
+    n_slots, n_fill = solver._n_slots(B), max(1, -(-B // 8))
     q_ref = const.qpos_ref
     out = dict(q=jnp.broadcast_to(q_ref, (N,) + q_ref.shape), rmax=jnp.full(N, jnp.inf, jnp.float32),
                it=jnp.zeros(N, jnp.int32), stable=jnp.zeros(N, bool))
     starts = (lambda i: None) if Q0 is None else (lambda i: Q0[i])
-    state = dict(c=self._start(const, U[:B], starts(jnp.arange(B))), idx=jnp.arange(B, dtype=jnp.int32),
+    state = dict(c=solver._start(const, U[:B], starts(jnp.arange(B))), idx=jnp.arange(B, dtype=jnp.int32),
                  nxt=jnp.int32(B), out=out, nj=jnp.int32(0), k=jnp.int32(0))
     # a guard only: every input needs <= max_iter iterations plus <= ceil(B / n_fill) waiting for a slot
     # and <= ceil(B / n_slots) waiting for its stability check
-    k_max = (self.max_iter + -(-B // n_fill) + -(-B // n_slots) + 1) * -(-N // B)
+    k_max = (solver.max_iter + -(-B // n_fill) + -(-B // n_slots) + 1) * -(-N // B)
 
     def write(out, c, mask, idx):
         w = jnp.where(mask, idx, N)  # out-of-range rows are dropped
@@ -44,10 +44,10 @@ def work_queue(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None
         c, idx = s["c"], s["idx"]
         live = idx < N
         u = U[jnp.minimum(idx, N - 1)]
-        active = live & (c["rmax"] >= self.tol)  # a slot that spent max_iter was emptied last iteration
-        c, asked = self._iterate(c, u, active, n_slots, live & self._unchecked(c), resid)
-        conv = c["rmax"] < self.tol
-        done = live & ((conv & c["chk"]) | (~conv & (c["it"] >= self.max_iter)))
+        active = live & (c["rmax"] >= solver.tol)  # a slot that spent max_iter was emptied last iteration
+        c, asked = solver._iterate(c, u, active, n_slots, live & solver._unchecked(c), resid)
+        conv = c["rmax"] < solver.tol
+        done = live & ((conv & c["chk"]) | (~conv & (c["it"] >= solver.max_iter)))
         out = write(s["out"], c, done, idx)
         idx = jnp.where(done, N, idx)
         # refill: the first n_fill empty slots (top_k keeps index order among ties) take the next inputs
@@ -58,7 +58,7 @@ def work_queue(self, const: Const, U: jax.Array, pool: int, Q0: jax.Array | None
         newc = jnp.minimum(new, N - 1)
 
         def fill():
-            fresh = self._start(const, U[newc], starts(newc))
+            fresh = solver._start(const, U[newc], starts(newc))
             put = lambda a, b: a.at[p].set(jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a[p]))
             return {k: put(c[k], fresh[k]) for k in c}
 
