@@ -170,3 +170,13 @@ def test_strut_contact_rejects_other_models():
 
     with pytest.raises(ValueError, match="not the tensegrity asset"):
         assets.without_strut_contact("<mujoco/>")
+
+
+@pytest.mark.parametrize("kw", [{"max_iter": 0}, {"max_iter": 2.5}, {"max_iter": True}, {"tol": 0.0},
+                                {"tol": float("nan")}, {"max_step": -0.1}, {"max_step": True}])
+def test_bad_settle_options_raise_at_construction(kw):
+    from tensegrax.sim.mujoco_c import MujocoSettler
+
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=name):
+        MujocoSettler(**kw)

@@ -33,14 +33,20 @@ class MujocoSettler:
       xml: MJCF text (default: the committed asset).
       nthread: worker threads (default: all cores).
       tol: converged when max |r| < tol [N or N m].
-      max_iter: Newton iteration budget per sample.
+      max_iter: Newton iteration budget per sample (MJX's default, 150: the hardest contact bends need
+        ~140 from the reference pose; a sample stops as soon as it has converged).
     """
 
     #: ``settle`` takes a start (``qpos0``), one a sample: refinement warm-starts from the last equilibrium
     warm_starts = True
 
     def __init__(self, xml: str | None = None, nthread: int | None = None, tol: float = 1e-6,
-                 max_iter: int = 60, max_step: float = 0.05):
+                 max_iter: int = 150, max_step: float = 0.05):
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer; got {max_iter!r}")
+        for name, v in (("tol", tol), ("max_step", max_step)):
+            if isinstance(v, bool) or not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number; got {v!r}")
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.nthread = nthread or os.cpu_count() or 1
