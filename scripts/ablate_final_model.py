@@ -8,8 +8,9 @@ adopted point; ``D0``: the random data), then options joined by ``+``: ``wide`` 
 ``--seeds`` models in one vmapped run with reproduce's keys and is evaluated like the report: error of the
 mean reached tip at the report's 16 targets (centre, periphery z) and by ring, z* from the encoder-mean
 normal, ``--samples`` a target, settled by ``--backend``, for the paper's decoding and projected onto the
-learned forward model (``--project`` steps); active units, and the null-space sweep of the most active unit
-at the first centre target (projected decoding: tip drift and mid-body motion). Prints a table, writes JSON
+learned forward model (``--project`` steps); active units, the null-space sweep of the most active unit
+at the first centre target (projected decoding: tip drift and mid-body motion) and the null-space unit (of
+the 8 most active, the one that moves the mid-body most with the tip within 10 mm). Prints a table, writes JSON
 (after every variant: a run cut short keeps what it measured).
 
     python scripts/ablate_final_model.py --run runs/reproduce_paper --variants DT,all,all+wide,all+long
@@ -85,16 +86,22 @@ def _errors(cfg, params, u, targets, periph, rings, settler, bounds, samples, se
 
 
 def _evaluate(cfg, params, m, u, ev: dict, steps: int) -> dict:
-    """Both decodings' errors, the active units and the projected sweep of the most active unit."""
+    """Both decodings' errors, the active units, the projected sweep of the most active unit and the null-space
+    unit: of the (up to 8) most active units, the one whose sweep moves the mid-body most with the tip kept
+    within evaluate.NULL_DRIFT_MM (NaN where none does)."""
     kl = np.asarray(m["kl_units"])[-1]
     a = (ev["targets"], ev["periph"], ev["rings"], ev["settler"], ev["bounds"], ev["samples"], ev["seed"])
     row = {**_errors(cfg, params, u, *a, 0), "active_units": evaluate.active_units(kl), "final_loss": float(m["loss"][-1])}
     if steps:
         row["projected"] = _errors(cfg, params, u, *a, steps)
-    sw = evaluate.null_space_sweep(cfg, params, ev["targets"][0], ev["settler"], ev["bounds"], int(np.argmax(kl)),
-                                   mid_nodes=ev["mid_nodes"], project_steps=steps)
-    row["sweep"] = {"unit": int(np.argmax(kl)), "kl": float(kl.max()), "tip_drift_mm": sw["tip_drift_mm"],
-                    "posture_change_mm": sw["posture_change_mm"]}
+    units = np.argsort(-kl, kind="stable")[:max(1, min(8, row["active_units"]))]
+    sws = evaluate.null_space_sweeps(cfg, params, ev["targets"][0], ev["settler"], ev["bounds"], units,
+                                     mid_nodes=ev["mid_nodes"], project_steps=steps)
+    brief = lambda sw: {"unit": sw["unit"], "kl": float(kl[sw["unit"]]), "tip_drift_mm": sw["tip_drift_mm"],
+                        "posture_change_mm": sw["posture_change_mm"]}
+    j = evaluate.null_space_unit(sws)
+    row["sweep"] = brief(sws[0])
+    row["null_unit"] = brief(sws[j]) if j is not None else {k: float("nan") for k in brief(sws[0])}
     return row
 
 
@@ -140,7 +147,7 @@ def main():
             "all_measured_missing": sets["missing"], "tips_by_ring": _tips_by_ring(sets, rings[0])}
     print("training tips by ring:", json.dumps(meta["tips_by_ring"]))
     print(f"{'variant':<18} {'n':>6} {'train s':>7} {'units':>5} {'centre':>7} {'periph z':>8}  ring errors [mm], "
-          "paper decoding | projected (mean over seeds); sweep drift / mid-body [mm]")
+          "paper decoding | projected (mean over seeds); sweep drift / mid-body [mm], most active unit | null-space unit")
     for name in a.variants.split(","):
         data, cfg, tc, epochs, ynorm = _variant(name, P)
         u, y = sets[data]
@@ -154,7 +161,9 @@ def main():
         best = row.get("projected", row)
         print(f"{name:<18} {len(u):>6} {dt:>7.1f} {np.mean(row['active_units']):>5.1f} {np.mean(best['centre_error_mm']):>7.1f} "
               f"{np.mean(best['periphery_z_error_mm']):>8.1f}  {ring(row)} | {ring(best)}; "
-              f"{np.mean(row['sweep']['tip_drift_mm']):.0f} / {np.mean(row['sweep']['posture_change_mm']):.0f}", flush=True)
+              f"{np.mean(row['sweep']['tip_drift_mm']):.0f} / {np.mean(row['sweep']['posture_change_mm']):.0f} | "
+              f"{np.nanmean(row['null_unit']['tip_drift_mm']):.0f} / {np.nanmean(row['null_unit']['posture_change_mm']):.0f}",
+              flush=True)
         out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 

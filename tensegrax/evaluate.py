@@ -257,34 +257,57 @@ def active_units(kl_units, threshold: float = ACTIVE_KL) -> int:
     return int((np.asarray(kl_units) > threshold).sum())
 
 
-def null_space_sweep(cfg, params, target, settler, bounds, unit: int, values=np.linspace(-3, 3, 13),
-                     mid_nodes=None, project_steps: int = 0) -> dict:
-    """Vary z[unit] over ``values`` with the other units at 0, decode at the fixed ``target`` [3] m (then
-    ``project_steps`` steps onto the learned forward model's level set, :func:`vae.project`), settle.
+#: a null-space sweep keeps the tip when no converged tip is farther than this [mm] from the z = 0 one
+NULL_DRIFT_MM = 10.0
 
-    Returns tips [V, 3], nodes [V, 40, 3], tip drift [mm] (largest distance of a tip from the v=0 one,
-    and from the target) and posture change [mm] (largest motion of the mid-body nodes ``mid_nodes``
-    relative to v=0).
+
+def null_space_sweeps(cfg, params, target, settler, bounds, units, values=np.linspace(-3, 3, 13),
+                      mid_nodes=None, project_steps: int = 0) -> list[dict]:
+    """For each unit of ``units``: vary z[unit] over ``values`` with the other units at 0, decode at the fixed
+    ``target`` [3] m (then ``project_steps`` steps onto the learned forward model's level set,
+    :func:`vae.project`) and settle; every unit's postures in one batch.
+
+    Returns a dict a unit: tips [V, 3], nodes [V, 40, 3], tip drift [mm] (largest distance of a converged
+    tip from the v=0 one; NaN where none converged), the error of each tip from the target and the
+    posture change [mm] (largest motion of the mid-body nodes ``mid_nodes`` relative to v=0).
     """
     import jax.numpy as jnp
 
     from . import vae
 
-    values = np.asarray(values, float)
-    z = np.zeros((len(values), cfg.n_z), np.float32)
-    z[:, unit] = values
-    y = np.broadcast_to(np.asarray(target, np.float32), (len(values), cfg.n_y))
-    y = jnp.asarray(y)
+    values, units = np.asarray(values, float), [int(k) for k in units]
+    V = len(values)
+    z = np.zeros((len(units) * V, cfg.n_z), np.float32)
+    for j, k in enumerate(units):
+        z[j * V:(j + 1) * V, k] = values
+    y = jnp.asarray(np.broadcast_to(np.asarray(target, np.float32), (len(z), cfg.n_y)))
     u = np.asarray(vae.project(cfg, params, vae.inverse(cfg, params, y, jnp.asarray(z))[0], y, project_steps), float)
     lo, hi = (np.asarray(b, float) for b in bounds)
     u = np.clip(u, lo, hi)
     eq = settler.settle(u)
-    ok = np.asarray(eq.converged)
     i0 = int(np.argmin(np.abs(values)))
-    tips, nodes = np.asarray(eq.tip), np.asarray(eq.nodes)
-    mid = np.arange(nodes.shape[1]) if mid_nodes is None else np.asarray(mid_nodes)
-    d_tip = 1e3 * np.linalg.norm(tips - tips[i0], axis=-1)
-    d_mid = 1e3 * np.linalg.norm(nodes[:, mid] - nodes[i0, mid], axis=-1).max(axis=1)
-    return {"unit": unit, "values": values, "u": u, "tips": tips, "nodes": nodes, "converged": ok,
-            "tip_drift_mm": float(d_tip[ok].max()), "target_error_mm": 1e3 * np.linalg.norm(tips - target, axis=-1),
-            "posture_change_mm": float(d_mid[ok].max()), "mid_motion_mm": d_mid}
+    out = []
+    for j, k in enumerate(units):
+        rows = slice(j * V, (j + 1) * V)
+        ok, tips, nodes = np.asarray(eq.converged)[rows], np.asarray(eq.tip)[rows], np.asarray(eq.nodes)[rows]
+        mid = np.arange(nodes.shape[1]) if mid_nodes is None else np.asarray(mid_nodes)
+        d_tip = 1e3 * np.linalg.norm(tips - tips[i0], axis=-1)
+        d_mid = 1e3 * np.linalg.norm(nodes[:, mid] - nodes[i0, mid], axis=-1).max(axis=1)
+        worst = lambda d: float(d[ok].max()) if ok[i0] and ok.any() else float("nan")
+        out.append({"unit": k, "values": values, "u": u[rows], "tips": tips, "nodes": nodes, "converged": ok,
+                    "tip_drift_mm": worst(d_tip), "target_error_mm": 1e3 * np.linalg.norm(tips - target, axis=-1),
+                    "posture_change_mm": worst(d_mid), "mid_motion_mm": d_mid})
+    return out
+
+
+def null_space_sweep(cfg, params, target, settler, bounds, unit: int, values=np.linspace(-3, 3, 13),
+                     mid_nodes=None, project_steps: int = 0) -> dict:
+    """:func:`null_space_sweeps` of one unit."""
+    return null_space_sweeps(cfg, params, target, settler, bounds, [unit], values, mid_nodes, project_steps)[0]
+
+
+def null_space_unit(sweeps, drift_mm: float = NULL_DRIFT_MM) -> int | None:
+    """Index into ``sweeps`` (:func:`null_space_sweeps`) of the sweep that moves the mid-body most while it
+    keeps the tip (drift <= ``drift_mm``): the paper's Fig. 6 unit; None where no sweep keeps the tip."""
+    keep = [j for j, sw in enumerate(sweeps) if sw["tip_drift_mm"] <= drift_mm]  # NaN drifts compare False
+    return max(keep, key=lambda j: sweeps[j]["posture_change_mm"]) if keep else None

@@ -31,6 +31,20 @@ _SEED_ROWS = (("periphery_z_error_mm", "periphery z error of mean tip [mm]"),
               ("sample_error_mm", "mean per-sample error [mm]"), ("active_units", "active units (KL > 0.1 nats)"))
 
 
+#: the seed table's rows of the null space (the decoding IK uses), results.json key under over_seeds, label
+_SEED_NULL_ROWS = (("null_unit_motion_mm", "null-space unit (tip kept within 10 mm): mid-body motion [mm]"),
+                   ("null_unit_drift_mm", "null-space unit: tip drift [mm]"))
+
+
+def _null(m: dict, projected: bool, key: str):
+    """A model's null-space unit (the active unit whose sweep keeps the tip and moves the mid-body most):
+    ``key`` of it, "none" where no active unit keeps the tip, None for results made before it was sought."""
+    sweep = (m.get("projected", {}) if projected else m).get("sweep", {})
+    if "null_unit" not in sweep:
+        return None
+    return "none" if sweep["null_unit"] is None else sweep["null_unit"][key]
+
+
 _STOPPED = {"rounds": "the preset's round limit", "adopted": "the preset's adoption target reached",
             "time": "stopped by the --max-minutes budget"}
 
@@ -72,6 +86,11 @@ def _rows(ms: list[dict]) -> list:
            col(lambda m, k=k: m.get("projected", {}).get("sweep", {}).get(k)))
           for k, label in (("tip_drift_mm", "tip drift [mm]"), ("posture_change_mm", "mid-body motion [mm]"))
           if "projected" in a],
+        *[(f"null-space unit keeping the tip within 10 mm{dec}: {label}", None, None,
+           col(lambda m, k=k, p=p: _null(m, p, k)))
+          for p, dec in ((False, ""), (True, ", projected decoding")) if not p or "projected" in a
+          for k, label in (("unit", "unit"), ("tip_drift_mm", "tip drift [mm]"),
+                           ("posture_change_mm", "mid-body motion [mm]"))],
     ]
 
 
@@ -128,6 +147,10 @@ def render(r: dict) -> str:
             for k, label in _SEED_ROWS[:4]:
                 lines.append(f"| projected decoding: {label} | "
                              + " | ".join(_seed_cell(m["over_seeds"]["projected"][k]) for m in ms) + " |")
+        pre = "projected decoding: " if all("projected" in m for m in ms) else ""  # the decoding IK uses
+        for k, label in _SEED_NULL_ROWS:
+            if all(k in m["over_seeds"] for m in ms):
+                lines.append(f"| {pre}{label} | " + " | ".join(_seed_cell(m["over_seeds"][k]) for m in ms) + " |")
         lines.append("")
     return "\n".join(lines)
 

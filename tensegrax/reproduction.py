@@ -143,13 +143,28 @@ def _ik_block(ev: _Eval, params, u, targets, periph, rings, projected: bool):
     return {**_ik_errors(ik, periph), "ring_error_mm": _ring_errors(ev, inv, rings)}, ik
 
 
-def _sweep(ev: _Eval, params, target, unit: int, mid_nodes, projected: bool):
-    """The null-space sweep of ``unit`` at ``target``: results.json's entry and the sweep itself."""
-    sw = evaluate.null_space_sweep(ev.preset.vae, params, target, ev.settle_with, ev.bounds, unit, mid_nodes=mid_nodes,
-                                   project_steps=ev.preset.ik_projection if projected else 0)
-    return {"unit": unit, "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
-            "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
-            "target_error_mm": sw["target_error_mm"].round(2).tolist()}, sw
+#: the most active units swept in search of the paper's Fig. 6 unit (tip kept, mid-body moved)
+SWEEP_UNITS = 8
+
+
+def _sweep(ev: _Eval, params, target, kl, mid_nodes, projected: bool):
+    """Null-space sweeps at ``target``: the most active unit's (results.json's entry, as before) and those of
+    up to ``SWEEP_UNITS`` active units, with ``null_unit`` the one that moves the mid-body most with the tip
+    within ``evaluate.NULL_DRIFT_MM`` (None where none does). Returns (the entry, the sweep to draw: the
+    null unit's where there is one, else the most active unit's)."""
+    order = np.argsort(-np.asarray(kl), kind="stable")
+    units = order[:max(1, min(SWEEP_UNITS, evaluate.active_units(kl)))]
+    sws = evaluate.null_space_sweeps(ev.preset.vae, params, target, ev.settle_with, ev.bounds, units,
+                                     mid_nodes=mid_nodes, project_steps=ev.preset.ik_projection if projected else 0)
+    brief = lambda sw: {"unit": sw["unit"], "kl": round(float(kl[sw["unit"]]), 4), "tip_drift_mm": sw["tip_drift_mm"],
+                        "posture_change_mm": sw["posture_change_mm"]}
+    j = evaluate.null_space_unit(sws)
+    sw = sws[0]
+    entry = {"unit": sw["unit"], "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
+             "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
+             "target_error_mm": sw["target_error_mm"].round(2).tolist(), "units": [brief(s) for s in sws],
+             "null_unit": None if j is None else brief(sws[j])}
+    return entry, sws[0 if j is None else j]
 
 
 def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_nodes, implicit, rings):
@@ -158,10 +173,9 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     decoding's where the preset projects: what ``tensegrax ik`` gives and refines from). Returns (row,
     the paper decoding's IK at the report's targets (Fig. 5), the IK refined from, the sweep drawn)."""
     kl = np.asarray(m["kl_units"])
-    unit = int(np.argmax(kl[-1]))
     nums, ik_paper = _ik_block(ev, params, u, targets, periph, rings, projected=False)
     ik = ik_paper  # the IK refined from: the projected decoding's below, where the preset projects
-    sweep, sw = _sweep(ev, params, targets[0], unit, mid_nodes, projected=False)
+    sweep, sw = _sweep(ev, params, targets[0], kl[-1], mid_nodes, projected=False)
     support = evaluate.target_support(y, targets)
     row = {
         "n_train": int(len(u)),
@@ -180,7 +194,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     }
     if ev.preset.ik_projection > 0:
         nums_p, ik = _ik_block(ev, params, u, targets, periph, rings, projected=True)
-        sweep_p, sw = _sweep(ev, params, targets[0], unit, mid_nodes, projected=True)
+        sweep_p, sw = _sweep(ev, params, targets[0], kl[-1], mid_nodes, projected=True)
         row["projected"] = {"steps": ev.preset.ik_projection, **nums_p, "error_xyz_mm": ik["error_xyz_mm"].tolist(),
                             "error_mm": ik["error_mm"].tolist(),
                             "ik_interference_fraction": float(np.mean(ik["interference_fraction"])), "sweep": sweep_p}
@@ -188,24 +202,36 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     return row, ik_paper, ik, sw
 
 
-def _over_seeds(ev: _Eval, sets, name, row, periph, targets, seeds: list, rings) -> dict:
-    """IK errors (the report's targets and by ring, both decodings) and active units of the training seeds'
-    models ``seeds`` (seed 0's evaluated already: ``row``) on the same data, targets and z* draws."""
+def _null_brief(sweep: dict) -> dict:
+    """A seed's null space from its sweep entry: the Fig. 6 unit's mid-body motion and tip drift (NaN where no
+    active unit keeps the tip)."""
+    nu = sweep.get("null_unit") or {}
+    return {"null_unit_motion_mm": nu.get("posture_change_mm", float("nan")),
+            "null_unit_drift_mm": nu.get("tip_drift_mm", float("nan"))}
+
+
+def _over_seeds(ev: _Eval, sets, name, row, periph, targets, seeds: list, rings, mid_nodes) -> dict:
+    """IK errors (the report's targets and by ring, both decodings), active units and the null-space unit
+    (the decoding IK uses: projected where the preset projects) of the training seeds' models ``seeds``
+    (seed 0's evaluated already: ``row``) on the same data, targets and z* draws."""
     keys = ("periphery_z_error_mm", "periphery_error_mm", "centre_error_mm", "centre_z_error_mm", "sample_error_mm",
             "ring_error_mm")
     pick = lambda d: {k: d[k] for k in keys}
+    projected = "projected" in row
     per = [{**pick(row), "active_units": row["active_units"],
-            **({"projected": pick(row["projected"])} if "projected" in row else {})}]
+            **_null_brief((row["projected"] if projected else row)["sweep"]),
+            **({"projected": pick(row["projected"])} if projected else {})}]
     for k, (params_k, m_k) in enumerate(seeds[1:], start=1):
         ev.say(f"IK of the {name} model, training seed {k}")
-        u = sets[name][0]
+        u, kl = sets[name][0], np.asarray(m_k["kl_units"])[-1]
         p = {**_ik_block(ev, params_k, u, targets, periph, rings, projected=False)[0],
-             "active_units": evaluate.active_units(np.asarray(m_k["kl_units"])[-1])}
-        if "projected" in row:
+             "active_units": evaluate.active_units(kl),
+             **_null_brief(_sweep(ev, params_k, targets[0], kl, mid_nodes, projected)[0])}
+        if projected:
             p["projected"] = _ik_block(ev, params_k, u, targets, periph, rings, projected=True)[0]
         per.append(p)
     out = {"n": len(seeds), **{k: [p[k] for p in per] for k in per[0] if k != "projected"}}
-    if "projected" in row:
+    if projected:
         out["projected"] = {k: [p["projected"][k] for p in per] for k in keys}
     return out
 
@@ -306,7 +332,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         row, iks[name], starts[name], sweeps[name] = _evaluate_model(ev, params, m, *sets[name], targets, periph, ref, mid_nodes,
                                                        implicit, rings)
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
-            row["over_seeds"] = _over_seeds(ev, sets, name, row, periph, targets, seeds[name], rings)
+            row["over_seeds"] = _over_seeds(ev, sets, name, row, periph, targets, seeds[name], rings, mid_nodes)
         res["models"][name] = row
     say("figures")
     res["figures"] = _figures(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)

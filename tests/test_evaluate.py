@@ -173,6 +173,53 @@ def test_seed_cell_spread_skips_seeds_without_a_value():
     assert _seed_cell([0, 0]) == "0 (every seed)"
 
 
+class _LinearRobot:
+    """A stand-in settler: tip = A u, the one other node = -u; ``unsettled`` rows do not converge."""
+
+    def __init__(self, unsettled=()):
+        self.A, self.unsettled = np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.3], [0.1, 0.0, 1.0]]), set(unsettled)
+
+    def settle(self, u):
+        from types import SimpleNamespace
+
+        u = np.asarray(u, float)
+        ok = np.array([i not in self.unsettled for i in range(len(u))])
+        return SimpleNamespace(tip=u @ self.A.T, nodes=np.stack([u @ self.A.T, -u], 1), converged=ok)
+
+
+def test_null_space_sweeps_of_several_units_equal_one_sweep_each():
+    """All units' postures settle in one batch and split back per unit exactly as one sweep a unit."""
+    from tensegrax import vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=3, n_z=4, hidden=(16, 16))
+    y = np.random.default_rng(0).normal(size=(64, 3))
+    box = (np.full(3, -1.0), np.full(3, 1.0))
+    params = vae.init(cfg, jax.random.PRNGKey(0), box, y)
+    args = (cfg, params, y[0], _LinearRobot(), box)
+    both = ev.null_space_sweeps(*args, [3, 1], mid_nodes=[1], project_steps=0)
+    for sw, unit in zip(both, (3, 1)):
+        one = ev.null_space_sweep(*args, unit, mid_nodes=[1], project_steps=0)
+        assert sw["unit"] == one["unit"] == unit
+        np.testing.assert_allclose(sw["tips"], one["tips"], atol=1e-6)
+        assert sw["tip_drift_mm"] == pytest.approx(one["tip_drift_mm"], abs=1e-3)
+        assert sw["posture_change_mm"] == pytest.approx(one["posture_change_mm"], abs=1e-3)
+        d = 1e3 * np.linalg.norm(sw["tips"] - sw["tips"][6], axis=1).max()  # v = 0 is the 7th of 13
+        assert sw["tip_drift_mm"] == pytest.approx(d) and sw["tip_drift_mm"] > 0
+    # the v = 0 posture did not settle: no drift can be measured, and the sweep is never the Fig. 6 unit
+    bad = ev.null_space_sweeps(cfg, params, y[0], _LinearRobot(unsettled={6}), box, [3])[0]
+    assert np.isnan(bad["tip_drift_mm"]) and np.isnan(bad["posture_change_mm"])
+    assert ev.null_space_unit([bad]) is None
+
+
+def test_null_space_unit_moves_the_mid_body_most_with_the_tip_kept():
+    sw = lambda drift, motion: {"tip_drift_mm": drift, "posture_change_mm": motion}
+    sweeps = [sw(12.0, 80.0), sw(4.0, 30.0), sw(float("nan"), 100.0), sw(9.0, 60.0), sw(10.0, 20.0)]
+    assert ev.null_space_unit(sweeps) == 3  # 80 and 100 mm of motion lose the tip (12 mm, unmeasured)
+    assert ev.null_space_unit(sweeps, drift_mm=20.0) == 0
+    assert ev.null_space_unit(sweeps[:1]) is None and ev.null_space_unit([]) is None
+    assert ev.NULL_DRIFT_MM == 10.0  # the issue's bound on the tip
+
+
 def _saved_params(directory):
     """The params of a model reproduce saved in eval/, under the key stored beside it."""
     from tensegrax import pipeline
@@ -233,7 +280,13 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert over["n"] == 2 and all(len(over[k]) == 2 for k in over if k not in ("n", "projected"))
         for k in ("periphery_z_error_mm", "periphery_error_mm", "centre_error_mm", "sample_error_mm", "active_units"):
             assert over[k][0] == res["models"][m][k]
-        assert all(np.all(np.isfinite(over[k][1])) for k in over if k not in ("n", "projected"))
+        null = ("null_unit_motion_mm", "null_unit_drift_mm")  # NaN where no active unit keeps the tip
+        assert all(np.all(np.isfinite(over[k][1])) for k in over if k not in ("n", "projected", *null))
+        nu = res["models"][m]["projected"]["sweep"]["null_unit"]  # seed 0's, under the decoding IK uses
+        if nu is None:
+            assert np.isnan(over["null_unit_motion_mm"][0])
+        else:
+            assert over["null_unit_motion_mm"][0] == nu["posture_change_mm"]
         assert all(np.all(np.isfinite(v[1])) for v in over["projected"].values())
         assert over["sample_error_mm"][1] != over["sample_error_mm"][0]
         p0, p1 = (jax.tree_util.tree_leaves(_saved_params(out / "eval" / f"{tag}_model"))
@@ -269,6 +322,14 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
         assert np.isfinite(pr["sweep"]["tip_drift_mm"]) and pr["ik_interference_fraction"] == 0
     assert "| projected decoding: periphery z error of mean tip [mm] | - | - |" in report
     assert "| null-space sweep, projected decoding: tip drift [mm] | - | - |" in report
+    assert "| null-space unit keeping the tip within 10 mm, projected decoding: mid-body motion [mm] | - | - |" in report
+    assert "| projected decoding: null-space unit (tip kept within 10 mm): mid-body motion [mm] |" in report
+    for m in ("random", "active", "all"):  # every active unit swept (up to 8), the Fig. 6 unit among them
+        for d in (res["models"][m], res["models"][m]["projected"]):
+            units = d["sweep"]["units"]
+            assert len(units) == max(1, min(8, res["models"][m]["active_units"])) and units[0]["unit"] == d["sweep"]["unit"]
+            assert d["sweep"]["null_unit"] is None or (d["sweep"]["null_unit"] in units
+                                                       and d["sweep"]["null_unit"]["tip_drift_mm"] <= 10)
     assert "| projected decoding: centre error norm [mm] |" in report.split("Over 2 training seeds")[1]
     assert (out / "fig5b_ik_by_ring.png").exists()
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
