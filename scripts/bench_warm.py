@@ -60,13 +60,13 @@ def main():
     bank = WarmStarts(*paper_bounds(), c.model.nq)
     bank.add(bank_u[eq.converged], q[eq.converged], eq.tip[eq.converged])
     q0, tip_nn, dist = bank.nearest(test)
-    reference = c.settle(test)  # the agreement's reference: C MuJoCo from the reference pose
+    reference, t_ref = _timed(lambda: c.settle(test))  # the agreement's reference: C MuJoCo from the reference pose
     res = {**run_meta(), "run": str(a.run), "bank": int(len(bank)), "test": int(len(test)), "backends": {}}
     for name in backends:
         s = c if name == "mujoco" else make_settler(name)
         if name != "mujoco":  # compile both programs first
             s.settle(test), s.settle(test, qpos0=q0)
-        cold, t_cold = _timed(lambda: s.settle(test))
+        cold, t_cold = (reference, t_ref) if name == "mujoco" else _timed(lambda: s.settle(test))  # C's cold is the reference
         warm, t_warm = _timed(lambda: s.settle(test, qpos0=q0))
         res["backends"][name] = _compare(a, cold, warm, t_cold, t_warm, reference, kind, dist, tip_nn)
     print(f"{'backend':<7} {'tip radius [m]':<14} {'n':>4} {'run':>4} {'cold it':>8} {'warm it':>8} {'nn dist':>8}")
