@@ -329,7 +329,8 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
             units = d["sweep"]["units"]
             assert len(units) == max(1, min(8, res["models"][m]["active_units"])) and units[0]["unit"] == d["sweep"]["unit"]
             assert d["sweep"]["null_unit"] is None or (d["sweep"]["null_unit"] in units
-                                                       and d["sweep"]["null_unit"]["tip_drift_mm"] <= 10)
+                                                       and d["sweep"]["null_unit"]["tip_drift_mm"] <= 10
+                                                       and d["sweep"]["null_unit"]["kl"] >= ev.ACTIVE_KL)
     assert "| projected decoding: centre error norm [mm] |" in report.split("Over 2 training seeds")[1]
     assert (out / "fig5b_ik_by_ring.png").exists()
     assert "| training tips within 5 cm of a periphery target (mean) | - | - |" in report
