@@ -94,13 +94,10 @@ def _evaluate(cfg, params, m, u, ev: dict, steps: int) -> dict:
     row = {**_errors(cfg, params, u, *a, 0), "active_units": evaluate.active_units(kl), "final_loss": float(m["loss"][-1])}
     if steps:
         row["projected"] = _errors(cfg, params, u, *a, steps)
-    n_active = min(8, row["active_units"])
-    units = np.argsort(-kl, kind="stable")[:max(1, n_active)]
-    sws = evaluate.null_space_sweeps(cfg, params, ev["targets"][0], ev["settler"], ev["bounds"], units,
-                                     mid_nodes=ev["mid_nodes"], project_steps=steps)
+    sws, j = evaluate.null_space_search(cfg, params, ev["targets"][0], ev["settler"], ev["bounds"], kl,
+                                        ev["mid_nodes"], steps)
     brief = lambda sw: {"unit": sw["unit"], "kl": float(kl[sw["unit"]]), "tip_drift_mm": sw["tip_drift_mm"],
                         "posture_change_mm": sw["posture_change_mm"]}
-    j = evaluate.null_space_unit(sws[:n_active])  # only an active unit is a null-space unit
     row["sweep"] = brief(sws[0])
     row["null_unit"] = brief(sws[j]) if j is not None else {k: float("nan") for k in brief(sws[0])}
     return row

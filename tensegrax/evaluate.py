@@ -311,3 +311,21 @@ def null_space_unit(sweeps, drift_mm: float = NULL_DRIFT_MM) -> int | None:
     keeps the tip (drift <= ``drift_mm``): the paper's Fig. 6 unit; None where no sweep keeps the tip."""
     keep = [j for j, sw in enumerate(sweeps) if sw["tip_drift_mm"] <= drift_mm]  # NaN drifts compare False
     return max(keep, key=lambda j: sweeps[j]["posture_change_mm"]) if keep else None
+
+
+#: the most active units swept in search of the null-space unit
+SEARCH_UNITS = 8
+
+
+def null_space_search(cfg, params, target, settler, bounds, kl, mid_nodes=None, project_steps: int = 0,
+                      max_units: int = SEARCH_UNITS) -> tuple[list[dict], int | None]:
+    """The paper's Fig. 6 unit sought among the ``max_units`` most active units (KL [d] of the final epoch):
+    their sweeps (:func:`null_space_sweeps`, most active first; the most active unit's alone where no unit is
+    active) and the index of the null-space unit (:func:`null_space_unit` over the active units only; None
+    where no active unit keeps the tip)."""
+    kl = np.asarray(kl, float)
+    n_active = min(int(max_units), active_units(kl))
+    units = np.argsort(-kl, kind="stable")[:max(1, n_active)]
+    sweeps = null_space_sweeps(cfg, params, target, settler, bounds, units, mid_nodes=mid_nodes,
+                               project_steps=project_steps)
+    return sweeps, null_space_unit(sweeps[:n_active])

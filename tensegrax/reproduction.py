@@ -143,22 +143,16 @@ def _ik_block(ev: _Eval, params, u, targets, periph, rings, projected: bool):
     return {**_ik_errors(ik, periph), "ring_error_mm": _ring_errors(ev, inv, rings)}, ik
 
 
-#: the most active units swept in search of the paper's Fig. 6 unit (tip kept, mid-body moved)
-SWEEP_UNITS = 8
-
-
 def _sweep(ev: _Eval, params, target, kl, mid_nodes, projected: bool):
-    """Null-space sweeps at ``target``: the most active unit's (results.json's entry, as before) and those of
-    up to ``SWEEP_UNITS`` active units, with ``null_unit`` the one that moves the mid-body most with the tip
-    within ``evaluate.NULL_DRIFT_MM`` (None where none does). Returns (the entry, the sweep to draw: the
-    null unit's where there is one, else the most active unit's)."""
-    order, n_active = np.argsort(-np.asarray(kl), kind="stable"), min(SWEEP_UNITS, evaluate.active_units(kl))
-    units = order[:max(1, n_active)]  # the most active unit's sweep even where no unit is active
-    sws = evaluate.null_space_sweeps(ev.preset.vae, params, target, ev.settle_with, ev.bounds, units,
-                                     mid_nodes=mid_nodes, project_steps=ev.preset.ik_projection if projected else 0)
+    """Null-space sweeps at ``target`` (:func:`evaluate.null_space_search`): the most active unit's
+    (results.json's entry, as before) and those of up to ``evaluate.SEARCH_UNITS`` active units, with
+    ``null_unit`` the one that moves the mid-body most with the tip within ``evaluate.NULL_DRIFT_MM`` (None
+    where none does). Returns (the entry, the sweep to draw: the null unit's where there is one, else the most
+    active unit's)."""
+    sws, j = evaluate.null_space_search(ev.preset.vae, params, target, ev.settle_with, ev.bounds, kl, mid_nodes,
+                                        ev.preset.ik_projection if projected else 0)
     brief = lambda sw: {"unit": sw["unit"], "kl": round(float(kl[sw["unit"]]), 4), "tip_drift_mm": sw["tip_drift_mm"],
                         "posture_change_mm": sw["posture_change_mm"]}
-    j = evaluate.null_space_unit(sws[:n_active])  # only an active unit is a null-space unit
     sw = sws[0]
     entry = {"unit": sw["unit"], "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
              "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),

@@ -1,4 +1,5 @@
 """Evaluation metrics on cases with known answers, and the small-preset reproduce end to end."""
+import dataclasses
 import json
 
 import jax
@@ -211,6 +212,24 @@ def test_null_space_sweeps_of_several_units_equal_one_sweep_each():
     assert ev.null_space_unit([bad]) is None
 
 
+def test_null_space_search_sweeps_the_most_active_units_and_names_only_an_active_one():
+    from tensegrax import vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=3, n_z=4, hidden=(16, 16))
+    y = np.random.default_rng(0).normal(size=(64, 3))
+    box = (np.full(3, -1.0), np.full(3, 1.0))
+    params = vae.init(cfg, jax.random.PRNGKey(0), box, y)
+    still = _LinearRobot()
+    still.A = np.zeros((3, 3))  # the tip never moves: every sweep keeps it, and the mid-body (-u) decides
+    args = (cfg, params, y[0], still, box)
+    sws, j = ev.null_space_search(*args, [0.05, 0.9, 0.0, 0.4], mid_nodes=[1])  # units 1 and 3 active, 1 the most
+    assert [s["unit"] for s in sws] == [1, 3] and all(s["tip_drift_mm"] == 0 for s in sws)
+    assert j == int(np.argmax([s["posture_change_mm"] for s in sws]))
+    assert [s["unit"] for s in ev.null_space_search(*args, [0.05, 0.9, 0.0, 0.4], mid_nodes=[1], max_units=1)[0]] == [1]
+    sws, j = ev.null_space_search(*args, [0.05, 0.02, 0.0, 0.08], mid_nodes=[1])  # none active
+    assert [s["unit"] for s in sws] == [3] and j is None  # the most active unit swept, but it is no null-space unit
+
+
 def test_null_space_unit_moves_the_mid_body_most_with_the_tip_kept():
     sw = lambda drift, motion: {"tip_drift_mm": drift, "posture_change_mm": motion}
     sweeps = [sw(12.0, 80.0), sw(4.0, 30.0), sw(float("nan"), 100.0), sw(9.0, 60.0), sw(10.0, 20.0)]
@@ -229,9 +248,15 @@ def _saved_params(directory):
 
 
 @pytest.mark.slow
-def test_reproduce_small_preset_end_to_end(tmp_path):
+def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
     """The README's main job, smaller (300 points, 3 rounds), with two training seeds per model: coverage
     rises above the equal-size random D0."""
+    from tensegrax import presets
+
+    # 4 z* draws a target and 4 tips a ring (the preset's 16 and 8): the evaluation's IK settles were ~3/4 of
+    # this test's 22 min on a 2-core CPU, and nothing below depends on their number
+    small = dataclasses.replace(presets.PRESETS["small"], ik_samples=4, ring_targets=4)
+    monkeypatch.setitem(presets.PRESETS, "small", small)
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--n-initial", "300", "--backend", "mujoco",
                      "--model-seeds", "2", "--eval-backend", "mujoco", "--quiet", "--out", str(out)]) == 0
@@ -301,11 +326,11 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     for m in ("random", "active"):  # contact holds every strut apart (within the soft contact's depth)
         assert res["models"][m]["data_interference"]["fraction"] == 0 and res["models"][m]["ik_interference_fraction"] == 0
     assert "The struts collide: where two press on each other" in report
-    # IK by ring: 6 rings from the axis to the rim, reference tips (8 each where the ring has them)
+    # IK by ring: 6 rings from the axis to the rim, reference tips (4 each here, where the ring has them)
     rings, k = np.asarray(res["rings"]), np.asarray(res["ring_of_target"])
     assert rings.shape == (6, 2) and rings[0, 0] == 0 and np.all(rings[1:, 0] == rings[:-1, 1])
     r = np.hypot(*np.asarray(res["ring_targets"])[:, :2].T)
-    assert np.all((r >= rings[k, 0]) & (r < rings[k, 1])) and np.bincount(k, minlength=6).max() == 8
+    assert np.all((r >= rings[k, 0]) & (r < rings[k, 1])) and np.bincount(k, minlength=6).max() == small.ring_targets
     for m in ("random", "active", "all"):
         assert len(res["models"][m]["ring_error_mm"]) == 6 and len(res["models"][m]["over_seeds"]["ring_error_mm"]) == 2
         assert sum(res["models"][m]["ring_tips"]) <= res["models"][m]["n_train"]
@@ -346,7 +371,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path):
     # refined IK beside the feedforward: millimetres where the VAE alone misses by centimetres
     for m in ("random", "active"):
         r = res["models"][m]
-        assert len(r["refined_error_mm"]) == 16 and r["refined_postures"] == 8
+        assert len(r["refined_error_mm"]) == 16 and r["refined_postures"] == min(ik.REPORT_POSTURES, small.ik_samples)
         assert r["refined_within_1mm"] >= 0.9 and max(r["refined_error_mm"]) < 1.0
         assert r["refined_periphery_error_mm"] < r["periphery_error_mm"] / 10
     rp = res["refined_postures"]
