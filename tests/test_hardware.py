@@ -1,5 +1,4 @@
 """Hardware adapter on loopback DDS (Cyclone, real middleware, random domain): wire format, emulator, safety."""
-import gc
 import json
 import os
 import signal
@@ -78,18 +77,11 @@ def fast_toml(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def emulated(cfg, settler, tmp_path_factory):
-    # The emulator's loop (and its watchdog) runs in this process's threads, and the tests time it to within
-    # a second. In the whole suite this process's heap holds every earlier test's JAX objects, and a full
-    # garbage collection of them stops every thread for longer than that. So the objects alive now are kept
-    # out of the collector's passes (gc.freeze) while the module runs; what the module allocates is collected.
-    gc.collect()
-    gc.freeze()
     dom = _domain()
     log = tmp_path_factory.mktemp("emu") / "emu.jsonl"
     em = Emulator(cfg, domain=dom, log_path=log, settler=settler).start()
     yield em, dom, log
     em.stop()
-    gc.unfreeze()
 
 
 def test_wire_format_equals_ros2_serialiser():
