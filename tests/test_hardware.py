@@ -320,16 +320,23 @@ def test_signal_to_client_vents(emulated, cfg, fast_toml, sig):
 
 def test_emulator_watchdog_vents_when_client_is_killed(emulated, cfg, fast_toml, monkeypatch):
     em, dom, log = emulated
-    n0 = len(log.read_text().splitlines())
     # A slow log write: the event must be in the log by the time `vented` shows (a CI run once read
     # the log between the flag and the write)
     write = em.event
     monkeypatch.setattr(em, "event", lambda kind, **kw: (time.sleep(0.1 if kind == "watchdog_vent" else 0.0),
                                                          write(kind, **kw)))
+    # The emulator may still be taking the previous test's vent (a slow settle in its loop: a fresh-clone CI
+    # run once saw this test start before it, kill a client that had sent nothing, then read that old vent):
+    # wait for it, then for this client's own pressurisation in the log
+    t0 = time.time()
+    while not em.vented:
+        assert time.time() - t0 < 60
+        time.sleep(0.05)
+    n0 = len(log.read_text().splitlines())
     p = subprocess.Popen([sys.executable, "-c", _CLIENT, str(fast_toml), str(dom)], env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
-    while em.vented:
+    while em.vented or "pressurised" not in [json.loads(x)["event"] for x in log.read_text().splitlines()[n0:]]:
         assert time.time() - t0 < 60 and p.poll() is None, p.communicate()
         time.sleep(0.05)
     p.kill()  # no vent from the client: only the box's watchdog can
