@@ -96,10 +96,8 @@ def _evaluate(cfg, params, m, u, ev: dict, steps: int) -> dict:
         row["projected"] = _errors(cfg, params, u, *a, steps)
     sws, j = evaluate.null_space_search(cfg, params, ev["targets"][0], ev["settler"], ev["bounds"], kl,
                                         ev["mid_nodes"], steps)
-    brief = lambda sw: {"unit": sw["unit"], "kl": float(kl[sw["unit"]]), "tip_drift_mm": sw["tip_drift_mm"],
-                        "posture_change_mm": sw["posture_change_mm"]}
-    row["sweep"] = brief(sws[0])
-    row["null_unit"] = brief(sws[j]) if j is not None else {k: float("nan") for k in brief(sws[0])}
+    row["sweep"] = evaluate.sweep_brief(sws[0], kl)
+    row["null_unit"] = evaluate.sweep_brief(sws[j], kl) if j is not None else {k: float("nan") for k in row["sweep"]}
     return row
 
 

@@ -329,3 +329,10 @@ def null_space_search(cfg, params, target, settler, bounds, kl, mid_nodes=None, 
     sweeps = null_space_sweeps(cfg, params, target, settler, bounds, units, mid_nodes=mid_nodes,
                                project_steps=project_steps)
     return sweeps, null_space_unit(sweeps[:n_active])
+
+
+def sweep_brief(sweep: dict, kl) -> dict:
+    """One sweep's summary for a report: its unit, that unit's KL [d] (4 places), tip drift and mid-body motion."""
+    u = int(sweep["unit"])
+    return {"unit": u, "kl": round(float(np.asarray(kl, float)[u]), 4), "tip_drift_mm": sweep["tip_drift_mm"],
+            "posture_change_mm": sweep["posture_change_mm"]}

@@ -151,13 +151,12 @@ def _sweep(ev: _Eval, params, target, kl, mid_nodes, projected: bool):
     active unit's)."""
     sws, j = evaluate.null_space_search(ev.preset.vae, params, target, ev.settle_with, ev.bounds, kl, mid_nodes,
                                         ev.preset.ik_projection if projected else 0)
-    brief = lambda sw: {"unit": sw["unit"], "kl": round(float(kl[sw["unit"]]), 4), "tip_drift_mm": sw["tip_drift_mm"],
-                        "posture_change_mm": sw["posture_change_mm"]}
     sw = sws[0]
     entry = {"unit": sw["unit"], "values": sw["values"].tolist(), "tip_drift_mm": sw["tip_drift_mm"],
              "posture_change_mm": sw["posture_change_mm"], "converged": sw["converged"].tolist(),
-             "target_error_mm": sw["target_error_mm"].round(2).tolist(), "units": [brief(s) for s in sws],
-             "null_unit": None if j is None else brief(sws[j])}
+             "target_error_mm": sw["target_error_mm"].round(2).tolist(),
+             "units": [evaluate.sweep_brief(s, kl) for s in sws],
+             "null_unit": None if j is None else evaluate.sweep_brief(sws[j], kl)}
     return entry, sws[0 if j is None else j]
 
 

@@ -225,6 +225,8 @@ def test_null_space_search_sweeps_the_most_active_units_and_names_only_an_active
     sws, j = ev.null_space_search(*args, [0.05, 0.9, 0.0, 0.4], mid_nodes=[1])  # units 1 and 3 active, 1 the most
     assert [s["unit"] for s in sws] == [1, 3] and all(s["tip_drift_mm"] == 0 for s in sws)
     assert j == int(np.argmax([s["posture_change_mm"] for s in sws]))
+    assert ev.sweep_brief(sws[1], [0.05, 0.9, 0.0, 0.412345]) == {
+        "unit": 3, "kl": 0.4123, "tip_drift_mm": 0.0, "posture_change_mm": sws[1]["posture_change_mm"]}
     assert [s["unit"] for s in ev.null_space_search(*args, [0.05, 0.9, 0.0, 0.4], mid_nodes=[1], max_units=1)[0]] == [1]
     sws, j = ev.null_space_search(*args, [0.05, 0.02, 0.0, 0.08], mid_nodes=[1])  # none active
     assert [s["unit"] for s in sws] == [3] and j is None  # the most active unit swept, but it is no null-space unit
