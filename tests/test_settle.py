@@ -173,10 +173,15 @@ def test_strut_contact_rejects_other_models():
 
 
 @pytest.mark.parametrize("kw", [{"max_iter": 0}, {"max_iter": 2.5}, {"max_iter": True}, {"tol": 0.0},
-                                {"tol": float("nan")}, {"max_step": -0.1}, {"max_step": True}])
+                                {"tol": float("nan")}, {"tol": "1e-3"}, {"max_step": -0.1}, {"max_step": True},
+                                {"max_step": float("inf")}])
 def test_bad_settle_options_raise_at_construction(kw):
+    """Both backends' settles refuse the same bad options, each naming the option."""
     from tensegrax.sim.mujoco_c import MujocoSettler
+    from tensegrax.sim.newton import MjxOptions
 
     name = next(iter(kw))
     with pytest.raises(ValueError, match=name):
         MujocoSettler(**kw)
+    with pytest.raises(ValueError, match=name):
+        MjxOptions(**kw)

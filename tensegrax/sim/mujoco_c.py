@@ -23,7 +23,8 @@ import scipy.linalg
 
 from .. import assets
 from .. import geometry as geo
-from .common import Equilibrium, strut_clearance, strut_radius_of, tip_of, validate_pressures, validate_starts
+from .common import (Equilibrium, check_positive_int, check_positive_number, strut_clearance, strut_radius_of, tip_of,
+                     validate_pressures, validate_starts)
 
 
 class MujocoSettler:
@@ -42,11 +43,9 @@ class MujocoSettler:
 
     def __init__(self, xml: str | None = None, nthread: int | None = None, tol: float = 1e-6,
                  max_iter: int = 150, max_step: float = 0.05):
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-            raise ValueError(f"max_iter must be a positive integer; got {max_iter!r}")
-        for name, v in (("tol", tol), ("max_step", max_step)):
-            if isinstance(v, bool) or not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number; got {v!r}")
+        check_positive_int("max_iter", max_iter)
+        check_positive_number("tol", tol)
+        check_positive_number("max_step", max_step)
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.nthread = nthread or os.cpu_count() or 1

@@ -12,15 +12,12 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from .common import check_positive_int, check_positive_number
 from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
 LINALG_MODES = ("auto", "lapack", "jax")
 STIFFNESS_MODES = ("mjx", "closed_form")
-
-
-def _positive_int_or_none(v) -> bool:
-    return v is None or (not isinstance(v, bool) and isinstance(v, (int, np.integer)) and v >= 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,13 +114,13 @@ class MjxOptions:
             if getattr(self, name) not in modes:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
         for name in ("jac_chunk", "pool"):
-            if not _positive_int_or_none(getattr(self, name)):
-                raise ValueError(f"{name} must be a positive integer or None; got {getattr(self, name)!r}")
-        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
-            raise ValueError(f"max_iter must be a positive integer; got {self.max_iter!r}")
-        if not (self.max_step > 0 and np.isfinite(self.max_step)) or not 0 < self.refresh_ratio <= 1:
-            raise ValueError(f"max_step must be > 0 and refresh_ratio in (0, 1]; got {self.max_step}, "
-                             f"{self.refresh_ratio}")
+            check_positive_int(name, getattr(self, name), none_ok=True)
+        check_positive_int("max_iter", self.max_iter)
+        check_positive_number("max_step", self.max_step)
+        if self.tol is not None:
+            check_positive_number("tol", self.tol)
+        if not 0 < self.refresh_ratio <= 1:
+            raise ValueError(f"refresh_ratio must be in (0, 1]; got {self.refresh_ratio!r}")
         if self.relin_frac is not None and not 0.0 < self.relin_frac <= 1.0:
             raise ValueError(f"relin_frac must be in (0, 1]; got {self.relin_frac}")
 
