@@ -75,13 +75,34 @@ def fast_toml(tmp_path_factory):
     return p
 
 
+def _wait_until(done, timeout_s: float, what: str, proc=None, every_s: float = 0.05):
+    """Poll ``done()`` until it holds; fail naming ``what`` after ``timeout_s`` (or once ``proc`` has exited,
+    with its output)."""
+    t0 = time.monotonic()
+    while not done():
+        if proc is not None and proc.poll() is not None:
+            pytest.fail(f"{what}: the process exited first ({proc.returncode}): {proc.communicate()}")
+        if time.monotonic() - t0 > timeout_s:
+            pytest.fail(f"{what}: not within {timeout_s} s")
+        time.sleep(every_s)
+
+
 @pytest.fixture(scope="module")
-def emulated(cfg, settler, tmp_path_factory):
+def _module_emulator(cfg, settler, tmp_path_factory):
     dom = _domain()
     log = tmp_path_factory.mktemp("emu") / "emu.jsonl"
     em = Emulator(cfg, domain=dom, log_path=log, settler=settler).start()
     yield em, dom, log
     em.stop()
+
+
+@pytest.fixture
+def emulated(_module_emulator):
+    """The module's emulator, left vented after each test: its loop takes a client's last command only after
+    the settle in hand, and a slow one (a warm start failed, then the cold retry) once let the next test
+    start while the emulator still read "pressurised" from the one before."""
+    yield _module_emulator
+    _wait_until(lambda: _module_emulator[0].vented, 60, "the emulator vented after the test")
 
 
 def test_wire_format_equals_ros2_serialiser():
@@ -185,9 +206,7 @@ def test_poses_held_by_the_middleware_are_not_stale(emulated, cfg, monkeypatch):
     _, dom, _ = emulated
     monkeypatch.setattr(HardwareRobot, "_pose_loop", lambda self: None)  # no pose thread
     with HardwareRobot(cfg, armed=False, domain=dom, handle_signals=False) as r:
-        t0 = time.monotonic()
-        while r._reader.read(N=1) == [] and time.monotonic() - t0 < 30:  # the emulator's poses reach us
-            time.sleep(0.05)
+        _wait_until(lambda: r._reader.read(N=1) != [], 30, "the emulator's poses reach the reader")
         assert r._last_pose_t is None
         r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)  # would have raised: 5 limits, no pose taken
         assert r._last_pose_t is not None and len(r._poses) > 0
@@ -235,11 +254,11 @@ def test_nan_and_stale_stamped_poses_are_no_pose(cfg, tmp_path):
             assert r._last_pose_t is None and len(r._poses) == 0
             with pytest.raises(HardwareError, match="no pose"):
                 r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)
-        t0 = time.monotonic()
-        while r._last_pose_t is None and time.monotonic() - t0 < 5:
+        def taken():
             w.write(msgs.pose_stamped((0.0, 0.0, 1.2)))
-            time.sleep(0.01)
-        assert r._last_pose_t is not None
+            return r._last_pose_t is not None
+
+        _wait_until(taken, 5, "a fresh finite pose taken", every_s=0.01)
     reasons = {json.loads(x).get("reason", "")[:5] for x in (tmp_path / "io.jsonl").read_text().splitlines()}
     assert {"not f", "stamp"} <= reasons
 
@@ -271,10 +290,7 @@ def test_emulator_killed_mid_point_raises_within_2s_and_vents(cfg, fast_toml, tm
         tap = CommandTap(cfg, dom)
         with HardwareRobot(hwc.load(fast_toml, max_wait_s=30.0, spread_m=1e-9), armed=True, domain=dom,
                            handle_signals=False) as r:
-            t0 = time.time()
-            while r._last_pose_t is None:  # emulator up and streaming
-                assert time.time() - t0 < 60
-                time.sleep(0.05)
+            _wait_until(lambda: r._last_pose_t is not None, 60, "the emulator up and streaming", proc=emu)
             import threading
 
             threading.Timer(0.5, emu.kill).start()  # kill it while the (never settling) point is measured
@@ -305,10 +321,7 @@ def test_signal_to_client_vents(emulated, cfg, fast_toml, sig):
     tap = CommandTap(cfg, dom)
     p = subprocess.Popen([sys.executable, "-c", _CLIENT, str(fast_toml), str(dom)], env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    t0 = time.time()
-    while not any(np.any(g > 0.4) for g in tap.poll()):  # pressurised
-        assert time.time() - t0 < 60 and p.poll() is None, p.communicate()
-        time.sleep(0.05)
+    _wait_until(lambda: any(np.any(g > 0.4) for g in tap.poll()), 60, "the client pressurised", proc=p)
     p.send_signal(sig)
     _, err = p.communicate(timeout=10)
     assert p.returncode != 0
@@ -325,28 +338,16 @@ def test_emulator_watchdog_vents_when_client_is_killed(emulated, cfg, fast_toml,
     write = em.event
     monkeypatch.setattr(em, "event", lambda kind, **kw: (time.sleep(0.1 if kind == "watchdog_vent" else 0.0),
                                                          write(kind, **kw)))
-    # The emulator may still be taking the previous test's vent (a slow settle in its loop: a fresh-clone CI
-    # run once saw this test start before it, kill a client that had sent nothing, then read that old vent):
-    # wait for it, then for this client's own pressurisation in the log
-    t0 = time.time()
-    while not em.vented:
-        assert time.time() - t0 < 60
-        time.sleep(0.05)
+    assert em.vented  # the fixture left it so: what it logs from here is this test's client's
     n0 = len(log.read_text().splitlines())
+    events = lambda: [json.loads(x)["event"] for x in log.read_text().splitlines()[n0:]]
     p = subprocess.Popen([sys.executable, "-c", _CLIENT, str(fast_toml), str(dom)], env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    t0 = time.time()
-    while em.vented or "pressurised" not in [json.loads(x)["event"] for x in log.read_text().splitlines()[n0:]]:
-        assert time.time() - t0 < 60 and p.poll() is None, p.communicate()
-        time.sleep(0.05)
+    _wait_until(lambda: not em.vented and "pressurised" in events(), 60, "the client pressurised", proc=p)
     p.kill()  # no vent from the client: only the box's watchdog can
     p.wait()
-    t_kill = time.time()
-    while not em.vented:
-        assert time.time() - t_kill < cfg.watchdog_s + 1.0
-        time.sleep(0.02)
-    events = [json.loads(x)["event"] for x in log.read_text().splitlines()[n0:]]
-    assert "watchdog_vent" in events and np.all(em.p_cmd == 0)
+    _wait_until(lambda: em.vented, cfg.watchdog_s + 1.0, "the watchdog's vent", every_s=0.02)
+    assert "watchdog_vent" in events() and np.all(em.p_cmd == 0)
 
 
 @pytest.mark.slow
@@ -379,10 +380,8 @@ def _active_learning_survives_a_kill(dom, fast_toml, tmp_path):
     env = dict(ENV, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     p = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     meas = out / "hardware" / "measurements.jsonl"
-    t0 = time.time()
-    while not (meas.exists() and len(meas.read_text().splitlines()) >= 10):
-        assert time.time() - t0 < 300 and p.poll() is None, p.communicate()
-        time.sleep(0.05)
+    _wait_until(lambda: meas.exists() and len(meas.read_text().splitlines()) >= 10, 300, "10 points measured",
+                proc=p)
     p.kill()
     p.wait()
     before = [json.loads(x)["u"] for x in meas.read_text().splitlines() if x.strip()]
