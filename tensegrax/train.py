@@ -172,29 +172,37 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
     return train
 
 
+def _fit_chunks(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, key, epochs: int,
+                chunk: int, on_chunk, seeds: bool, _cache: dict = {}):  # noqa: B006 - compiled-function cache
+    """:func:`fit`'s loop, for one model (``seeds`` False) or a stack of models with a key each, vmapped
+    over their leading axis (``seeds`` True; metrics [K, epochs, ...]). Compiled per (config, chunk, seeds)."""
+    split = jax.vmap(jax.random.split) if seeds else jax.random.split
+    done, parts = 0, []
+    while done < epochs:
+        e = min(chunk, epochs - done)
+        ck = (cfg, tc, e, seeds)
+        if ck not in _cache:
+            fn = make_train_fn(cfg, tc, epochs=e)
+            _cache[ck] = jax.jit(jax.vmap(fn, in_axes=(0, 0, None, 0)) if seeds else fn)
+        key, k = jnp.swapaxes(split(key), 0, 1) if seeds else split(key)
+        params, opt_state, m = _cache[ck](params, opt_state, data, k)
+        parts.append(jax.tree_util.tree_map(np.asarray, m))
+        done += e
+        if on_chunk is not None:
+            on_chunk(done, parts[-1])
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=int(seeds)), *parts)
+    return params, opt_state, metrics
+
+
 def fit(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, key, epochs: int,
-        chunk: int = 50, on_chunk=None, _cache: dict = {}):  # noqa: B006 - compiled-function cache
+        chunk: int = 50, on_chunk=None):
     """Train ``epochs`` epochs in compiled chunks of ``chunk`` epochs (for progress and logging).
 
     on_chunk(epochs_done, metrics_of_chunk) is called after every chunk (metrics as numpy, per epoch).
     Returns (params, opt_state, metrics concatenated over all epochs). Compiled functions are cached
     per (config, chunk length), so repeated fits of the same shapes compile once.
     """
-    done, parts = 0, []
-    while done < epochs:
-        e = min(chunk, epochs - done)
-        ck = (cfg, tc, e)
-        if ck not in _cache:
-            _cache[ck] = jax.jit(make_train_fn(cfg, tc, epochs=e))
-        key, k = jax.random.split(key)
-        params, opt_state, m = _cache[ck](params, opt_state, data, k)
-        m = jax.tree_util.tree_map(np.asarray, m)
-        parts.append(m)
-        done += e
-        if on_chunk is not None:
-            on_chunk(done, m)
-    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
-    return params, opt_state, metrics
+    return _fit_chunks(cfg, tc, params, opt_state, data, key, epochs, chunk, on_chunk, seeds=False)
 
 
 def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int):
@@ -208,7 +216,7 @@ def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epo
 
 
 def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: int, chunk: int = 50,
-              y_norm=None, on_chunk=None, _cache: dict = {}) -> list:  # noqa: B006 - compiled-function cache
+              y_norm=None, on_chunk=None) -> list:
     """K fresh models, one a key of ``keys``, trained together in one vmapped run on the same data: a model is
     the one :func:`fit_from_scratch` gives with its key (the same initialisation, minibatch orders and draws),
     up to the float rounding of batched matrix products. On a GPU, at the paper's batch of 100, K models take
@@ -224,19 +232,7 @@ def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: i
     params, kts = stack(inits), jnp.stack(kts)
     opt_state = stack([init_opt_state(tc, p) for p in inits])
     ds = make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
-    done, parts = 0, []
-    while done < epochs:  # fit's chunks and key splits, one a model
-        e = min(chunk, epochs - done)
-        if (cfg, tc, e) not in _cache:
-            _cache[(cfg, tc, e)] = jax.jit(jax.vmap(make_train_fn(cfg, tc, epochs=e), in_axes=(0, 0, None, 0)))
-        ks = jax.vmap(jax.random.split)(kts)
-        kts = ks[:, 0]
-        params, opt_state, m = _cache[(cfg, tc, e)](params, opt_state, ds, ks[:, 1])
-        parts.append(jax.tree_util.tree_map(np.asarray, m))
-        done += e
-        if on_chunk is not None:
-            on_chunk(done, parts[-1])
-    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *parts)
+    params, _, metrics = _fit_chunks(cfg, tc, params, opt_state, ds, kts, epochs, chunk, on_chunk, seeds=True)
     pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
     return [(pick(params, i), pick(metrics, i)) for i in range(len(inits))]
 
