@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from . import assets, cli_ik, snapshot
+from . import assets, cli_checks, cli_ik, snapshot
 from .cli_ik import CONTACT_HELP
 
 
@@ -40,24 +40,6 @@ def log_above_bars():
 MAX_COLLECT = 10_000_000
 
 
-def _writable_file(out: str, what: str) -> None:
-    """SystemExit unless ``out`` can be written as a new file: not a folder, under no file, not read-only,
-    and (unless it is a run's own partial) no existing dataset it would overwrite."""
-    import tempfile
-
-    path = pathlib.Path(out)
-    if path.is_dir():
-        raise SystemExit(f"{what} {out} is a folder; name a file")
-    if path.exists():
-        raise SystemExit(f"{what} {out} exists; choose another name or delete it (it is not overwritten)")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-check-"):
-            pass
-    except OSError as e:
-        raise SystemExit(f"{what} {out} cannot be written: {e.strerror or e}")
-
-
 def _collect_args(a) -> None:
     bad = []
     if not 1 <= a.n <= MAX_COLLECT:
@@ -70,7 +52,7 @@ def _collect_args(a) -> None:
         bad.append(f"--seed must be >= 0, got {a.seed}")
     if bad:
         raise SystemExit("tensegrax collect: " + "; ".join(bad))
-    _writable_file(a.out, "tensegrax collect: --out")
+    cli_checks.writable_file(a.out, "tensegrax collect: --out")
 
 
 def _collect(a) -> int:
@@ -132,6 +114,7 @@ def _train(a) -> int:
     from .sim.common import actuator_bounds
 
     hidden = _train_args(a)
+    cli_checks.writable_folder(a.out, "tensegrax train: --out")
     try:  # the dataset and the output folder are checked before anything is compiled or written
         u, y, settled = data.load_training_data(a.data)
         ok, note = data.check_training_rows(u, y, settled, actuator_bounds())
@@ -190,12 +173,11 @@ def _robot(a, backend: str | None = None):
         return rob, f"sim:{backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
         try:
-            from .hw import config as hwc
             from .hw.robot import HardwareRobot
         except ImportError as e:
             raise SystemExit(f"--robot hardware needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
         log = a.hw_log or os.path.join(a.out, "hardware")
-        return HardwareRobot(hwc.load(a.hw_config), armed=a.arm, log_dir=log, domain=a.domain), "hardware"
+        return HardwareRobot(cli_checks.hw_config(a), armed=a.arm, log_dir=log, domain=a.domain), "hardware"
     raise SystemExit(f"unknown robot {a.robot!r}")
 
 
@@ -258,10 +240,9 @@ def _budget(a) -> float | None:
 
 
 def _emulate(a) -> int:
-    from .hw import config as hwc
     from .hw.emulator import Emulator
 
-    em = Emulator(hwc.load(a.hw_config), domain=a.domain, log_path=a.log, seed=a.seed)
+    em = Emulator(cli_checks.hw_config(a), domain=a.domain, log_path=a.log, seed=a.seed)
     print(json.dumps({"emulating": True, "domain": em.domain, "command_topic": em.cfg.command_topic,
                       "pose_topic": em.cfg.pose_topic}), flush=True)
     em.run_forever()
@@ -272,6 +253,7 @@ def _run_args(a) -> None:
     """What active-learn and reproduce check before run.json is written or the robot built."""
     if a.seed < 0:
         raise SystemExit(f"--seed must be >= 0, got {a.seed}")
+    cli_checks.writable_folder(a.out, f"tensegrax {a.cmd}: --out")
 
 
 def _active_learn(a) -> int:

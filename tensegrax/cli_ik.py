@@ -9,7 +9,7 @@ import pathlib
 
 import numpy as np
 
-from . import assets
+from . import assets, cli_checks
 
 MODELS = ("active", "random", "all")  # ik.MODELS, without importing jax to build the parser
 
@@ -104,11 +104,10 @@ def reach_command(a) -> int:
         rob = rb.SimRobot(backend="mujoco", xml=assets.sim_xml(a.strut_contact))
     else:  # emulator (in this process, on its own DDS domain) or hardware: the adapter, its arming and limits
         try:
-            from .hw import config as hwc
             from .hw.robot import HardwareRobot
         except ImportError as e:
             raise SystemExit(f"--robot {a.robot} needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
-        cfg = hwc.load(a.hw_config)
+        cfg = cli_checks.hw_config(a)
         domain = a.domain
         if a.robot == "emulator":
             from .hw import msgs

@@ -100,6 +100,8 @@ def load_dataset(path) -> dict:
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"dataset {path} does not exist" if not path.exists() else f"dataset {path} is not a file")
+    if not zipfile.is_zipfile(path):  # np.load would take a text file for a pickle and say so
+        raise ValueError(f"{path} is not a readable dataset (npz): not a zip archive")
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in FIELDS + ("config", "model_hash") if k not in z.files]

@@ -87,7 +87,14 @@ def pack(run, prefix, part_mib: float = 15.0) -> dict:
 def unpack(manifest, into) -> pathlib.Path:
     """Check the parts named by ``manifest`` and extract the run folder into ``into``; returns it."""
     manifest, into = pathlib.Path(manifest), pathlib.Path(into)
-    m = json.loads(manifest.read_text())
+    try:
+        m = json.loads(manifest.read_text())
+        ok = isinstance(m, dict) and isinstance(m.get("run"), str) and isinstance(m.get("parts"), list) and all(
+            isinstance(p, dict) and {"name", "bytes", "sha256"} <= p.keys() for p in m["parts"])
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{manifest} is not a snapshot manifest (the PREFIX.json that `snapshot pack` writes)")
     blob = bytearray()
     for p in m["parts"]:
         f = manifest.parent / p["name"]

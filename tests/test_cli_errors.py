@@ -160,3 +160,38 @@ def test_sigint_says_how_to_resume_in_one_line(tmp_path):
     assert p.returncode == 130
     assert err.strip().splitlines() == ["tensegrax collect: interrupted; rerun the same command to resume"]
     assert partial.exists() and not out.exists()  # the settled chunks are kept for the rerun
+
+
+def test_run_commands_refuse_an_output_folder_they_cannot_make(tmp_path, dataset):
+    """--out that is a file, or lies under one: refused before any settle or training, the file unchanged."""
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for cmd in (["active-learn", "--preset", "small"], ["reproduce", "--preset", "small"],
+                ["train", "--data", str(dataset)]):
+        _refused(_cli(*cmd, "--out", str(f)), f"tensegrax {cmd[0]}: --out {f} is a file; name a folder")
+        _refused(_cli(*cmd, "--out", str(f / "run")), f"--out {f / 'run'} cannot be made: {f} is a file")
+    assert f.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_snapshot_unpack_refuses_what_is_not_a_manifest(tmp_path):
+    for name, text in (("empty.json", "{}"), ("list.json", "[1, 2]"), ("text.json", "not json"),
+                       ("parts.json", '{"run": "r", "parts": [{"name": "p"}]}')):
+        (tmp_path / name).write_text(text)
+        _refused(_cli("snapshot", "unpack", str(tmp_path / name), "--into", str(tmp_path / "into")),
+                 f"{tmp_path / name} is not a snapshot manifest")
+    assert not (tmp_path / "into").exists()
+
+
+def test_emulate_refuses_a_bad_hardware_config_in_one_line(tmp_path):
+    pytest.importorskip("cyclonedds", reason="hardware extra not installed")
+    from tensegrax.hw import config as hwc
+
+    cases = {"missing.toml": (None, "does not exist"), "broken.toml": ("[dds", "is not valid TOML"),
+             "clip.toml": (hwc.DEFAULT.read_text().replace("clip = false", 'clip = "no"'),
+                           "safety.clip must be true or false")}
+    for name, (text, msg) in cases.items():
+        if text is not None:
+            (tmp_path / name).write_text(text)
+        r = _cli("emulate", "--hw-config", str(tmp_path / name))
+        _refused(r, msg)
+        assert r.stderr.startswith(f"tensegrax emulate: hardware config {tmp_path / name}"), r.stderr

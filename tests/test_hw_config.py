@@ -39,3 +39,27 @@ def test_default_config_loads_and_keeps_the_paper_ranges():
     c = hwc.load()
     assert np.all(c.p_max <= hwc.VALVE_MAX_MPA) and np.all(np.isfinite(c.p_min))
     assert c.p_min[0] == 0.3 and c.p_min[-1] == 0.1
+
+
+@pytest.mark.parametrize("old, new, msg", [
+    ("clip = false", 'clip = "false"', "safety.clip must be true or false; got 'false'"),
+    ("slew_mpa_per_s = 1.0 ", 'slew_mpa_per_s = "fast" ', "safety.slew_mpa_per_s must be a number; got 'fast'"),
+    ("window_s = 0.5", "window_s = true", "settle.window_s must be a number; got True"),
+    ('frame_id = "tensegrity_base"', "frame_id = 3", "dds.frame_id must be a string; got 3"),
+    ("translation = [0.0, 0.0, 0.0]", 'translation = ["a", 0.0, 0.0]', "frame.translation must be numbers"),
+    ("watchdog_s = 0.5", "", "lacks emulator.watchdog_s"),
+    ("[settle]", "[settled]", r"lacks the table \[settle\]"),
+    ("[dds]", "[dds", "is not valid TOML"),
+])
+def test_config_names_a_missing_or_mistyped_entry(tmp_path, old, new, msg):
+    """A string where a number or flag belongs (``clip = "false"`` would read as true), a missing entry or
+    table, or a file that is not TOML: one ValueError naming the table and key."""
+    with pytest.raises(ValueError, match=msg):
+        hwc.load(_toml(tmp_path, old, new))
+
+
+def test_config_reads_integers_as_numbers_and_keeps_optional_entries_optional(tmp_path):
+    c = hwc.load(_toml(tmp_path, "keepalive_hz = 20.0", "keepalive_hz = 20"))
+    assert c.keepalive_hz == 20.0 and isinstance(c.keepalive_hz, float)
+    assert c.domain_id is None and c.clip is False  # domain_id is commented out in the default
+    assert hwc.load(_toml(tmp_path, "# domain_id = 0 ", "domain_id = 7 ")).domain_id == 7

@@ -68,29 +68,57 @@ def quat_rotate(q_xyzw, v) -> np.ndarray:
     return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
 
 
+#: the config's plain numbers, by table
+_NUMBERS = {"safety": ("slew_mpa_per_s", "keepalive_hz", "stale_pose_s", "feedback_tol_mpa", "feedback_timeout_s"),
+            "settle": ("window_s", "spread_m", "drift_m", "min_wait_s", "max_wait_s"),
+            "emulator": ("pressure_tau_s", "noise_m", "pose_hz", "watchdog_s")}
+_KINDS = {float: "a number", int: "an integer", str: "a string", bool: "true or false", np.ndarray: "numbers"}
+
+
 def load(path=None, **overrides) -> HardwareConfig:
     """Read a TOML config (default: the packaged ``default.toml``); keyword overrides win (flat names)."""
     path = pathlib.Path(path) if path is not None else DEFAULT
     if not path.exists():
         raise FileNotFoundError(f"hardware config {path} does not exist")
-    with path.open("rb") as f:
-        c = tomllib.load(f)
     try:
-        d, s, st, fr, em = c["dds"], c["safety"], c["settle"], c["frame"], c["emulator"]
-        lo, hi = (np.repeat(np.asarray(s[k], float), 8) for k in ("layer_min", "layer_max"))
-        kw = dict(command_topic=d["command_topic"], pose_topic=d["pose_topic"], feedback_topic=d["feedback_topic"],
-                  frame_id=d.get("frame_id", "base"),
-                  domain_id=d.get("domain_id"), p_min=lo, p_max=hi, clip=bool(s.get("clip", False)),
-                  slew_mpa_per_s=float(s["slew_mpa_per_s"]), keepalive_hz=float(s["keepalive_hz"]),
-                  stale_pose_s=float(s["stale_pose_s"]), feedback_tol_mpa=float(s["feedback_tol_mpa"]),
-                  feedback_timeout_s=float(s["feedback_timeout_s"]), window_s=float(st["window_s"]),
-                  spread_m=float(st["spread_m"]), drift_m=float(st["drift_m"]), min_wait_s=float(st["min_wait_s"]),
-                  max_wait_s=float(st["max_wait_s"]), rotation=np.asarray(fr["rotation"], float),
-                  translation=np.asarray(fr["translation"], float), tip_offset=np.asarray(fr["tip_offset"], float),
-                  pressure_tau_s=float(em["pressure_tau_s"]), noise_m=float(em["noise_m"]),
-                  pose_hz=float(em["pose_hz"]), watchdog_s=float(em["watchdog_s"]))
-    except KeyError as e:
-        raise ValueError(f"hardware config {path} lacks {e}") from None
+        with path.open("rb") as f:
+            c = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"hardware config {path} is not valid TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"hardware config {path} is not valid TOML: not UTF-8 text") from None
+
+    def sec(name):
+        if not isinstance(c.get(name), dict):
+            raise ValueError(f"hardware config {path} lacks the table [{name}]")
+        return c[name]
+
+    def get(name, key, kind=float, default=KeyError):
+        t = sec(name)
+        if key not in t:
+            if default is KeyError:
+                raise ValueError(f"hardware config {path} lacks {name}.{key}")
+            return default
+        v = t[key]
+        try:
+            if kind is np.ndarray:
+                return np.asarray(v, float)
+            if isinstance(v, (int, float) if kind is float else kind) and not (kind is not bool and isinstance(v, bool)):
+                return float(v) if kind is float else v
+        except (TypeError, ValueError):
+            pass
+        raise ValueError(f"hardware config {path}: {name}.{key} must be {_KINDS[kind]}; got {v!r}")
+
+    arr = np.ndarray
+    lo, hi = (np.repeat(get("safety", k, arr), 8) for k in ("layer_min", "layer_max"))
+    kw = dict(command_topic=get("dds", "command_topic", str), pose_topic=get("dds", "pose_topic", str),
+              feedback_topic=get("dds", "feedback_topic", str), frame_id=get("dds", "frame_id", str, "base"),
+              domain_id=get("dds", "domain_id", int, None), p_min=lo, p_max=hi,
+              clip=get("safety", "clip", bool, False),
+              rotation=get("frame", "rotation", arr), translation=get("frame", "translation", arr),
+              tip_offset=get("frame", "tip_offset", arr))
+    for name, keys in _NUMBERS.items():
+        kw.update({k: get(name, k) for k in keys})
     kw.update(overrides)
     cfg = HardwareConfig(**kw)
     _check(cfg, path)

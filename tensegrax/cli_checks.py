@@ -1,0 +1,49 @@
+"""What the command line checks before any work: an output path it can write, a hardware config it can read.
+Each refuses with SystemExit and one line naming the problem (no traceback, nothing written)."""
+from __future__ import annotations
+
+import pathlib
+
+
+def writable_file(out: str, what: str) -> None:
+    """SystemExit unless ``out`` can be written as a new file: not a folder, under no file, not read-only,
+    and no existing file it would overwrite."""
+    import tempfile
+
+    path = pathlib.Path(out)
+    if path.is_dir():
+        raise SystemExit(f"{what} {out} is a folder; name a file")
+    if path.exists():
+        raise SystemExit(f"{what} {out} exists; choose another name or delete it (it is not overwritten)")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-check-"):
+            pass
+    except OSError as e:
+        raise SystemExit(f"{what} {out} cannot be written: {e.strerror or e}")
+
+
+def writable_folder(out: str, what: str) -> None:
+    """SystemExit unless ``out`` is a folder, or can be made one, that can be written: not a file, under no
+    file, not read-only. Nothing is created."""
+    path = pathlib.Path(out)
+    if path.exists() and not path.is_dir():
+        raise SystemExit(f"{what} {out} is a file; name a folder")
+    top = next(p for p in (path, *path.parents) if p.exists())  # the nearest part of the path that exists
+    if not top.is_dir():
+        raise SystemExit(f"{what} {out} cannot be made: {top} is a file")
+    import os
+
+    if not os.access(top, os.W_OK | os.X_OK):
+        raise SystemExit(f"{what} {out} cannot be written: {top} is read-only")
+
+
+def hw_config(a):
+    """The ``--hw-config`` file of the command ``a`` loaded (:func:`tensegrax.hw.config.load`); SystemExit
+    naming the problem (missing file, bad TOML, a missing or mistyped entry, a limit the valves cannot take)."""
+    from .hw import config as hwc
+
+    try:
+        return hwc.load(a.hw_config)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"tensegrax {a.cmd}: {e}")
