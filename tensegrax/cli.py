@@ -358,6 +358,10 @@ def main(argv=None) -> int:
     try:
         with log_above_bars():
             return a.func(a)
+    except SystemExit as e:  # every refusal names its command
+        if isinstance(e.code, str) and not e.code.startswith("tensegrax"):
+            raise SystemExit(f"tensegrax {a.cmd}: {e.code}") from None
+        raise
     except KeyboardInterrupt:  # one line, not a traceback: what was kept and how to go on
         print(f"\ntensegrax {a.cmd}: interrupted{_where(a)}; rerun the same command to resume", file=sys.stderr)
         return 130

@@ -39,11 +39,16 @@ def writable_folder(out: str, what: str) -> None:
 
 
 def hw_config(a):
-    """The ``--hw-config`` file of the command ``a`` loaded (:func:`tensegrax.hw.config.load`); SystemExit
-    naming the problem (missing file, bad TOML, a missing or mistyped entry, a limit the valves cannot take)."""
+    """The ``--hw-config`` file of the command ``a`` loaded (:func:`tensegrax.hw.config.load`), with the DDS
+    domain it will use checked (``--domain``, else the config's, else ``ROS_DOMAIN_ID``); SystemExit naming
+    the problem (missing file, bad TOML, a missing or mistyped entry, a limit the valves cannot take, a domain
+    outside 0-232). Needs the hardware extra (the callers import it first)."""
     from .hw import config as hwc
+    from .hw import msgs
 
     try:
-        return hwc.load(a.hw_config)
+        cfg = hwc.load(a.hw_config)
+        msgs.domain_id(a.domain if getattr(a, "domain", None) is not None else cfg.domain_id)
+        return cfg
     except (OSError, ValueError) as e:
         raise SystemExit(f"tensegrax {a.cmd}: {e}")

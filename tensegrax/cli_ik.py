@@ -50,11 +50,12 @@ def ik_command(a) -> int:
         raise SystemExit(f"--postures must be >= 1, got {a.postures}")
     if a.project < 0:
         raise SystemExit(f"--project must be >= 0, got {a.project}")
-    try:
-        rc = ik.RefineConfig(iterations=a.iterations, spread=a.spread) if a.refine else None
+    try:  # --iterations and --spread are checked with or without --refine
+        rc = ik.RefineConfig(iterations=a.iterations, spread=a.spread)
+        rc = rc if a.refine else None
         ik.load_model(a.model, a.which)  # a missing or foreign folder is refused before any settle
     except ValueError as e:
-        raise SystemExit(f"tensegrax ik: {e}")
+        raise SystemExit(f"tensegrax ik: {str(e).replace('RefineConfig.', '--')}")
     from .sim import make_settler
 
     settler = make_settler(a.backend, xml=assets.sim_xml(a.strut_contact))
@@ -86,10 +87,18 @@ def reach_command(a) -> int:
         raise SystemExit(f"--closed-loop must be >= 0, got {a.closed_loop}")
     if a.project < 0:
         raise SystemExit(f"--project must be >= 0, got {a.project}")
+    if not (np.isfinite(a.tol_mm) and a.tol_mm > 0):
+        raise SystemExit(f"--tol-mm must be a finite number > 0, got {a.tol_mm}")
     try:
         ik.load_model(a.model, a.which)
     except ValueError as e:
         raise SystemExit(f"tensegrax reach: {e}")
+    if a.robot != "sim":  # the hardware extra and the config (and domain) are checked before any settle
+        try:
+            from .hw.robot import HardwareRobot
+        except ImportError as e:
+            raise SystemExit(f"--robot {a.robot} needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
+        cfg = cli_checks.hw_config(a)
     from .sim import make_settler
     from .sim.implicit import ImplicitEquilibrium
 
@@ -103,11 +112,6 @@ def reach_command(a) -> int:
 
         rob = rb.SimRobot(backend="mujoco", xml=assets.sim_xml(a.strut_contact))
     else:  # emulator (in this process, on its own DDS domain) or hardware: the adapter, its arming and limits
-        try:
-            from .hw.robot import HardwareRobot
-        except ImportError as e:
-            raise SystemExit(f"--robot {a.robot} needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
-        cfg = cli_checks.hw_config(a)
         domain = a.domain
         if a.robot == "emulator":
             from .hw import msgs

@@ -1,6 +1,7 @@
 """Bad arguments and bad files, tried as a new user would: a non-zero exit, one line naming the problem, no
 traceback, and nothing written or changed."""
 import hashlib
+import os
 import subprocess
 import sys
 
@@ -10,9 +11,9 @@ import pytest
 from tensegrax import data
 
 
-def _cli(*args, cwd=None):
+def _cli(*args, cwd=None, env=None):
     return subprocess.run([sys.executable, "-m", "tensegrax.cli", *args], capture_output=True, text=True, timeout=300,
-                          cwd=cwd)
+                          cwd=cwd, env=None if env is None else {**os.environ, **env})
 
 
 def _tree(folder):
@@ -195,3 +196,21 @@ def test_emulate_refuses_a_bad_hardware_config_in_one_line(tmp_path):
         r = _cli("emulate", "--hw-config", str(tmp_path / name))
         _refused(r, msg)
         assert r.stderr.startswith(f"tensegrax emulate: hardware config {tmp_path / name}"), r.stderr
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["ik", "--spread", "nan"], "tensegrax ik: --spread must be a finite number"),
+    (["ik", "--iterations", "-1"], "tensegrax ik: --iterations must be an integer >= 0"),  # without --refine too
+    (["ik", "--postures", "0"], "tensegrax ik: --postures must be >= 1"),
+    (["reach", "--tol-mm", "-1"], "tensegrax reach: --tol-mm must be a finite number > 0"),
+    (["reach", "--tol-mm", "nan"], "tensegrax reach: --tol-mm must be a finite number > 0"),
+])
+def test_ik_and_reach_refuse_bad_options_before_reading_the_model(tmp_path, args, msg):
+    _refused(_cli(*args, "--model", str(tmp_path / "nowhere"), "--target", "0", "0", "1.2"), msg)
+
+
+def test_a_dds_domain_outside_0_to_232_is_refused_in_one_line():
+    pytest.importorskip("cyclonedds", reason="hardware extra not installed")
+    _refused(_cli("emulate", "--domain", "233"), "tensegrax emulate: the DDS domain must be an integer in 0-232, got 233")
+    _refused(_cli("emulate", "--domain", "-1"), "got -1")
+    _refused(_cli("emulate", env={"ROS_DOMAIN_ID": "lab"}), "ROS_DOMAIN_ID must be an integer in 0-232, got 'lab'")

@@ -138,6 +138,12 @@ def test_wire_format_equals_ros2_serialiser():
     os.environ["ROS_DOMAIN_ID"] = "17"
     try:
         assert msgs.domain_id() == 17 and msgs.domain_id(3) == 3
+        for bad in (-1, 233, 2.0, True):
+            with pytest.raises(ValueError, match="the DDS domain must be an integer in 0-232"):
+                msgs.domain_id(bad)
+        os.environ["ROS_DOMAIN_ID"] = "x"
+        with pytest.raises(ValueError, match="ROS_DOMAIN_ID must be an integer in 0-232, got 'x'"):
+            msgs.domain_id()
     finally:
         del os.environ["ROS_DOMAIN_ID"]
 

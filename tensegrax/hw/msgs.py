@@ -104,11 +104,22 @@ def pose_stamped(position, quat_xyzw=(0.0, 0.0, 0.0, 1.0), frame_id: str = "worl
                        pose=Pose(position=Point(x, y, z), orientation=Quaternion(qx, qy, qz, qw)))
 
 
+#: the largest DDS domain id (the RTPS port mapping's, which ROS 2 documents as 0-232)
+MAX_DOMAIN = 232
+
+
 def domain_id(explicit: int | None = None) -> int:
-    """The DDS domain: ``explicit`` if given, else ``ROS_DOMAIN_ID`` (ROS 2's variable), else 0."""
-    if explicit is not None:
-        return int(explicit)
-    return int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    """The DDS domain: ``explicit`` if given, else ``ROS_DOMAIN_ID`` (ROS 2's variable), else 0; ValueError
+    naming its source unless it is an integer in 0-:data:`MAX_DOMAIN`."""
+    src, v = ("the DDS domain", explicit) if explicit is not None else \
+        ("ROS_DOMAIN_ID", os.environ.get("ROS_DOMAIN_ID", "0"))
+    try:
+        d = int(v) if not isinstance(v, (bool, float)) else None
+    except ValueError:
+        d = None
+    if d is None or not 0 <= d <= MAX_DOMAIN:
+        raise ValueError(f"{src} must be an integer in 0-{MAX_DOMAIN}, got {v!r}")
+    return d
 
 
 LOOPBACK_URI = ("<CycloneDDS><Domain Id=\"any\"><General><Interfaces><NetworkInterface name=\"lo\"/></Interfaces>"
