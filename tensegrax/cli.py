@@ -176,6 +176,8 @@ def _robot(a, backend: str | None = None):
             from .hw.robot import HardwareRobot
         except ImportError as e:
             raise SystemExit(f"--robot hardware needs the hardware extra (pip install 'tensegrax[hardware]'): {e}")
+        if not a.arm:  # an unarmed adapter sends nothing, so its first point would stop the run
+            raise SystemExit("--robot hardware sends nothing without --arm: pass --arm once the rig is ready")
         log = a.hw_log or os.path.join(a.out, "hardware")
         return HardwareRobot(cli_checks.hw_config(a), armed=a.arm, log_dir=log, domain=a.domain), "hardware"
     raise SystemExit(f"unknown robot {a.robot!r}")
@@ -262,6 +264,11 @@ def _active_learn(a) -> int:
     _run_args(a)
     preset = _preset(a)
     rob, name = _robot(a)
+    stops = ()  # what stops a run on the rig: one line, and what was measured is kept for the rerun
+    if a.robot == "hardware":
+        from .hw.robot import HardwareError
+
+        stops = (HardwareError,)
     try:
         summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
                                                traced=_traced(a), progress=not a.quiet,
@@ -270,6 +277,11 @@ def _active_learn(a) -> int:
         if "another configuration" not in str(e):
             raise
         raise SystemExit(f"tensegrax active-learn: {e}")
+    except stops as e:
+        vented = "" if "vent" in str(e) else " (vented)"
+        raise SystemExit(f"tensegrax active-learn: {e}{vented}{_where(a)}; every point measured is kept in "
+                         f"{os.path.join(a.hw_log or os.path.join(a.out, 'hardware'), 'measurements.jsonl')}: rerun the same "
+                         "command to resume")
     finally:
         if hasattr(rob, "close"):
             rob.close()

@@ -214,3 +214,21 @@ def test_a_dds_domain_outside_0_to_232_is_refused_in_one_line():
     _refused(_cli("emulate", "--domain", "233"), "tensegrax emulate: the DDS domain must be an integer in 0-232, got 233")
     _refused(_cli("emulate", "--domain", "-1"), "got -1")
     _refused(_cli("emulate", env={"ROS_DOMAIN_ID": "lab"}), "ROS_DOMAIN_ID must be an integer in 0-232, got 'lab'")
+
+
+def test_active_learning_on_hardware_needs_arm_and_stops_in_one_line_keeping_its_log(tmp_path):
+    """Unarmed: refused before anything is written. Armed with no motion capture on the domain: the first
+    point vents and stops the run with one line that says where the measured points are kept."""
+    pytest.importorskip("cyclonedds", reason="hardware extra not installed")
+    from tensegrax.hw import msgs
+
+    out = tmp_path / "al"
+    args = ["active-learn", "--preset", "small", "--n-initial", "60", "--robot", "hardware", "--domain", "231",
+            "--quiet", "--out", str(out)]
+    env = {"CYCLONEDDS_URI": msgs.LOOPBACK_URI}
+    _refused(_cli(*args, env=env), "--robot hardware sends nothing without --arm")
+    assert not out.exists()
+    r = _cli(*args, "--arm", env=env)
+    _refused(r, "no pose on rt/natnet/tip/pose")
+    _refused(r, f"kept in {out / 'hardware' / 'measurements.jsonl'}: rerun the same command to resume")
+    assert (out / "run.json").exists() and (out / "hardware" / "measurements.jsonl").read_text() == ""
