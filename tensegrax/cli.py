@@ -38,6 +38,8 @@ def log_above_bars():
 
 #: the most equilibria one collect call takes (a few hours of a GPU; 10^12 would fill no disk)
 MAX_COLLECT = 10_000_000
+#: the widest layer ``tensegrax train --hidden`` takes (the paper's is 512; 1e8 exhausted a 24 GiB machine)
+MAX_WIDTH = 65_536
 
 
 def _collect_args(a) -> None:
@@ -96,11 +98,15 @@ def _train_args(a) -> tuple[int, ...]:
         bad.append(f"--gamma must be a finite number >= 0, got {a.gamma}")
     try:
         hidden = tuple(int(h) for h in a.hidden.split(","))
-        if not hidden or min(hidden) < 1:
+        if not hidden or min(hidden) < 1 or max(hidden) > MAX_WIDTH or len(hidden) > 16:
             raise ValueError
     except ValueError:
-        bad.append(f"--hidden must be comma-separated positive integers, got {a.hidden!r}")
+        bad.append(f"--hidden must be 1-16 comma-separated integers in 1-{MAX_WIDTH:,}, got {a.hidden!r}")
         hidden = ()
+    from .vae import ACTIVATIONS
+
+    if a.activation not in ACTIVATIONS:
+        bad.append(f"--activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {a.activation!r}")
     if bad:
         raise SystemExit("tensegrax train: " + "; ".join(bad))
     return hidden

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 LOG2PI = math.log(2.0 * math.pi)
-_ACTIVATIONS = {"relu": nn.relu, "elu": nn.elu, "tanh": jnp.tanh, "swish": nn.swish, "gelu": nn.gelu}
+ACTIVATIONS = {"relu": nn.relu, "elu": nn.elu, "tanh": jnp.tanh, "swish": nn.swish, "gelu": nn.gelu}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,8 +40,8 @@ class VAEConfig:
     def __post_init__(self):
         if min(self.n_u, self.n_y, self.n_z) < 1:
             raise ValueError(f"dimensions must be positive: {self}")
-        if self.activation not in _ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}; got {self.activation!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}; got {self.activation!r}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
 
 
@@ -71,7 +71,7 @@ class VAENet(nn.Module):
 
     def setup(self):
         c = self.cfg
-        self.act = _ACTIVATIONS[c.activation]
+        self.act = ACTIVATIONS[c.activation]
         self.enc = [nn.Dense(w, name=f"enc_{i}") for i, w in enumerate(c.hidden)]
         self.dec = [nn.Dense(w, name=f"dec_{i}") for i, w in enumerate(reversed(c.hidden))]
         self.head_y = _Gauss(c.n_y, c.sigma_min, name="head_y")

@@ -47,8 +47,10 @@ def dataset(tmp_path_factory):
     (["--gamma", "inf"], "--gamma must be a finite number"),
     (["--lr", "inf"], "--lr must be a finite number in (0, 1]"),
     (["--lr", "1e30"], "--lr must be a finite number in (0, 1]"),
-    (["--hidden", "0"], "--hidden must be comma-separated positive integers"),
+    (["--hidden", "0"], "--hidden must be 1-16 comma-separated integers in 1-65,536"),
     (["--hidden", "a,b"], "--hidden must be"),
+    (["--hidden", "512,100000000"], "--hidden must be 1-16 comma-separated integers"),  # not a 24 GiB allocation
+    (["--activation", "bogus"], "--activation must be one of elu, gelu, relu, swish, tanh, got 'bogus'"),
 ])
 def test_train_refuses_bad_arguments_before_writing(tmp_path, dataset, args, msg):
     out = tmp_path / "out"
