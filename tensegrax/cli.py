@@ -38,8 +38,6 @@ def log_above_bars():
 
 #: the most equilibria one collect call takes (a few hours of a GPU; 10^12 would fill no disk)
 MAX_COLLECT = 10_000_000
-#: the widest layer ``tensegrax train --hidden`` takes (the paper's is 512; 1e8 exhausted a 24 GiB machine)
-MAX_WIDTH = 65_536
 
 
 def _collect_args(a) -> None:
@@ -88,30 +86,6 @@ def _collect(a) -> int:
     return 0
 
 
-def _train_args(a) -> tuple[int, ...]:
-    """The encoder widths from --hidden; SystemExit naming every bad argument, before anything is read."""
-    bad = [f"--{k.replace('_', '-')} must be an integer >= 1, got {getattr(a, k)}"
-           for k in ("epochs", "batch_size", "chunk_epochs") if getattr(a, k) < 1]
-    if not (np.isfinite(a.lr) and 0 < a.lr <= 1):
-        bad.append(f"--lr must be a finite number in (0, 1], got {a.lr}")
-    if not (np.isfinite(a.gamma) and a.gamma >= 0):
-        bad.append(f"--gamma must be a finite number >= 0, got {a.gamma}")
-    try:
-        hidden = tuple(int(h) for h in a.hidden.split(","))
-        if not hidden or min(hidden) < 1 or max(hidden) > MAX_WIDTH or len(hidden) > 16:
-            raise ValueError
-    except ValueError:
-        bad.append(f"--hidden must be 1-16 comma-separated integers in 1-{MAX_WIDTH:,}, got {a.hidden!r}")
-        hidden = ()
-    from .vae import ACTIVATIONS
-
-    if a.activation not in ACTIVATIONS:
-        bad.append(f"--activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {a.activation!r}")
-    if bad:
-        raise SystemExit("tensegrax train: " + "; ".join(bad))
-    return hidden
-
-
 def _train(a) -> int:
     import jax
     from tqdm import tqdm
@@ -119,7 +93,7 @@ def _train(a) -> int:
     from . import data, robot, train, vae
     from .sim.common import actuator_bounds
 
-    hidden = _train_args(a)
+    hidden = cli_checks.train_args(a)
     cli_checks.writable_folder(a.out, "tensegrax train: --out")
     try:  # the dataset and the output folder are checked before anything is compiled or written
         u, y, settled = data.load_training_data(a.data)

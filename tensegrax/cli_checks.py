@@ -1,8 +1,12 @@
-"""What the command line checks before any work: an output path it can write, a hardware config it can read.
-Each refuses with SystemExit and one line naming the problem (no traceback, nothing written)."""
+"""What the command line checks before any work: an output path it can write, a hardware config it can read,
+training arguments. Each refuses with SystemExit and one line naming the problem (no traceback, nothing
+written)."""
 from __future__ import annotations
 
 import pathlib
+
+#: the widest layer ``tensegrax train --hidden`` takes (the paper's is 512; 1e8 exhausted a 24 GiB machine)
+MAX_WIDTH = 65_536
 
 
 def writable_file(out: str, what: str) -> None:
@@ -52,3 +56,30 @@ def hw_config(a):
         return cfg
     except (OSError, ValueError) as e:
         raise SystemExit(f"tensegrax {a.cmd}: {e}")
+
+
+def train_args(a) -> tuple[int, ...]:
+    """``tensegrax train``'s arguments: the encoder widths from --hidden; SystemExit naming every bad argument,
+    before anything is read."""
+    import numpy as np
+
+    bad = [f"--{k.replace('_', '-')} must be an integer >= 1, got {getattr(a, k)}"
+           for k in ("epochs", "batch_size", "chunk_epochs") if getattr(a, k) < 1]
+    if not (np.isfinite(a.lr) and 0 < a.lr <= 1):
+        bad.append(f"--lr must be a finite number in (0, 1], got {a.lr}")
+    if not (np.isfinite(a.gamma) and a.gamma >= 0):
+        bad.append(f"--gamma must be a finite number >= 0, got {a.gamma}")
+    try:
+        hidden = tuple(int(h) for h in a.hidden.split(","))
+        if not hidden or min(hidden) < 1 or max(hidden) > MAX_WIDTH or len(hidden) > 16:
+            raise ValueError
+    except ValueError:
+        bad.append(f"--hidden must be 1-16 comma-separated integers in 1-{MAX_WIDTH:,}, got {a.hidden!r}")
+        hidden = ()
+    from .vae import ACTIVATIONS
+
+    if a.activation not in ACTIVATIONS:
+        bad.append(f"--activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {a.activation!r}")
+    if bad:
+        raise SystemExit("tensegrax train: " + "; ".join(bad))
+    return hidden
