@@ -3,6 +3,7 @@ training arguments. Each refuses with SystemExit and one line naming the problem
 written)."""
 from __future__ import annotations
 
+import os
 import pathlib
 
 #: the widest layer ``tensegrax train --hidden`` takes (the paper's is 512; 1e8 exhausted a 24 GiB machine)
@@ -36,8 +37,6 @@ def writable_folder(out: str, what: str) -> None:
     top = next(p for p in (path, *path.parents) if p.exists())  # the nearest part of the path that exists
     if not top.is_dir():
         raise SystemExit(f"{what} {out} cannot be made: {top} is a file")
-    import os
-
     if not os.access(top, os.W_OK | os.X_OK):
         raise SystemExit(f"{what} {out} cannot be written: {top} is read-only")
 

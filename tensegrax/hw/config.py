@@ -100,13 +100,13 @@ def load(path=None, **overrides) -> HardwareConfig:
                 raise ValueError(f"hardware config {path} lacks {name}.{key}")
             return default
         v = t[key]
-        try:
-            if kind is np.ndarray:
+        if kind is np.ndarray:
+            try:
                 return np.asarray(v, float)
-            if isinstance(v, (int, float) if kind is float else kind) and not (kind is not bool and isinstance(v, bool)):
-                return float(v) if kind is float else v
-        except (TypeError, ValueError):
-            pass
+            except (TypeError, ValueError):
+                pass
+        elif isinstance(v, (int, float) if kind is float else kind) and (kind is bool or not isinstance(v, bool)):
+            return float(v) if kind is float else v
         raise ValueError(f"hardware config {path}: {name}.{key} must be {_KINDS[kind]}; got {v!r}")
 
     arr = np.ndarray

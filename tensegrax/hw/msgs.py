@@ -115,7 +115,7 @@ def domain_id(explicit: int | None = None) -> int:
         ("ROS_DOMAIN_ID", os.environ.get("ROS_DOMAIN_ID", "0"))
     try:
         d = int(v) if not isinstance(v, (bool, float)) else None
-    except ValueError:
+    except (TypeError, ValueError):
         d = None
     if d is None or not 0 <= d <= MAX_DOMAIN:
         raise ValueError(f"{src} must be an integer in 0-{MAX_DOMAIN}, got {v!r}")
