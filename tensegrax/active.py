@@ -35,6 +35,7 @@ from flax import struct
 
 from . import acquisition as acq
 from . import train, vae
+from .checks import check_int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,8 +55,8 @@ class ALConfig:
     epochs_per_round: int = 5
 
     def __post_init__(self):
-        if min(self.new_per_round, self.cem_budget, self.candidates, self.epochs_per_round) < 1:
-            raise ValueError(f"invalid active-learning config {self}")
+        for k in ("new_per_round", "cem_budget", "candidates", "epochs_per_round"):
+            check_int(f"active-learning config: {k}", getattr(self, k))
 
 
 @struct.dataclass

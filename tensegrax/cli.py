@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from . import assets, cli_checks, cli_ik, snapshot
+from .checks import MAX_POINTS
 from .cli_ik import CONTACT_HELP
 
 
@@ -36,14 +37,10 @@ def log_above_bars():
             logging.root.removeHandler(own)
 
 
-#: the most equilibria one collect call takes (a few hours of a GPU; 10^12 would fill no disk)
-MAX_COLLECT = 10_000_000
-
-
 def _collect_args(a) -> None:
     bad = []
-    if not 1 <= a.n <= MAX_COLLECT:
-        bad.append(f"--n must be between 1 and {MAX_COLLECT:,}, got {a.n}")
+    if not 1 <= a.n <= MAX_POINTS:
+        bad.append(f"--n must be between 1 and {MAX_POINTS:,}, got {a.n}")
     if a.chunk < 1:
         bad.append(f"--chunk must be >= 1, got {a.chunk}")
     if a.threads is not None and a.threads < 1:

@@ -10,6 +10,7 @@ import functools
 
 import numpy as np
 
+from .checks import check_int
 from .sim.common import PENETRATION_TOL
 
 VOXEL = 0.03  # m; default voxel edge for coverage
@@ -176,8 +177,7 @@ def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100, project
 
     from . import vae
 
-    if isinstance(project_steps, bool) or not isinstance(project_steps, (int, np.integer)) or project_steps < 0:
-        raise ValueError(f"project_steps must be an integer >= 0, got {project_steps!r}")
+    check_int("project_steps", project_steps, least=0)
     mean, cov = vae.fit_z_prior(cfg, params, jnp.asarray(u_data, jnp.float32), mask)
     return lambda targets, key: _decoder()(cfg, int(n_samples), int(project_steps), params, mean, cov,
                                            jnp.asarray(targets, jnp.float32), key)

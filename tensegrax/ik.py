@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checks import check_int, check_number
 from .data import measured
 from .sim.common import TOP_NODES
 from .sim.implicit import ImplicitEquilibrium
@@ -53,13 +54,10 @@ class RefineConfig:
 
     def __post_init__(self):
         for k, least in (("iterations", 0), ("halvings", 0), ("chunk", 1)):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
-                raise ValueError(f"RefineConfig.{k} must be an integer >= {least}, got {v!r}")
-        for k in ("tol_mm", "max_step", "damping", "posture", "spread"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0) or (k == "max_step" and v == 0):
-                raise ValueError(f"RefineConfig.{k} must be a finite number >= 0 (max_step > 0), got {v!r}")
+            check_int(f"RefineConfig.{k}", getattr(self, k), least)
+        for k in ("tol_mm", "damping", "posture", "spread"):
+            check_number(f"RefineConfig.{k}", getattr(self, k), least=0)
+        check_number("RefineConfig.max_step", self.max_step, above=0)
 
 
 @jax.jit

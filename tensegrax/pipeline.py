@@ -37,7 +37,8 @@ from . import acquisition as acq
 from . import active, evaluate, train, vae
 from .data import measure_resumable, read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
 from .protocols import TraceableRobot
-from .presets import PRESETS, Preset, _int_at_least, get_preset
+from .checks import check_number, is_int
+from .presets import PRESETS, Preset, get_preset
 
 __all__ = ["PRESETS", "Preset", "get_preset", "collect", "config_diff", "round_log", "run_active_learning"]
 
@@ -129,7 +130,7 @@ def _log_lines_through(log_path: pathlib.Path, step: int) -> list[str]:
     resume redoes, and a line cut short by a kill is left out (:func:`data.read_jsonl`)."""
     rows = read_jsonl(log_path)
     for i, r in enumerate(rows):
-        if not isinstance(r, dict) or not _int_at_least(r.get("round"), 1):
+        if not isinstance(r, dict) or not is_int(r.get("round"), 1):
             raise ValueError(f"{log_path}: line {i + 1} of {len(rows)} has no integer \"round\" >= 1; "
                              "it is not a line of this run's round log")
     return [json.dumps(r) for r in rows if r["round"] <= step]
@@ -324,8 +325,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     """
     if time_budget_s is not None and not time_budget_s >= 0:  # before any measurement or training
         raise ValueError(f"time_budget_s must be >= 0 seconds, got {time_budget_s}")
-    if not (isinstance(checkpoint_s, (int, float)) and not isinstance(checkpoint_s, bool) and checkpoint_s >= 0):
-        raise ValueError(f"checkpoint_s must be >= 0 seconds, got {checkpoint_s!r}")
+    check_number("checkpoint_s", checkpoint_s, least=0)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     P = preset

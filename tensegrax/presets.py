@@ -3,19 +3,9 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
 from . import acquisition as acq
 from . import active, train, vae
-
-
-#: the largest D_0 a preset takes (the size ``tensegrax collect`` also bounds a dataset by)
-MAX_INITIAL = 10_000_000
-
-
-def _int_at_least(v, lo: int) -> bool:
-    """v is an integer (not a bool) >= lo: the check of every count a preset or a caller gives."""
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo
+from .checks import MAX_POINTS, is_int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,9 +44,9 @@ class Preset:
 
     def __post_init__(self):
         bad = [f"{k}={getattr(self, k)!r} (needs an integer >= {lo})" for k, lo in self._LEAST.items()
-               if not _int_at_least(getattr(self, k), lo)]
-        if not bad and self.n_initial > MAX_INITIAL:
-            bad.append(f"n_initial={self.n_initial} is above {MAX_INITIAL:,} (D_0 is held in memory)")
+               if not is_int(getattr(self, k), lo)]
+        if not bad and self.n_initial > MAX_POINTS:
+            bad.append(f"n_initial={self.n_initial} is above {MAX_POINTS:,} (D_0 is held in memory)")
         S = self.al.new_per_round
         if not bad and self.max_rounds > 0 and self.n_initial < S:  # a round replaces S of the |D_0| online points
             bad.append(f"n_initial={self.n_initial} is below the {S} points a round adds (new_per_round): the online "

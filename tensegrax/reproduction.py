@@ -14,7 +14,8 @@ from . import evaluate, report, train
 from . import ik as iklib
 from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
 from .pipeline import collect, run_active_learning
-from .presets import Preset, _int_at_least
+from .checks import check_int
+from .presets import Preset
 from .store import digest, load_model, load_reference, save_model, save_reference
 
 
@@ -276,8 +277,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     from . import geometry as geo
     from .benchmeta import run_meta
 
-    if not _int_at_least(model_seeds, 1):
-        raise ValueError(f"model_seeds must be an integer >= 1, got {model_seeds!r}")
+    check_int("model_seeds", model_seeds)
     model_seeds = int(model_seeds)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)

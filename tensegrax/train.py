@@ -20,6 +20,7 @@ import optax
 from flax import struct
 
 from . import vae
+from .checks import check_int, check_number
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +57,12 @@ class TrainConfig:
     clip_norm: float | None = 1.0
 
     def __post_init__(self):
-        if (self.epochs < 1 or self.batch_size < 1 or not self.learning_rate > 0 or self.gamma < 0
-                or int(self.unroll) != self.unroll or self.unroll < 1
-                or (self.clip_norm is not None and not self.clip_norm > 0)):
-            raise ValueError(f"invalid training config {self}")
+        for k in ("epochs", "batch_size", "unroll"):
+            check_int(f"training config: {k}", getattr(self, k))
+        check_number("training config: learning_rate", self.learning_rate, above=0)
+        check_number("training config: gamma", self.gamma, least=0)
+        if self.clip_norm is not None:
+            check_number("training config: clip_norm", self.clip_norm, above=0)
 
 
 @struct.dataclass

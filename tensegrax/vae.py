@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checks import check_int
+
 LOG2PI = math.log(2.0 * math.pi)
 ACTIVATIONS = {"relu": nn.relu, "elu": nn.elu, "tanh": jnp.tanh, "swish": nn.swish, "gelu": nn.gelu}
 
@@ -38,8 +40,8 @@ class VAEConfig:
     sigma_min: float = 1e-3  # floor on every sigma, normalised units
 
     def __post_init__(self):
-        if min(self.n_u, self.n_y, self.n_z) < 1:
-            raise ValueError(f"dimensions must be positive: {self}")
+        for k in ("n_u", "n_y", "n_z"):
+            check_int(f"VAE config: {k}", getattr(self, k))
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}; got {self.activation!r}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))

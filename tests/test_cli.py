@@ -127,7 +127,7 @@ def test_a_preset_refuses_bad_sizes(field, bad):
 
 
 @pytest.mark.parametrize("args,match", [(["--n-initial", "1"], "n_initial=1"), (["--rounds", "-2"], "max_rounds=-2"),
-                                        (["--new-per-round", "0"], "invalid active-learning config")])
+                                        (["--new-per-round", "0"], "new_per_round must be an integer >= 1, got 0")])
 def test_cli_refuses_bad_overrides_before_any_work(tmp_path, args, match):
     for cmd in ("active-learn", "reproduce"):
         with pytest.raises(SystemExit, match=match):

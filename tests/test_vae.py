@@ -81,7 +81,7 @@ def test_unrolled_minibatch_loop_trains_the_same(small_train):
     for a, b in zip(jax.tree_util.tree_leaves((p1, o1)), jax.tree_util.tree_leaves((p3, o3))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(m1["loss"]), np.asarray(m3["loss"]), rtol=1e-5)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unroll must be an integer >= 1, got 0"):
         train.TrainConfig(unroll=0)
 
 def test_flat_optimizer_trains_the_same(small_train):
@@ -125,7 +125,7 @@ def test_gradient_clipping_keeps_outlier_batches_from_taking_over():
     assert train.TrainConfig().clip_norm == 1.0
     (clean_c, out_c), (clean_n, out_n) = moved[1.0], moved[None]
     assert out_n > 5 * clean_n and clean_c > 5 * clean_n and clean_c > out_c, moved  # measured: 0.61/7.2 vs 5.2/4.2
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="clip_norm must be a finite number > 0, got 0.0"):
         train.TrainConfig(clip_norm=0.0)
 
 
@@ -140,7 +140,7 @@ def test_bad_data_is_refused_before_compiling():
         train.make_dataset(u[:5], y)
     with pytest.raises(ValueError, match="empty"):
         train.make_dataset(u, y, mask=np.zeros(10, bool))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 0"):
         train.TrainConfig(batch_size=0)
     with pytest.raises(ValueError):
         vae.VAEConfig(activation="sine")

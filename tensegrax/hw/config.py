@@ -7,6 +7,8 @@ import tomllib
 
 import numpy as np
 
+from ..checks import is_number
+
 DEFAULT = pathlib.Path(__file__).with_name("default.toml")
 
 
@@ -152,11 +154,11 @@ def _check(c: HardwareConfig, path):
               "spread_m", "drift_m", "max_wait_s",
               "pressure_tau_s", "pose_hz", "watchdog_s"):
         v = getattr(c, k)
-        if not (np.isfinite(v) and v > 0):
+        if not is_number(v, above=0):
             problems.append(f"{k} must be a finite positive number")
     for k in ("min_wait_s", "noise_m"):
         v = getattr(c, k)
-        if not (np.isfinite(v) and v >= 0):
+        if not is_number(v, least=0):
             problems.append(f"{k} must be a finite number >= 0")
     if problems:
         raise ValueError(f"hardware config {path}: " + "; ".join(problems))

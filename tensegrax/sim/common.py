@@ -101,20 +101,6 @@ def actuator_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.nd
 RANGE_TOL = 1e-6
 
 
-def check_positive_int(name: str, v, none_ok: bool = False) -> None:
-    """Raise ValueError unless ``v`` is an integer >= 1 (bools are not; None where ``none_ok``)."""
-    if none_ok and v is None:
-        return
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise ValueError(f"{name} must be a positive integer{' or None' if none_ok else ''}; got {v!r}")
-
-
-def check_positive_number(name: str, v) -> None:
-    """Raise ValueError unless ``v`` is a finite real number > 0 (bools are not)."""
-    if isinstance(v, bool) or not (isinstance(v, (int, float, np.integer, np.floating)) and np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a finite positive number; got {v!r}")
-
-
 def validate_starts(qpos0, B: int, nq: int) -> np.ndarray:
     """A settle's starts: [nq] for every sample or [B, nq] one a sample, finite; returns float64 [B, nq]."""
     q0 = np.asarray(qpos0, float)

@@ -23,7 +23,8 @@ import scipy.linalg
 
 from .. import assets
 from .. import geometry as geo
-from .common import (Equilibrium, check_positive_int, check_positive_number, strut_clearance, strut_radius_of, tip_of,
+from ..checks import check_int, check_number
+from .common import (Equilibrium, strut_clearance, strut_radius_of, tip_of,
                      validate_pressures, validate_starts)
 
 
@@ -43,9 +44,9 @@ class MujocoSettler:
 
     def __init__(self, xml: str | None = None, nthread: int | None = None, tol: float = 1e-6,
                  max_iter: int = 150, max_step: float = 0.05):
-        check_positive_int("max_iter", max_iter)
-        check_positive_number("tol", tol)
-        check_positive_number("max_step", max_step)
+        check_int("max_iter", max_iter)
+        check_number("tol", tol, above=0)
+        check_number("max_step", max_step, above=0)
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.nthread = nthread or os.cpu_count() or 1

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from .common import check_positive_int, check_positive_number
+from ..checks import check_int, check_number
 from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
@@ -114,11 +114,11 @@ class MjxOptions:
             if getattr(self, name) not in modes:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
         for name in ("jac_chunk", "pool"):
-            check_positive_int(name, getattr(self, name), none_ok=True)
-        check_positive_int("max_iter", self.max_iter)
-        check_positive_number("max_step", self.max_step)
+            check_int(name, getattr(self, name), none_ok=True)
+        check_int("max_iter", self.max_iter)
+        check_number("max_step", self.max_step, above=0)
         if self.tol is not None:
-            check_positive_number("tol", self.tol)
+            check_number("tol", self.tol, above=0)
         if not 0 < self.refresh_ratio <= 1:
             raise ValueError(f"refresh_ratio must be in (0, 1]; got {self.refresh_ratio!r}")
         if self.relin_frac is not None and not 0.0 < self.relin_frac <= 1.0:

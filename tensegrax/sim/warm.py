@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import check_positive_int
+from ..checks import check_int
 
 #: a neighbour whose tip lies farther than this from the axis [m] is a better start than the reference pose
 #: (``scripts/bench_warm.py``, 200 inputs: tips within 0.19 m took 12.9-13.8 iterations cold and 13.4-14.3
@@ -44,7 +44,7 @@ class WarmStarts:
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         if lo.shape != hi.shape or lo.ndim != 1 or not np.all(hi > lo):
             raise ValueError(f"lo and hi must be 1-D of one shape with hi > lo; got {lo.shape}, {hi.shape}")
-        check_positive_int("capacity", capacity)
+        check_int("capacity", capacity)
         self.lo, self.scale = lo, 1.0 / (hi - lo)
         self.x = np.zeros((int(capacity), lo.shape[0]), np.float32)  # pressures in the unit cube
         self.sq = np.zeros(int(capacity), np.float32)  # their squared norms
