@@ -255,8 +255,7 @@ def _active_learn(a) -> int:
             raise
         raise SystemExit(f"tensegrax active-learn: {e}")
     except stops as e:
-        vented = "" if "vent" in str(e) else " (vented)"
-        raise SystemExit(f"tensegrax active-learn: {e}{vented}{_where(a)}; every point measured is kept in "
+        raise SystemExit(f"tensegrax active-learn: {e}{_where(a)}; every point measured is kept in "
                          f"{os.path.join(a.hw_log or os.path.join(a.out, 'hardware'), 'measurements.jsonl')}: rerun the same "
                          "command to resume")
     finally:
@@ -341,7 +340,7 @@ def main(argv=None) -> int:
     cli_ik.add_parsers(sub)
     sn = sub.add_parser("snapshot", help="pack a run folder into checked parts for another machine, or unpack one")
     snapshot.add_args(sn)
-    sn.set_defaults(func=snapshot.run)
+    sn.set_defaults(func=snapshot.run, prog="tensegrax snapshot")
     a = ap.parse_args(argv)
     a.command = "tensegrax " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
     try:

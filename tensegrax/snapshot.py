@@ -130,6 +130,7 @@ def add_args(ap: argparse.ArgumentParser) -> None:
 
 
 def run(a: argparse.Namespace) -> int:
+    """One pack or unpack; a refusal is one line on stderr, named after the command that ran (``a.prog``), exit 2."""
     try:
         if a.action == "pack":
             m = pack(a.run, a.prefix, a.part_mib)
@@ -137,7 +138,7 @@ def run(a: argparse.Namespace) -> int:
         else:
             print(f"unpacked {unpack(a.manifest, a.into)}")
     except (OSError, ValueError, tarfile.TarError) as e:
-        print(f"snapshot: {e}", file=sys.stderr)
+        print(f"{getattr(a, 'prog', 'snapshot')}: {e}", file=sys.stderr)
         return 2
     return 0
 
@@ -145,6 +146,7 @@ def run(a: argparse.Namespace) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tensegrax.snapshot", description=__doc__.splitlines()[0])
     add_args(ap)
+    ap.set_defaults(prog=ap.prog)
     return run(ap.parse_args(argv))
 
 

@@ -181,7 +181,10 @@ def test_snapshot_unpack_refuses_what_is_not_a_manifest(tmp_path):
                        ("parts.json", '{"run": "r", "parts": [{"name": "p"}]}')):
         (tmp_path / name).write_text(text)
         _refused(_cli("snapshot", "unpack", str(tmp_path / name), "--into", str(tmp_path / "into")),
-                 f"{tmp_path / name} is not a snapshot manifest")
+                 f"tensegrax snapshot: {tmp_path / name} is not a snapshot manifest")
+    r = subprocess.run([sys.executable, "-m", "tensegrax.snapshot", "unpack", str(tmp_path / "empty.json"), "--into",
+                        str(tmp_path / "into")], capture_output=True, text=True, timeout=300)
+    _refused(r, f"python -m tensegrax.snapshot: {tmp_path / 'empty.json'} is not a snapshot manifest")
     assert not (tmp_path / "into").exists()
 
 
@@ -232,5 +235,6 @@ def test_active_learning_on_hardware_needs_arm_and_stops_in_one_line_keeping_its
     assert not out.exists()
     r = _cli(*args, "--arm", env=env)
     _refused(r, "no pose on rt/natnet/tip/pose")
+    _refused(r, "(motion capture or robot down?); vented")
     _refused(r, f"kept in {out / 'hardware' / 'measurements.jsonl'}: rerun the same command to resume")
     assert (out / "run.json").exists() and (out / "hardware" / "measurements.jsonl").read_text() == ""

@@ -199,8 +199,9 @@ def test_unarmed_sends_nothing(cfg):
     tap = CommandTap(cfg, dom)
     r = HardwareRobot(cfg, armed=False, domain=dom, handle_signals=False)
     time.sleep(0.5)
-    with pytest.raises(HardwareError, match="not armed"):
+    with pytest.raises(HardwareError, match="not armed") as e:
         r.measure(np.full((1, 40), 0.4))
+    assert not e.value.vented and "vented" not in str(e.value)  # nothing went out, so nothing was vented
     r.close()
     time.sleep(0.3)
     assert r.sent == 0 and tap.poll() == []
@@ -218,8 +219,9 @@ def test_poses_held_by_the_middleware_are_not_stale(emulated, cfg, monkeypatch):
         assert r._last_pose_t is not None and len(r._poses) > 0
     lone = _domain()  # no emulator on this domain: nothing to take, so it vents and raises
     with HardwareRobot(cfg, armed=False, domain=lone if lone != dom else dom + 1, handle_signals=False) as r:
-        with pytest.raises(HardwareError, match="no pose"):
+        with pytest.raises(HardwareError, match="no pose.*; vented$") as e:
             r._stale_check(time.monotonic() - 5 * cfg.stale_pose_s)
+        assert e.value.vented
 
 
 def test_valve_box_down_raises_and_records_nothing(cfg, settler, tmp_path):
@@ -233,9 +235,9 @@ def test_valve_box_down_raises_and_records_nothing(cfg, settler, tmp_path):
         c = hwc.load(None, **{**FAST, "feedback_timeout_s": 1.0})
         with HardwareRobot(c, armed=True, log_dir=tmp_path, domain=dom, handle_signals=False) as r:
             t0 = time.monotonic()
-            with pytest.raises(HardwareError, match="valves do not follow.*no pressure feedback"):
+            with pytest.raises(HardwareError, match="valves do not follow.*no pressure feedback.*; vented$") as e:
                 r.measure(np.full((1, 40), 0.4))
-            assert time.monotonic() - t0 < 10 and np.all(r._target == 0)  # vented
+            assert time.monotonic() - t0 < 10 and np.all(r._target == 0) and e.value.vented
         assert (tmp_path / "measurements.jsonl").read_text() == ""
     finally:
         em.stop()

@@ -40,7 +40,14 @@ from .config import HardwareConfig, load
 
 
 class HardwareError(RuntimeError):
-    """The robot cannot go on (no pose, not armed, ...); it has been vented."""
+    """The robot cannot go on: no pose, valves that do not follow, not armed, adapter closed.
+
+    ``vented``: the adapter vented every cylinder before raising (it does whenever a command had gone out);
+    the message then ends in "; vented"."""
+
+    def __init__(self, message: str, vented: bool = False):
+        super().__init__(message + ("; vented" if vented else ""))
+        self.vented = vented
 
 
 def _key(p) -> str:
@@ -244,7 +251,7 @@ class HardwareRobot:
                 return
             self.vent("stale pose")
             raise HardwareError(f"no pose on {msgs.ros_topic(self.cfg.pose_topic)} for more than "
-                                f"{self.cfg.stale_pose_s:.1f} s (motion capture or robot down?); vented")
+                                f"{self.cfg.stale_pose_s:.1f} s (motion capture or robot down?)", vented=True)
 
     def _valves_follow(self, p: np.ndarray, since: float) -> bool:
         """Whether feedback received after ``since`` has every pressure within feedback_tol_mpa of p; vents and
@@ -258,7 +265,7 @@ class HardwareRobot:
             seen = ("no pressure feedback on " + topic if fb is None or fb[0] < since else
                     f"the pressures on {topic} are {np.abs(fb[1] - p).max():.3f} MPa off the command")
             raise HardwareError(f"the valves do not follow the command {self.cfg.feedback_timeout_s:.1f} s after "
-                                f"the ramp: {seen} (valve box, air supply or hoses down?); vented")
+                                f"the ramp: {seen} (valve box, air supply or hoses down?)", vented=True)
         return False
 
     def _measure_one(self, p: np.ndarray) -> dict:
