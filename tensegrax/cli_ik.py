@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import pathlib
+import warnings
 
 import numpy as np
 
@@ -30,11 +31,15 @@ def _read_targets(a) -> np.ndarray:
         if not path.is_file():
             raise SystemExit(f"--targets: no such file: {path}")
         try:
-            t = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None if path.suffix != ".csv" else ",",
-                                                                      ndmin=2)
-        except (ValueError, OSError) as e:
-            raise SystemExit(f"--targets: {path} is not a table of numbers: {str(e).splitlines()[0]}")
+            with warnings.catch_warnings():  # an empty file is refused below, not warned of
+                warnings.simplefilter("ignore", UserWarning)
+                t = np.load(path) if path.suffix == ".npy" else np.loadtxt(
+                    path, delimiter=None if path.suffix != ".csv" else ",", ndmin=2)
+        except (ValueError, OSError) as e:  # numpy's advice on `usecols` is left out: a target has 3 columns
+            raise SystemExit(f"--targets: {path} is not a table of numbers: {str(e).splitlines()[0].split('; use')[0]}")
         t = np.asarray(t, float)
+        if not t.size:
+            raise SystemExit(f"--targets: {path} holds no targets")
     if t.ndim != 2 or t.shape[1] != 3 or not len(t):
         raise SystemExit(f"targets must be rows of three coordinates x y z [m]; got shape {t.shape}")
     if not np.all(np.isfinite(t)):

@@ -232,8 +232,6 @@ def load_model(run, which: str = "active"):
     import json
     import pathlib
 
-    import orbax.checkpoint as ocp
-
     from . import train, vae
 
     if which not in MODELS:
@@ -258,8 +256,7 @@ def load_model(run, which: str = "active"):
     step = train.latest_step(al / "ckpt")
     if step is None:
         raise ValueError(f"{run} has no model checkpoint yet (ckpt/ is empty)")
-    with ocp.CheckpointManager((al / "ckpt").absolute()) as mgr:
-        st = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    st = train.restore_saved(al / "ckpt", step)
     d = st["data"]
     return cfg, st["params"], np.asarray(d["u"])[np.asarray(d["mask"]) > 0]
 

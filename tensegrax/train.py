@@ -332,6 +332,19 @@ def restore_tree(directory, target, step: int):
         return mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
 
 
+def restore_saved(directory, step: int):
+    """The pytree saved at ``step`` in its own structure, on this machine's first device: a checkpoint written
+    on another machine (a GPU run packed for a CPU) restores without a target, which orbax refuses because the
+    saved shardings name devices this machine does not have."""
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).absolute()
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    saved = ocp.StandardCheckpointHandler().metadata(directory / str(step) / "state")
+    target = jax.tree_util.tree_map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), saved)
+    return restore_tree(directory, target, step)
+
+
 def save_checkpoint(directory, step: int, params, opt_state, cfg: vae.VAEConfig, tc: TrainConfig,
                     extra: dict | None = None, keep: int = 3):
     """Save params (incl. normalisation), optimiser state and configs under ``directory/step``."""

@@ -124,6 +124,12 @@ def test_ik_cli_refuses_a_file_of_the_wrong_shape(tmp_path):
     r = _cli("ik", "--model", str(tmp_path), "--targets", str(f))
     assert r.returncode != 0 and "three coordinates" in r.stderr and "Traceback" not in r.stderr
     assert f.read_bytes() == before
+    for name, text, msg in (("empty.txt", "", "holds no targets"), ("ragged.txt", "0 0 1.2\n0.1 0.1\n",
+                            "the number of columns changed from 3 to 2 at row 2")):
+        (tmp_path / name).write_text(text)  # numpy's warning on an empty file, its advice on usecols: left out
+        r = _cli("ik", "--model", str(tmp_path), "--targets", str(tmp_path / name))
+        err = r.stderr.strip()
+        assert r.returncode != 0 and err.endswith(msg) and len(err.splitlines()) == 1, err
 
 
 @pytest.mark.slow

@@ -80,3 +80,31 @@ def test_pack_rejects_bad_arguments(run, tmp_path):
         snap.pack(tmp_path / "nope", tmp_path / "state")
     with pytest.raises(ValueError, match="part_mib"):
         snap.pack(run, tmp_path / "state", part_mib=0)
+
+
+def test_a_checkpoint_written_on_other_devices_restores_here(tmp_path):
+    """A GPU run packed for a CPU: its checkpoints name devices this machine lacks (here: CPU device 1 of a
+    2-device process). orbax refuses to restore such a tree without a target; ``train.restore_saved``
+    (what ``tensegrax ik --model RUN/active`` loads the active model with) puts it on this machine's device."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    import orbax.checkpoint as ocp
+
+    save = textwrap.dedent(f"""
+        import jax, jax.numpy as jnp
+        from tensegrax import train
+        d = jax.devices()[1]
+        tree = {{"params": {{"w": jax.device_put(jnp.arange(6.0).reshape(2, 3), d)}}, "t": jax.device_put(jnp.int32(7), d)}}
+        train.save_tree({str(tmp_path / 'ck')!r}, 3, tree, {{"x": 1}})
+    """)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    subprocess.run([sys.executable, "-c", save], check=True, env=env, timeout=300)
+    with pytest.raises(ValueError, match="Topology mismatch"):  # the failure restore_saved exists for
+        with ocp.CheckpointManager((tmp_path / "ck").absolute()) as mgr:
+            mgr.restore(3, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    st = train.restore_saved(tmp_path / "ck", 3)
+    np.testing.assert_array_equal(np.asarray(st["params"]["w"]), np.arange(6.0).reshape(2, 3))
+    assert int(st["t"]) == 7 and st["t"].dtype == np.int32
