@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import pathlib
@@ -103,6 +104,10 @@ def _train(a) -> int:
         raise SystemExit(f"tensegrax train: {a.data} has {int(ok.sum())} usable rows (a model needs 2 or more)")
     if note:
         print(f"tensegrax train: {note}", file=sys.stderr)
+    if tc.batch_size > ok.sum():  # the same training (padding rows weigh 0), without a minibatch of padding
+        tc = dataclasses.replace(tc, batch_size=int(ok.sum()))
+        print(f"tensegrax train: --batch-size {a.batch_size} is more than the {tc.batch_size} usable rows: one "
+              f"minibatch of {tc.batch_size} an epoch", file=sys.stderr)
     if train.latest_step(pathlib.Path(a.out) / "checkpoint") is not None:
         raise SystemExit(f"tensegrax train: {a.out} already holds a trained model; choose another --out "
                          "(nothing there is overwritten)")

@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import pathlib
+import sys
 import warnings
 
 import numpy as np
@@ -136,12 +137,21 @@ def reach_command(a) -> int:
             rob.close()
         if em is not None:
             em.stop()
+    reached = bool(out["error_mm"] <= a.tol_mm)
     print(json.dumps({"target": targets[0].tolist(), "robot": a.robot, "u": [round(float(x), 6) for x in out["u"]],
                       "y": [round(float(x), 6) for x in out["y"]], "error_mm": round(out["error_mm"], 4),
-                      "corrections": len(out["steps"]) - 1,
+                      "reached": reached, "corrections": len(out["steps"]) - 1,
                       "errors_mm": [round(s["error_mm"], 4) for s in out["steps"]]}))
+    if not reached:  # the answer is on stdout all the same; a script sees the miss in the exit status
+        print(f"tensegrax reach: the measured tip is {out['error_mm']:.1f} mm from the target after "
+              f"{len(out['steps']) - 1} correction(s), more than --tol-mm {a.tol_mm:g} (is the target in the "
+              "workspace?)", file=sys.stderr)
+        return NOT_REACHED
     return 0
 
+
+#: reach's exit status when the measured tip stays farther than --tol-mm from the target
+NOT_REACHED = 3
 
 #: ik.PROJECT_STEPS, repeated so the parser is built without importing JAX (a test holds them equal)
 PROJECT_STEPS = 5

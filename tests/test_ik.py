@@ -186,12 +186,24 @@ def test_reach_through_the_dds_emulator_within_2_mm(run):
     target = _reachable(MujocoSettler(nthread=2), 1, 0, seed=4)[0]
     dom = int(np.random.default_rng().integers(30, 200))
     r = _cli("reach", "--model", str(run), "--target", *map(str, target), "--robot", "emulator", "--closed-loop", "3",
-             "--domain", str(dom))
+             "--domain", str(dom), "--tol-mm", "2")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert out["robot"] == "emulator" and out["corrections"] <= 3
+    assert out["robot"] == "emulator" and out["corrections"] <= 3 and out["reached"]
     assert out["errors_mm"][0] > 10 and out["error_mm"] <= 2.0, out["errors_mm"]
     assert all((lo - 1e-9 <= x <= hi + 1e-9) for x, lo, hi in zip(out["u"], LO, HI))
+
+
+@pytest.mark.slow
+def test_reach_says_when_the_target_is_not_reached(run):
+    """A target 5 m up, beyond the 1.3 m tower: the best tip is still printed (stdout), and the miss is a
+    one-line note and exit status 3, so a script does not take it for a reached target."""
+    r = _cli("reach", "--model", str(run), "--target", "0", "0", "5", "--robot", "sim", "--closed-loop", "1")
+    assert r.returncode == 3, r.stderr
+    out = json.loads(r.stdout)
+    assert not out["reached"] and out["error_mm"] > 3000 and out["corrections"] == 1
+    err = r.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1 and "more than --tol-mm 1" in err, err
 
 
 def test_reach_cli_refuses_bad_input(tmp_path):
