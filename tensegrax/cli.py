@@ -102,15 +102,15 @@ def _train(a) -> int:
         raise SystemExit(f"tensegrax train: {a.data}: {e}" if str(a.data) not in str(e) else f"tensegrax train: {e}")
     if ok.sum() < 2:
         raise SystemExit(f"tensegrax train: {a.data} has {int(ok.sum())} usable rows (a model needs 2 or more)")
+    if train.latest_step(pathlib.Path(a.out) / "checkpoint") is not None:  # a refusal is the only line
+        raise SystemExit(f"tensegrax train: {a.out} already holds a trained model; choose another --out "
+                         "(nothing there is overwritten)")
     if note:
         print(f"tensegrax train: {note}", file=sys.stderr)
     if tc.batch_size > ok.sum():  # the same training (padding rows weigh 0), without a minibatch of padding
         tc = dataclasses.replace(tc, batch_size=int(ok.sum()))
         print(f"tensegrax train: --batch-size {a.batch_size} is more than the {tc.batch_size} usable rows: one "
               f"minibatch of {tc.batch_size} an epoch", file=sys.stderr)
-    if train.latest_step(pathlib.Path(a.out) / "checkpoint") is not None:
-        raise SystemExit(f"tensegrax train: {a.out} already holds a trained model; choose another --out "
-                         "(nothing there is overwritten)")
     ds = train.make_dataset(u, y, mask=ok, n_u=cfg.n_u, n_y=cfg.n_y)  # checks before compiling
     key = jax.random.PRNGKey(a.seed)
     kinit, key = jax.random.split(key)
