@@ -362,13 +362,17 @@ def test_emulator_watchdog_vents_when_client_is_killed(emulated, cfg, fast_toml,
 def test_active_learning_on_the_emulator_survives_a_kill(tmp_path):
     # The emulator runs as `tensegrax emulate` in its own process, as beside the rig (inside this test
     # process, whose heap holds every earlier test's JAX objects, a full garbage collection stopped its
-    # pose thread). Its poses come from its physics loop, which shares the 2 cores with the learner's
-    # compiles: a settle slowed past 1 s silences them (seen once in 5 runs even in its own process),
-    # where a real motion capture runs on its own machine. So this test of kill-and-resume gives the
-    # stale-pose limit 5 s; the limit itself is tested by the emulator-killed test (1 s).
-    fast_toml = tmp_path / "fast_stale5.toml"
-    fast_toml.write_text(FAST_TOML.replace("stale_pose_s = 1.0", "stale_pose_s = 5.0"))
-    assert hwc.load(fast_toml).stale_pose_s == 5.0
+    # pose thread). Its poses and pressure feedback come from its physics loop, which shares the 2 cores
+    # with the learner's compiles: a slow settle there silences both, where a real motion capture and
+    # valve box run on their own machines. This test is of kill-and-resume, so every time limit that
+    # loop's pace decides is generous here: the stale pose, the valves' feedback and the wait for a
+    # settled point. The limits themselves are tested above (the emulator-killed and valve-box-down tests).
+    fast_toml = tmp_path / "fast_patient.toml"
+    fast_toml.write_text(FAST_TOML.replace("stale_pose_s = 1.0", "stale_pose_s = 30.0")
+                         .replace("feedback_timeout_s = 3.0", "feedback_timeout_s = 30.0")
+                         .replace("max_wait_s = 3.0", "max_wait_s = 30.0"))
+    c = hwc.load(fast_toml)
+    assert (c.stale_pose_s, c.feedback_timeout_s, c.max_wait_s) == (30.0, 30.0, 30.0)
     dom = _domain()
     emu = subprocess.Popen([sys.executable, "-c", _EMU.format(toml=str(fast_toml), dom=dom, log=str(tmp_path / "e"))],
                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
