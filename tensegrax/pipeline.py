@@ -35,10 +35,10 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, evaluate, train, vae
-from .data import measure_resumable, read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
-from .protocols import TraceableRobot
 from .checks import check_number, is_int
+from .data import measure_resumable, read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
 from .presets import PRESETS, Preset, get_preset
+from .protocols import TraceableRobot
 
 __all__ = ["PRESETS", "Preset", "get_preset", "collect", "config_diff", "round_log", "run_active_learning"]
 
