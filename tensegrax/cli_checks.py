@@ -6,6 +6,8 @@ from __future__ import annotations
 import os
 import pathlib
 
+from .checks import is_number
+
 #: the widest layer ``tensegrax train --hidden`` takes (the paper's is 512; 1e8 exhausted a 24 GiB machine)
 MAX_WIDTH = 65_536
 
@@ -60,13 +62,11 @@ def hw_config(a):
 def train_args(a) -> tuple[int, ...]:
     """``tensegrax train``'s arguments: the encoder widths from --hidden; SystemExit naming every bad argument,
     before anything is read."""
-    import numpy as np
-
     bad = [f"--{k.replace('_', '-')} must be an integer >= 1, got {getattr(a, k)}"
            for k in ("epochs", "batch_size", "chunk_epochs") if getattr(a, k) < 1]
-    if not (np.isfinite(a.lr) and 0 < a.lr <= 1):
+    if not (is_number(a.lr, above=0) and a.lr <= 1):
         bad.append(f"--lr must be a finite number in (0, 1], got {a.lr}")
-    if not (np.isfinite(a.gamma) and a.gamma >= 0):
+    if not is_number(a.gamma, least=0):
         bad.append(f"--gamma must be a finite number >= 0, got {a.gamma}")
     try:
         hidden = tuple(int(h) for h in a.hidden.split(","))

@@ -12,6 +12,7 @@ import warnings
 import numpy as np
 
 from . import assets, cli_checks
+from .checks import check_number
 
 MODELS = ("active", "random", "all")  # ik.MODELS, without importing jax to build the parser
 
@@ -93,8 +94,10 @@ def reach_command(a) -> int:
         raise SystemExit(f"--closed-loop must be >= 0, got {a.closed_loop}")
     if a.project < 0:
         raise SystemExit(f"--project must be >= 0, got {a.project}")
-    if not (np.isfinite(a.tol_mm) and a.tol_mm > 0):
-        raise SystemExit(f"--tol-mm must be a finite number > 0, got {a.tol_mm}")
+    try:
+        check_number("--tol-mm", a.tol_mm, above=0)
+    except ValueError as e:
+        raise SystemExit(str(e))
     try:
         ik.load_model(a.model, a.which)
     except ValueError as e:

@@ -12,9 +12,9 @@ import numpy as np
 
 from . import evaluate, report, train
 from . import ik as iklib
+from .checks import check_int
 from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
 from .pipeline import collect, run_active_learning
-from .checks import check_int
 from .presets import Preset
 from .store import digest, load_model, load_reference, save_model, save_reference
 
