@@ -48,6 +48,8 @@ def _collect_args(a) -> None:
         bad.append(f"--threads must be >= 1, got {a.threads}")
     if a.seed < 0:
         bad.append(f"--seed must be >= 0, got {a.seed}")
+    if not a.out.endswith(".npz"):  # the dataset is a numpy .npz archive, and its name should say so
+        bad.append(f"--out must name an .npz file, got {a.out}")
     if bad:
         raise SystemExit("tensegrax collect: " + "; ".join(bad))
     cli_checks.writable_file(a.out, "tensegrax collect: --out")
@@ -298,7 +300,7 @@ def main(argv=None) -> int:
     c = sub.add_parser("collect", help="settle N random paper-range pressure vectors and save a dataset")
     c.add_argument("--n", type=int, default=200)
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--out", default="runs/collect.npz")
+    c.add_argument("--out", default="runs/collect.npz", help="the dataset (a new .npz file)")
     c.add_argument("--backend", default="auto", choices=["auto", "mjx", "mujoco"],
                    help="auto: MJX on an accelerator, C MuJoCo on CPU")
     c.add_argument("--threads", type=int, default=None)

@@ -128,7 +128,11 @@ def test_collect_refuses_bad_arguments_before_settling(tmp_path, args, msg):
 def test_collect_checks_its_output_path_first(tmp_path, dataset):
     (tmp_path / "afile").write_text("x")
     _refused(_cli("collect", "--n", "4", "--out", str(tmp_path / "afile" / "d.npz")), "cannot be written")
-    _refused(_cli("collect", "--n", "4", "--out", str(tmp_path)), "is a folder")
+    _refused(_cli("collect", "--n", "4", "--out", str(tmp_path / "d.txt")), "--out must name an .npz file, got")
+    _refused(_cli("collect", "--n", "4", "--out", str(tmp_path / "d")), "--out must name an .npz file, got")
+    assert [p.name for p in tmp_path.iterdir()] == ["afile"]  # nothing written
+    (tmp_path / "f.npz").mkdir()
+    _refused(_cli("collect", "--n", "4", "--out", str(tmp_path / "f.npz")), "is a folder")
     before = hashlib.sha256(dataset.read_bytes()).hexdigest()
     _refused(_cli("collect", "--n", "4", "--out", str(dataset)), "exists; choose another name")
     assert hashlib.sha256(dataset.read_bytes()).hexdigest() == before
