@@ -45,6 +45,13 @@ def members(run: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p.relative_to(run.parent) for p in keep)
 
 
+def _check_folder(folder: pathlib.Path, what: str) -> None:
+    """NotADirectoryError unless ``folder`` is a folder or can be made one (no file on its path)."""
+    top = next(p for p in (folder, *folder.parents) if p.exists())  # the nearest part that exists
+    if not top.is_dir():
+        raise NotADirectoryError(f"cannot write {what} under {folder}: {top} is not a folder")
+
+
 def pack(run, prefix, part_mib: float = 15.0) -> dict:
     """Pack ``run`` into ``<prefix>.tgz.NN`` parts and ``<prefix>.json``; returns the manifest."""
     run, prefix = pathlib.Path(run).absolute(), pathlib.Path(prefix).absolute()
@@ -52,6 +59,7 @@ def pack(run, prefix, part_mib: float = 15.0) -> dict:
         raise FileNotFoundError(f"no run folder {run}")
     if not part_mib > 0:
         raise ValueError(f"part_mib must be > 0, got {part_mib}")
+    _check_folder(prefix.parent, "the pack")  # before the packing, which takes a while
     with tempfile.TemporaryDirectory() as tmp:
         tgz = pathlib.Path(tmp) / "pack.tgz"
         with tarfile.open(tgz, "w:gz", compresslevel=6) as tar:
@@ -108,6 +116,7 @@ def unpack(manifest, into) -> pathlib.Path:
     dest = into / m["run"]
     if dest.exists() and any(dest.iterdir()):
         raise FileExistsError(f"{dest} exists and is not empty; unpack into a fresh folder")
+    _check_folder(into, "the run")
     into.mkdir(parents=True, exist_ok=True)
     with tarfile.open(fileobj=io.BytesIO(bytes(blob)), mode="r:gz") as tar:
         for t in tar.getmembers():  # plain files under the run's own folder, nothing else

@@ -206,6 +206,16 @@ def test_snapshot_unpack_refuses_what_is_not_a_manifest(tmp_path):
     assert not (tmp_path / "into").exists()
 
 
+def test_snapshot_pack_refuses_a_prefix_under_a_file(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "log.txt").write_text("x")
+    (tmp_path / "afile").write_text("x")
+    _refused(_cli("snapshot", "pack", str(tmp_path / "run"), str(tmp_path / "afile" / "sub" / "state")),
+             f"tensegrax snapshot: cannot write the pack under {tmp_path / 'afile' / 'sub'}: "
+             f"{tmp_path / 'afile'} is not a folder")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "run"]
+
+
 def test_emulate_refuses_a_bad_hardware_config_in_one_line(tmp_path):
     pytest.importorskip("cyclonedds", reason="hardware extra not installed")
     from tensegrax.hw import config as hwc

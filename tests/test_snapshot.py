@@ -80,6 +80,12 @@ def test_pack_rejects_bad_arguments(run, tmp_path):
         snap.pack(tmp_path / "nope", tmp_path / "state")
     with pytest.raises(ValueError, match="part_mib"):
         snap.pack(run, tmp_path / "state", part_mib=0)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(NotADirectoryError, match="is not a folder"):
+        snap.pack(run, tmp_path / "afile" / "state")
+    snap.pack(run, tmp_path / "state")
+    with pytest.raises(NotADirectoryError, match="is not a folder"):
+        snap.unpack(tmp_path / "state.json", tmp_path / "afile" / "into")
 
 
 def test_a_checkpoint_written_on_other_devices_restores_here(tmp_path):
