@@ -126,13 +126,13 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
     """A pure function ``train(params, opt_state, data, key) -> (params, opt_state, metrics)``.
 
     Runs ``epochs`` (default tc.epochs) epochs; metrics are per epoch: loss, recon, kl, task, u_mse
-    ([E]) and kl_units ([E, d]), each averaged over the epoch's valid rows. The normalisation in
+    ([E]) and kl_units ([E, d]), each averaged over the epoch's valid rows. A ``batch_size`` above the
+    dataset's capacity trains as one minibatch of all of its rows. The normalisation in
     ``params["norm"]`` is fixed (not trained). Not jitted here: wrap with ``jax.jit`` or trace it into a
     larger compiled step (active learning).
     """
     E = tc.epochs if epochs is None else int(epochs)
     opt = make_optimizer(tc)
-    bs = tc.batch_size
 
     def step(carry, xs):
         net, opt_state, key, data, norm = carry
@@ -156,6 +156,7 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
     def epoch(carry, key):
         net, opt_state, data, norm = carry
         N = data.capacity
+        bs = min(tc.batch_size, N)  # a batch larger than the dataset is one minibatch of all of it (static)
         nb = -(-N // bs)
         kp, ks = jax.random.split(key)
         order = jnp.argsort(jnp.where(data.mask, jax.random.uniform(kp, (N,)), jnp.inf))  # valid first

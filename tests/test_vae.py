@@ -84,6 +84,19 @@ def test_unrolled_minibatch_loop_trains_the_same(small_train):
     with pytest.raises(ValueError, match="unroll must be an integer >= 1, got 0"):
         train.TrainConfig(unroll=0)
 
+def test_a_batch_larger_than_the_dataset_is_one_minibatch_of_all_of_it():
+    """batch_size above the capacity trains as batch_size == capacity (no padding minibatch rows are
+    allocated: a batch of 10**8 would otherwise ask XLA for terabytes)."""
+    p, u, y = _params(n=30)
+    d = train.make_dataset(u, y, capacity=40)
+    o, k = train.init_opt_state(train.TrainConfig(), p), jax.random.PRNGKey(3)
+    runs = [jax.jit(train.make_train_fn(CFG, train.TrainConfig(epochs=2, batch_size=b)))(p, o, d, k)
+            for b in (40, 10 ** 8)]
+    for a, b in zip(jax.tree_util.tree_leaves(runs[0]), jax.tree_util.tree_leaves(runs[1])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.isfinite(np.asarray(runs[1][2]["loss"])))
+
+
 def test_flat_optimizer_trains_the_same(small_train):
     """Adam on one flat vector and per parameter array (the default): the same parameters and losses."""
     tc, fn = small_train
