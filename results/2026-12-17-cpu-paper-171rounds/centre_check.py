@@ -1,7 +1,7 @@
-"""Centre-error check of this run (session 25): retrain the active model on D_171, optionally plus the D_0 tips
+"""Centre-error check of this run (2026-12-18): retrain the active model on D_171, optionally plus the D_0 tips
 within RADIUS m of a centre target that the rounds replaced, with training seed SEED; evaluate IK at all 16
 targets as reproduce does. As run: from a git worktree of b669417 (this run's code and asset), against
-/tmp/rp171, the session-25 rerun of this run (PROVENANCE.md):
+/tmp/rp171, the 2026-12-18 rerun of this run (PROVENANCE.md):
 
     python centre_check.py RADIUS SEED      # RADIUS 0 adds nothing; runs: (0, 0), (0, 1), (0.05, 0)
 """

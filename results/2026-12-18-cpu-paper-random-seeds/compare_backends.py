@@ -1,4 +1,4 @@
-"""MJX vs C MuJoCo on D_0 (session 26): re-settle 512 random rows of the MJX-made D_0 with the C settle and
+"""MJX vs C MuJoCo on D_0 (2026-12-18): re-settle 512 random rows of the MJX-made D_0 with the C settle and
 compare the tips. As run: python compare_backends.py, with the D_0 at /tmp/initial_mjx.npz."""
 import json, time, numpy as np
 from tensegrax import robot

@@ -1,4 +1,4 @@
-"""The random model's training-seed spread on the paper preset (session 26): train it on D_0 with training
+"""The random model's training-seed spread on the paper preset (2026-12-18): train it on D_0 with training
 seeds 0..N-1 exactly as `tensegrax reproduce --model-seeds N` does (seed 0: PRNGKey(101); seed k: that key
 folded with k), and run feedforward IK at the 16 targets of the 171-round CPU report with the same z* draws
 (PRNGKey(11)) and the C MuJoCo settle. One JSON line per seed is appended to OUT as each one ends.
