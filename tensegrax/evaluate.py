@@ -216,13 +216,15 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
     eq = settler.settle(u.reshape(T * S, n))
     tip = np.where(np.asarray(eq.converged)[:, None], eq.tip, np.nan).reshape(T, S, 3)
     ok = np.all(np.isfinite(tip), axis=-1)
-    with np.errstate(invalid="ignore"):
-        mean_tip = np.nanmean(np.where(ok[..., None], tip, np.nan), axis=1)
+    n_ok = ok.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a target none of whose samples settled: NaN, no warning
+        mean_tip = np.where(ok[..., None], tip, 0.0).sum(1) / n_ok[:, None]
+        per_sample = 1e3 * np.linalg.norm(tip - targets[:, None], axis=-1)
+        sample_err = np.where(ok, per_sample, 0.0).sum(1) / n_ok
     err = 1e3 * (mean_tip - targets)
-    per_sample = 1e3 * np.linalg.norm(tip - targets[:, None], axis=-1)
     touch = (np.asarray(eq.clearance) < -PENETRATION_TOL).reshape(T, S) & ok
     return {"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
-            "sample_error_mm": np.nanmean(np.where(ok, per_sample, np.nan), axis=1),
+            "sample_error_mm": sample_err,
             "settled_fraction": ok.mean(axis=1), "interference_fraction": touch.sum(1) / np.maximum(ok.sum(1), 1),
             "u": u}
 

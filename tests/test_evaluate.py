@@ -140,6 +140,30 @@ def test_perfect_inverse_model_has_no_ik_error(small_ref, settler):
     np.testing.assert_allclose(res["error_mm"], 1e3 * np.linalg.norm(tip_mid - targets, axis=1), rtol=1e-6)
 
 
+def test_a_target_with_no_settled_sample_gives_nan_without_a_warning():
+    """feedforward_ik: a target none of whose decoded samples settled has NaN errors and settled fraction 0,
+    and numpy's "Mean of empty slice" does not reach the user's console; the other targets are unchanged."""
+    import warnings
+    from types import SimpleNamespace
+
+    class Stub:  # the tip is u's first three entries; rows whose first entry is 9 do not settle
+        def settle(self, u):
+            return SimpleNamespace(tip=u[:, :3], converged=u[:, 0] != 9, clearance=np.full(len(u), 1e-3))
+
+    targets = np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 1.0]])
+    u = np.zeros((2, 2, 40))
+    u[0, :, :3] = [[0.1, 0.2, 0.35], [0.1, 0.2, 0.45]]
+    u[1, :, 0] = 9
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = ev.feedforward_ik(lambda y, key: u, targets, Stub(), (np.zeros(40), np.full(40, 10.0)), key=None)
+    np.testing.assert_allclose(res["mean_tip"][0], [0.1, 0.2, 0.4])
+    np.testing.assert_allclose(res["error_mm"][0], 100.0)
+    np.testing.assert_allclose(res["sample_error_mm"][0], 100.0)
+    assert np.all(np.isnan(res["mean_tip"][1])) and np.isnan(res["error_mm"][1]) and np.isnan(res["sample_error_mm"][1])
+    np.testing.assert_array_equal(res["settled_fraction"], [1.0, 0.0])
+
+
 def test_strut_interference_without_converged_rows_has_no_statistics():
     """A sample where nothing converged reports n = 0 and NaN statistics, not a fraction of nothing."""
     from types import SimpleNamespace
