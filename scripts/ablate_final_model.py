@@ -4,7 +4,8 @@ other ways, side by side, on a finished reproduce folder (its D_0, D_T, replaced
 Variants (``--variants``, comma list): the data (``DT``: Algorithm 1's online set; ``all``: D_0 and every
 adopted point; ``D0``: the random data), then options joined by ``+``: ``wide`` (hidden widths doubled),
 ``long`` (twice the epochs), ``ynormD0`` (y normalised by D_0's tips, not the training set's), ``cap``
-(widths x4), ``g<gamma>`` (the KL weight of eq. 7, e.g. ``g0.9``; the preset's is 1). Each variant trains
+(widths x4), ``g<gamma>`` (the KL weight of eq. 7, e.g. ``g0.9``; the preset's is 1). ``all+ynormD0`` is the
+all-measured model ``tensegrax reproduce`` trains (``reproduction.Y_NORM``). Each variant trains
 ``--seeds`` models in one vmapped run with reproduce's keys and is evaluated like the report: error of the
 mean reached tip at the report's 16 targets (centre, periphery z) and by ring, z* from the encoder-mean
 normal, ``--samples`` a target, settled by ``--backend``, for the paper's decoding and projected onto the

@@ -157,8 +157,9 @@ def render(r: dict) -> str:
 
 def _all_note(r: dict) -> list[str]:
     miss = r.get("all_measured_missing", 0)
+    norm = ", its tips normalised by D0's mean and spread" if r.get("y_norm", {}).get("all") == "random" else ""
     return ["Algorithm 1 keeps the online training set at |D0| by replacing its lowest-F rows; the robot's data are "
-            "not thrown away, so the all-measured model trains on D0 and every adopted point (docs/learning.md, "
+            f"not thrown away, so the all-measured model trains on D0 and every adopted point{norm} (docs/learning.md, "
             "\"The final model\")." + (f" {miss} adopted points were replaced before this run kept replaced rows, and "
                                        "are not in it." if miss > 0 else ""), ""]
 

@@ -69,14 +69,21 @@ class _Eval:
     progress: bool = True
 
 
+#: models whose tips are normalised by another set's tips than their own: the all-measured model's by D_0's
+#: (the random data), which keeps the resolution near the axis where D_0 is dense (docs/learning.md, "The final model")
+Y_NORM = {"all": "random"}
+
+
 def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
     """The ``name`` models of training seeds 0..n-1, each read back from eval/ or trained from scratch: the
-    missing ones together, in one vmapped run (:func:`train.fit_seeds`)."""
+    missing ones together, in one vmapped run (:func:`train.fit_seeds`); y normalised as :data:`Y_NORM` says."""
     u, y = sets[name]
     cfg, tc = ev.preset.vae, ev.preset.train
     rng = jax.random.PRNGKey(ev.seed + 101)
     tags = [name if k == 0 else f"{name}_seed{k}" for k in range(n)]  # seed 0 keeps the key and folder it always had
-    keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc),
+    norm = {"y_norm": Y_NORM[name]} if name in Y_NORM else {}
+    y_norm = sets[Y_NORM[name]][1] if name in Y_NORM else None
+    keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), **norm,
                    epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {})) for k in range(n)]
     got = [load_model(ev.out / "eval" / f"{t}_model", key, cfg) for t, key in zip(tags, keys)]
     todo = [k for k in range(n) if got[k] is None]
@@ -96,7 +103,8 @@ def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
                 bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}")
 
             fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k)
-                                                               for k in todo], ev.preset.initial_epochs, on_chunk=tick)
+                                                               for k in todo], ev.preset.initial_epochs, y_norm=y_norm,
+                                    on_chunk=tick)
         for k, hit in zip(todo, fresh):
             save_model(ev.out / "eval" / f"{tags[k]}_model", keys[k], *hit)
             got[k] = hit
@@ -314,7 +322,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
     res = {"preset": preset.name, "seed": seed, "robot": run_robot, "eval_robot": robot_name, "command": command,
            "active_learning": al_sum,
-           "model_seeds": model_seeds, "all_measured_missing": missing, "strut_contact": bool(settler.contact),
+           "model_seeds": model_seeds, "all_measured_missing": missing, "y_norm": Y_NORM,
+           "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),
            "ring_targets": rings[1].tolist(), "ring_of_target": rings[2].tolist(), "models": {}, "cached": ev.cached}

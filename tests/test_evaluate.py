@@ -321,7 +321,14 @@ def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
     rep = np.load(out / "active" / "replaced.npz")
     assert len(rep["u"]) == rows[-1]["adopted"] and res["all_measured_missing"] == 0
     assert res["models"]["all"]["n_train"] == int(d0["settled"].sum()) + rows[-1]["adopted"] > 300
-    assert "the all-measured model trains on D0 and every adopted point" in (out / "report.md").read_text()
+    assert "the all-measured model trains on D0 and every adopted point, its tips normalised by D0's" in (
+        out / "report.md").read_text()
+    y0 = d0["y"][d0["settled"]]  # its y statistics are D_0's; the random and active models keep their own data's
+    for tag, y in (("all", y0), ("all_seed1", y0), ("random", y0), ("active", dt["y"])):
+        norm = _saved_params(out / "eval" / f"{tag}_model")["norm"]
+        np.testing.assert_allclose(norm["y_mean"], y.mean(0), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(norm["y_std"], y.std(0), rtol=1e-5)
+    assert res["y_norm"] == {"all": "random"}
     from tensegrax import ik
     _, _, u_all = ik.load_model(out, "all")  # `tensegrax ik --which all`: that model, its z* prior on all its data
     assert len(u_all) == res["models"]["all"]["n_train"]
