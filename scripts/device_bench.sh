@@ -7,7 +7,8 @@
 # train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
 # reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
-# ablate: the final model trained on other data or in other ways (scripts/ablate_final_model.py) on that folder.
+# ablate: the final model trained on other data or in other ways (scripts/ablate_final_model.py) on that folder;
+#   by default the final model (all+ynormD0) with gamma 0.8 and wider + longer, 3 seeds each (ABLATE_VARIANTS, ABLATE_SEEDS).
 # STIFFNESS (settle): comma list of closed_form (default) and mjx, the Jacobians MjxSettler takes.
 # CONTACT (settle): on,off (default): the committed asset (strut contact) and the contact-free model, one run.
 # STEP_RESIDUAL (settle): mjx,closed_form (default): steps on MJX's residual, or on the closed form with MJX's deciding at the end.
@@ -104,8 +105,8 @@ for job in ${JOBS:-train settle}; do
     alrun) mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx \
               --rounds-mode "${AL_MODE:-host}" --max-minutes "${AL_MINUTES:-6}" --out $REPRO/active 2>&1 | logged alrun | tail -n 20
            pack ;;
-    ablate) timeout -s ABRT ${ABLATE_TIMEOUT:-300} python3 scripts/ablate_final_model.py --run $REPRO --backend mjx \
-              --variants "${ABLATE_VARIANTS:-all+wide,all+long,all+ynormD0,DT+ynormD0}" --seeds ${ABLATE_SEEDS:-2} \
+    ablate) timeout -s ABRT ${ABLATE_TIMEOUT:-540} python3 scripts/ablate_final_model.py --run $REPRO --backend mjx \
+              --variants "${ABLATE_VARIANTS:-all+ynormD0+g0.8,all+ynormD0+wide+long}" --seeds ${ABLATE_SEEDS:-3} \
               --out "$OUT/ablate_final_model.json" 2>&1 | logged ablate | tail -n 12 ;;
     reproduce) mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx \
               --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 | logged reproduce | tail -n 40
