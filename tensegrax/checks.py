@@ -1,9 +1,12 @@
-"""Checks of the counts and numbers a caller gives: one wording everywhere, bools refused as numbers.
+"""Checks of the counts and numbers a caller gives: one wording everywhere, bools refused as numbers; and the
+nearest existing part of a path, which the output-path checks look at.
 
 The bottom of the import order (numpy only), so that the settles, the presets, the learner, IK and the hardware
 config all call the same checks.
 """
 from __future__ import annotations
+
+import pathlib
 
 import numpy as np
 
@@ -35,3 +38,10 @@ def check_number(name: str, v, least: float | None = None, above: float | None =
     if not is_number(v, least, above):
         bound = "".join(f" {op} {b:g}" for op, b in ((">=", least), (">", above)) if b is not None)
         raise ValueError(f"{name} must be a finite number{bound}, got {v!r}")
+
+
+def nearest_existing(path) -> pathlib.Path:
+    """The nearest part of ``path`` that exists: the path itself, else its closest existing parent (a folder
+    to be made under a file cannot be made)."""
+    path = pathlib.Path(path)
+    return next(p for p in (path, *path.parents) if p.exists())

@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import pathlib
 
-from .checks import is_number
+from .checks import is_number, nearest_existing
 
 #: the widest layer ``tensegrax train --hidden`` takes (the paper's is 512; 1e8 exhausted a 24 GiB machine)
 MAX_WIDTH = 65_536
@@ -36,7 +36,7 @@ def writable_folder(out: str, what: str) -> None:
     path = pathlib.Path(out)
     if path.exists() and not path.is_dir():
         raise SystemExit(f"{what} {out} is a file; name a folder")
-    top = next(p for p in (path, *path.parents) if p.exists())  # the nearest part of the path that exists
+    top = nearest_existing(path)
     if not top.is_dir():
         raise SystemExit(f"{what} {out} cannot be made: {top} is a file")
     if not os.access(top, os.W_OK | os.X_OK):

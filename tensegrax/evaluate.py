@@ -225,7 +225,7 @@ def feedforward_ik(inverse_fn, targets, settler, bounds, key) -> dict:
     touch = (np.asarray(eq.clearance) < -PENETRATION_TOL).reshape(T, S) & ok
     return {"targets": targets, "mean_tip": mean_tip, "error_xyz_mm": err, "error_mm": np.linalg.norm(err, axis=1),
             "sample_error_mm": sample_err,
-            "settled_fraction": ok.mean(axis=1), "interference_fraction": touch.sum(1) / np.maximum(ok.sum(1), 1),
+            "settled_fraction": ok.mean(axis=1), "interference_fraction": touch.sum(1) / np.maximum(n_ok, 1),
             "u": u}
 
 

@@ -81,8 +81,8 @@ def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
     cfg, tc = ev.preset.vae, ev.preset.train
     rng = jax.random.PRNGKey(ev.seed + 101)
     tags = [name if k == 0 else f"{name}_seed{k}" for k in range(n)]  # seed 0 keeps the key and folder it always had
-    norm = {"y_norm": Y_NORM[name]} if name in Y_NORM else {}
-    y_norm = sets[Y_NORM[name]][1] if name in Y_NORM else None
+    other = Y_NORM.get(name)  # the set whose tips normalise this model's (None: its own)
+    norm = {"y_norm": other} if other else {}
     keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), **norm,
                    epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {})) for k in range(n)]
     got = [load_model(ev.out / "eval" / f"{t}_model", key, cfg) for t, key in zip(tags, keys)]
@@ -103,7 +103,8 @@ def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
                 bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}")
 
             fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k)
-                                                               for k in todo], ev.preset.initial_epochs, y_norm=y_norm,
+                                                               for k in todo], ev.preset.initial_epochs,
+                                    y_norm=None if other is None else sets[other][1],
                                     on_chunk=tick)
         for k, hit in zip(todo, fresh):
             save_model(ev.out / "eval" / f"{tags[k]}_model", keys[k], *hit)

@@ -26,6 +26,8 @@ import sys
 import tarfile
 import tempfile
 
+from .checks import nearest_existing
+
 
 def _is_step(p: pathlib.Path) -> bool:
     """A complete orbax step: an integer-named folder that orbax has finalised."""
@@ -47,7 +49,7 @@ def members(run: pathlib.Path) -> list[pathlib.Path]:
 
 def _check_folder(folder: pathlib.Path, what: str) -> None:
     """NotADirectoryError unless ``folder`` is a folder or can be made one (no file on its path)."""
-    top = next(p for p in (folder, *folder.parents) if p.exists())  # the nearest part that exists
+    top = nearest_existing(folder)
     if not top.is_dir():
         raise NotADirectoryError(f"cannot write {what} under {folder}: {top} is not a folder")
 

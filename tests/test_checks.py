@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from tensegrax import checks
 from tensegrax.checks import check_int, check_number, is_int, is_number
 
 
@@ -33,3 +34,10 @@ def test_the_raising_checks_name_the_value_and_the_bound():
         check_number("tol", float("nan"), above=0)
     with pytest.raises(ValueError, match=r"^gap must be a finite number >= 0.5 > 1, got 0.7$"):
         check_number("gap", 0.7, least=0.5, above=1)
+
+
+def test_nearest_existing_is_the_closest_part_of_a_path_that_exists(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    assert checks.nearest_existing(tmp_path) == tmp_path
+    assert checks.nearest_existing(tmp_path / "a" / "b") == tmp_path
+    assert checks.nearest_existing(tmp_path / "afile" / "c") == tmp_path / "afile"
