@@ -357,6 +357,9 @@ def main(argv=None) -> int:
         if isinstance(e.code, str) and not e.code.startswith("tensegrax"):
             raise SystemExit(f"tensegrax {a.cmd}: {e.code}") from None
         raise
+    except OSError as e:  # the machine's refusal (no such folder, disk full, permission): one line, no traceback
+        where = f"{e.strerror}: {e.filename}" if e.strerror and e.filename else str(e)
+        raise SystemExit(f"tensegrax {a.cmd}: {where}{_where(a)}") from None
     except KeyboardInterrupt:  # one line, not a traceback: what was kept and how to go on
         print(f"\ntensegrax {a.cmd}: interrupted{_where(a)}; rerun the same command to resume", file=sys.stderr)
         return 130

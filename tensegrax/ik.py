@@ -240,8 +240,12 @@ def load_model(run, which: str = "active"):
     al = run / "active" if (run / "active" / "run.json").exists() else run
     if not (al / "run.json").exists():
         raise ValueError(f"{run} is not an active-learn or reproduce folder (no run.json)")
-    meta = json.loads((al / "run.json").read_text())
-    cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["preset"]["vae"].items()})
+    try:  # a damaged or foreign run.json: one line naming it, not a KeyError
+        meta = json.loads((al / "run.json").read_text())
+        cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["preset"]["vae"].items()})
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{al / 'run.json'} holds no readable model configuration "
+                         f"({type(e).__name__}: {e})") from None
     ev = run / "eval" / f"{which}_model"
     if al != run and train.latest_step(ev) is not None:
         if which == "all":

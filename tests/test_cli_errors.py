@@ -194,6 +194,30 @@ def test_run_commands_refuse_an_output_folder_they_cannot_make(tmp_path, dataset
     assert f.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
+def test_ik_refuses_a_damaged_or_foreign_run_json_in_one_line(tmp_path):
+    """A run.json that is not JSON, or JSON without the preset's network: one line naming the file, unchanged."""
+    for name, text in (("broken", "{bad"), ("foreign", '{"preset": "small"}'), ("list", "[1, 2]")):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "run.json").write_text(text)
+        _refused(_cli("ik", "--model", str(run), "--target", "0", "0", "1.2"),
+                 f"tensegrax ik: {run / 'run.json'} holds no readable model configuration")
+        assert sorted(p.name for p in run.iterdir()) == ["run.json"] and (run / "run.json").read_text() == text
+
+
+def test_an_os_error_inside_a_command_is_one_line(monkeypatch, tmp_path, capsys):
+    """What the machine refuses mid-command (no space, a folder it cannot make) ends in one line naming the path."""
+    from tensegrax import cli
+
+    def full_disk(a):
+        raise OSError(28, "No space left on device", str(tmp_path / "out" / "ckpt"))
+
+    monkeypatch.setattr(cli, "_train", full_disk)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["train", "--data", "d.npz", "--out", str(tmp_path / "out")])
+    assert e.value.code == f"tensegrax train: No space left on device: {tmp_path / 'out' / 'ckpt'}"
+
+
 def test_snapshot_unpack_refuses_what_is_not_a_manifest(tmp_path):
     for name, text in (("empty.json", "{}"), ("list.json", "[1, 2]"), ("text.json", "not json"),
                        ("parts.json", '{"run": "r", "parts": [{"name": "p"}]}')):
