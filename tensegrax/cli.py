@@ -15,6 +15,7 @@ import numpy as np
 
 from . import assets, cli_checks, cli_ik, snapshot
 from .checks import MAX_POINTS
+from .data import RunFolderError
 from .cli_ik import CONTACT_HELP
 
 
@@ -257,9 +258,7 @@ def _active_learn(a) -> int:
         summary = pipeline.run_active_learning(a.out, preset, rob, seed=a.seed, robot_name=name,
                                                traced=_traced(a), progress=not a.quiet,
                                                time_budget_s=_budget(a))
-    except ValueError as e:
-        if "another configuration" not in str(e):
-            raise
+    except RunFolderError as e:  # another run's folder, or a damaged run.json
         raise SystemExit(f"tensegrax active-learn: {e}")
     except stops as e:
         raise SystemExit(f"tensegrax active-learn: {e}{_where(a)}; every point measured is kept in "
@@ -285,9 +284,7 @@ def _reproduce(a) -> int:
         res = reproduction.reproduce(a.out, preset, rob, seed=a.seed, robot_name=name, progress=not a.quiet,
                                      time_budget_s=_budget(a), traced=_traced(a), command=a.command,
                                      model_seeds=a.model_seeds, eval_robot=ev_rob, eval_robot_name=ev_name)
-    except ValueError as e:
-        if "another configuration" not in str(e):
-            raise
+    except RunFolderError as e:  # another run's folder, or a damaged run.json
         raise SystemExit(f"tensegrax reproduce: {e}")
     print((pathlib.Path(a.out) / "report.md").read_text())
     print(json.dumps({"out": a.out, "seconds": res["seconds"]}))

@@ -60,6 +60,23 @@ def save_json_atomic(path: str | os.PathLike, obj, indent: int | None = None) ->
     return save_text_atomic(path, json.dumps(obj, indent=indent))
 
 
+class RunFolderError(ValueError):
+    """A run folder this command cannot take: it holds another configuration's run, or a damaged record."""
+
+
+def read_run_json(path: str | os.PathLike) -> dict:
+    """A run's ``run.json`` (its configuration, ``preset`` with the network's ``vae`` among it); RunFolderError
+    naming the file if it is not JSON or not such a record."""
+    path = pathlib.Path(path)
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise RunFolderError(f"{path} holds no readable run configuration (not JSON: {e})") from None
+    if not (isinstance(meta, dict) and isinstance(meta.get("preset"), dict) and isinstance(meta["preset"].get("vae"), dict)):
+        raise RunFolderError(f"{path} holds no readable run configuration (no preset with its network, 'vae')")
+    return meta
+
+
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """The rows of a JSON-lines log (none if it is missing), up to its last newline: each row is written
     with its newline, so text after the last one is a write cut short by a kill, and is left out (as

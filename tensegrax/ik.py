@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .checks import check_int, check_number
-from .data import measured
+from .data import measured, read_run_json
 from .sim.common import TOP_NODES
 from .sim.implicit import ImplicitEquilibrium
 
@@ -229,7 +229,6 @@ def load_model(run, which: str = "active"):
     in ``eval/``, "random": the one trained on D_0, "all": the one trained on every point measured) or a ``tensegrax active-learn`` folder (its newest
     online model and training set; ``which`` must be "active"). Raises ValueError naming what is missing.
     """
-    import json
     import pathlib
 
     from . import train, vae
@@ -240,12 +239,11 @@ def load_model(run, which: str = "active"):
     al = run / "active" if (run / "active" / "run.json").exists() else run
     if not (al / "run.json").exists():
         raise ValueError(f"{run} is not an active-learn or reproduce folder (no run.json)")
-    try:  # a damaged or foreign run.json: one line naming it, not a KeyError
-        meta = json.loads((al / "run.json").read_text())
+    meta = read_run_json(al / "run.json")
+    try:  # a network the VAE does not take: one line naming the file, not a TypeError
         cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["preset"]["vae"].items()})
-    except (ValueError, KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"{al / 'run.json'} holds no readable model configuration "
-                         f"({type(e).__name__}: {e})") from None
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{al / 'run.json'} holds no readable run configuration ({e})") from None
     ev = run / "eval" / f"{which}_model"
     if al != run and train.latest_step(ev) is not None:
         if which == "all":

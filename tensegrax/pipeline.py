@@ -36,7 +36,7 @@ import numpy as np
 from . import acquisition as acq
 from . import active, evaluate, train, vae
 from .checks import check_number, is_int
-from .data import measure_resumable, read_jsonl, save_json_atomic, save_npz_atomic, save_text_atomic
+from .data import RunFolderError, measure_resumable, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
 from .presets import PRESETS, Preset, get_preset
 from .protocols import TraceableRobot
 
@@ -155,13 +155,13 @@ def _check_config(out: pathlib.Path, meta: dict, ck: pathlib.Path, step: int | N
     Checked before anything is measured: run.json (written at a run's start, so a D_0 cut short is never
     finished by another robot), else the newest checkpoint's configuration (older runs)."""
     run_json = out / "run.json"
-    old = (json.loads(run_json.read_text()) if run_json.exists()
+    old = (read_run_json(run_json) if run_json.exists()
            else train.restore_newest(ck, lambda s: train.restore_meta(ck, s)[1])[1] if step is not None else None)
     now = json.loads(json.dumps(meta))
     if old is not None and "preset" in old:  # runs recorded the evaluation's fields too: not part of the run
         old = {**old, "preset": {k: v for k, v in old["preset"].items() if k not in Preset.EVALUATION_FIELDS}}
     if old is not None and old != now:
-        raise ValueError(f"{out} holds a run with another configuration ({config_diff(old, now)});"
+        raise RunFolderError(f"{out} holds a run with another configuration ({config_diff(old, now)});"
                          " rerun with its settings to resume, or use a fresh --out")
     if not run_json.exists():
         save_json_atomic(run_json, meta, indent=1)

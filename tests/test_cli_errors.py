@@ -201,11 +201,19 @@ def test_ik_refuses_a_damaged_or_foreign_run_json_in_one_line(tmp_path):
         run.mkdir()
         (run / "run.json").write_text(text)
         _refused(_cli("ik", "--model", str(run), "--target", "0", "0", "1.2"),
-                 f"tensegrax ik: {run / 'run.json'} holds no readable model configuration")
+                 f"tensegrax ik: {run / 'run.json'} holds no readable run configuration")
         assert sorted(p.name for p in run.iterdir()) == ["run.json"] and (run / "run.json").read_text() == text
 
 
-def test_an_os_error_inside_a_command_is_one_line(monkeypatch, tmp_path, capsys):
+def test_active_learn_refuses_a_damaged_run_json_in_one_line(tmp_path):
+    """A folder whose run.json is not JSON: refused before D_0, the file left as it was."""
+    (tmp_path / "run.json").write_text("{bad")
+    _refused(_cli("active-learn", "--preset", "small", "--out", str(tmp_path)),
+             f"tensegrax active-learn: {tmp_path / 'run.json'} holds no readable run configuration (not JSON")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"] and (tmp_path / "run.json").read_text() == "{bad"
+
+
+def test_an_os_error_inside_a_command_is_one_line(monkeypatch, tmp_path):
     """What the machine refuses mid-command (no space, a folder it cannot make) ends in one line naming the path."""
     from tensegrax import cli
 
