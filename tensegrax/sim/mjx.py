@@ -189,7 +189,6 @@ class MjxSettler(MjxPhysics):
         ``check`` [B] (converged, frozen samples whose stability is not known yet) take Jacobian slots
         too: their tangent stiffness at q is tested for positive definiteness (``stable``, ``chk``).
         Returns (new state, whether any sample asked for a Jacobian)."""
-        B = u.shape[0]
         newton = self.jacobian_mode == "newton"
         need = (s["stale"] & active) | check
         no = jnp.zeros_like(need)
@@ -201,19 +200,7 @@ class MjxSettler(MjxPhysics):
             return self._inv(after(J, pd) if self.linalg == "lapack" else J), pd
 
         def relinearise():
-            if n_slots >= B:
-                J = self._jac_batched(s["q"], u)
-                inv, pd = factor(J, check)
-                return jnp.where(need[:, None, None], inv, s["Kinv"]), need, pd
-            # first come, first served (longest wait first, then largest residual), so none starves;
-            # slots beyond the needy are not written
-            prio = s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"])
-            _, idx = jax.lax.top_k(jnp.where(need, prio, -1.0), n_slots)
-            J = self._jac_batched(s["q"][idx], u[idx])
-            take = need[idx]
-            inv, pd = factor(J, take & check[idx])
-            Kinv = s["Kinv"].at[idx].set(jnp.where(take[:, None, None], inv, s["Kinv"][idx]))
-            return Kinv, no.at[idx].set(take), no.at[idx].set(pd & take)
+            return self._relinearise(s, u, need, check, n_slots, factor)
 
         Kinv, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], no, no))
         checked = served & check
@@ -240,6 +227,35 @@ class MjxSettler(MjxPhysics):
                     it=s["it"] + active.astype(jnp.int32),
                     wait=jnp.where(waiting, s["wait"] + 1, 0),
                     chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"])), jnp.any(need)
+
+    def _relinearise(self, s, u, need, check, n_slots: int, factor):
+        """Fresh stiffness inverses for the samples that ask (``need`` [B]): at most ``n_slots`` of them, first
+        come, first served (longest wait first, then largest residual), so none starves. Their Jacobians go
+        in equal chunks of at most ``jac_chunk`` samples, and only as many chunks as there are samples that
+        ask: an iteration where few samples need one (the tail of a batch, a settled pool) pays for a chunk,
+        not for the batch. Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
+        B = u.shape[0]
+        k = -(-n_slots // self.jac_chunk)
+        c = -(-n_slots // k)  # k chunks of c >= n_slots rows; rows past B are padding, never served
+        prio = jnp.where(need, s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"]), -1.0)
+        prio = jnp.concatenate([prio, jnp.full(k * c - B, -2.0, prio.dtype)]) if k * c > B else prio
+        order = jax.lax.top_k(prio, k * c)[1]  # the askers first
+        n_serve = jnp.minimum(jnp.sum(need), n_slots)
+        no = jnp.zeros(B, bool)
+
+        def chunk(carry):
+            i, Kinv, served, pd = carry
+            idx = jax.lax.dynamic_slice(order, (i * c,), (c,))
+            take = i * c + jnp.arange(c) < n_serve
+            at = jnp.minimum(idx, B - 1)
+            inv, ok = factor(jax.vmap(self.jacobian)(s["q"][at], u[at]), take & check[at])
+            w = jnp.where(take, idx, B)  # rows not served are dropped from the scatters
+            return (i + 1, Kinv.at[w].set(inv, mode="drop"), served.at[w].set(True, mode="drop"),
+                    pd.at[w].set(ok, mode="drop"))
+
+        _, Kinv, served, pd = jax.lax.while_loop(lambda cr: cr[0] * c < n_serve, chunk,
+                                                 (jnp.int32(0), s["Kinv"], no, no))
+        return Kinv, served, pd
 
     def _result(self, q, rmax, it, stable):
         """Equilibrium of final states q [B, nq]; stable [B]: the loop's stability verdict at q."""
