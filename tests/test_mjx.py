@@ -145,6 +145,44 @@ def test_chunked_jacobians_equal_one_vmap_and_trace_once(mjx_settler, monkeypatc
     np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-5 * np.abs(whole).max())
 
 
+@pytest.mark.slow  # ~25 s on 2 cores: two compiles of a chunk's Jacobians
+def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(mjx_settler, monkeypatch):
+    """7 samples of which 4 ask, jac_chunk 3: two chunks run (not the batch's three), each asker gets the
+    inverse of its own Jacobian and the others keep theirs; with 2 slots the two longest waiting are
+    served in one chunk; with no asker no chunk runs."""
+    s, B, nk = mjx_settler, 7, mjx_settler.layout.nk
+    q, u = _perturbed(s, B=B, seed=22)
+    monkeypatch.setattr(s, "jac_chunk", 3)
+    need = jnp.asarray([1, 0, 1, 1, 0, 0, 1], bool)
+    st = dict(q=q, rmax=jnp.full(B, 0.5), wait=jnp.asarray([0, 0, 5, 1, 0, 0, 3], jnp.int32),
+              Kinv=jnp.zeros((B, nk, nk), jnp.float32))
+    rows = []  # rows served by each chunk that ran
+
+    def factor(J, mask):
+        jax.debug.callback(lambda m: rows.append(int(m.sum())), mask)
+        return jnp.linalg.inv(J), mask
+
+    def run(n_slots, need):
+        rows.clear()
+        f = jax.jit(lambda st, u, need: s._relinearise(st, u, need, jnp.ones(B, bool), n_slots, factor))
+        Kinv, served, pd = (np.asarray(a) for a in f(st, u, need))
+        jax.effects_barrier()
+        return Kinv, served, pd, list(rows)
+
+    Kinv, served, pd, ran = run(B, need)
+    assert ran == [3, 1] and np.array_equal(served, np.asarray(need)) and np.array_equal(pd, served)
+    want = np.linalg.inv(np.asarray(jax.jit(jax.vmap(s.jacobian))(q, u), float))
+    for i in range(B):
+        if served[i]:
+            np.testing.assert_allclose(Kinv[i], want[i], rtol=1e-3, atol=1e-3 * np.abs(want[i]).max())
+        else:
+            assert not Kinv[i].any()
+    _, served, _, ran = run(2, need)
+    assert ran == [2] and np.flatnonzero(served).tolist() == [2, 6]  # waits 5 and 3
+    _, served, _, ran = run(B, jnp.zeros(B, bool))
+    assert ran == [] and not served.any()
+
+
 @pytest.mark.slow
 def test_closed_form_stiffness_settles_the_same_equilibria(agree_inputs, mjx_batch, settler):
     """stiffness="closed_form": the residuals (and so every verdict) stay MJX's, only the Jacobians

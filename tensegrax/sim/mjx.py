@@ -19,11 +19,11 @@ needs ~10.
   shapes the steps and decides stability. The first Jacobian of every sample is affine in the pressures
   at the reference pose, ``K0 + sum_c u_c K_c``, precomputed once, and so is the residual there
   (``r0 + sum_c u_c R_c``, u clamped to the control range as MuJoCo clamps ctrl); afterwards a chord
-  scheme re-linearises only when a step fails or converges slowly. The re-linearisation decision is made
-  for the whole local batch (``lax.cond`` on a scalar), so its cost is paid only on iterations that need
-  it; in a large batch some sample needs one on nearly every iteration, so a fixed number of Jacobian
-  slots (``relin_frac`` of the batch) serves the longest-waiting samples and the rest keep stepping with
-  their old stiffness until a slot is free.
+  scheme re-linearises only when a step fails or converges slowly. Only the samples that ask get a
+  Jacobian: they are gathered (longest wait first) and evaluated in chunks of ``jac_chunk``, as many
+  chunks as there are askers (a ``lax.while_loop``), so an iteration where one straggler asks pays for one
+  chunk, not for the batch. ``relin_frac`` < 1 caps the askers served per iteration (Jacobian slots); the
+  rest keep stepping with their old stiffness until a slot is free.
 * Starts: the reference pose, or per sample a given pose (``settle(qpos0=...)``, a warm start from a nearby
   equilibrium, :mod:`tensegrax.sim.warm`), which begins with MJX's residual there and a Jacobian slot.
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the

@@ -47,8 +47,8 @@ class MjxOptions:
       through MJX 1,024 (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples
       at once asked for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
     relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
-      that needs a re-linearisation gets one (the Jacobian is evaluated for the whole batch on such
-      iterations). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
+      that needs a re-linearisation gets one (the Jacobians of the askers only, in chunks of
+      ``jac_chunk``). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
       per iteration (longest wait first, then largest residual); the others take chord steps with
       their old stiffness and wait their turn. A sample's iterates then depend on its batch-mates
       (the queue): other batchings give the same equilibria within the tolerance, not the same bits.
