@@ -145,10 +145,11 @@ def test_chunked_jacobians_equal_one_vmap_and_trace_once(mjx_settler, monkeypatc
     np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-5 * np.abs(whole).max())
 
 
-@pytest.mark.slow  # ~25 s on 2 cores: two compiles of a chunk's Jacobians
+@pytest.mark.slow  # ~60 s on 2 cores: three compiles of a chunk's Jacobians
 def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(mjx_settler, monkeypatch):
-    """7 samples of which 4 ask, jac_chunk 3: two chunks run (not the batch's three), each asker gets the
-    inverse of its own Jacobian and the others keep theirs; with 2 slots the two longest waiting are
+    """7 samples of which 4 ask, jac_chunk 3: two chunks run (not the batch's three), each asker gets its
+    own Jacobian (the factor here returns it as is: the stiffness' inverse is too ill-conditioned to compare
+    in float32) and the others keep theirs; with 2 slots the two longest waiting are
     served in one chunk; with no asker no chunk runs."""
     s, B, nk = mjx_settler, 7, mjx_settler.layout.nk
     q, u = _perturbed(s, B=B, seed=22)
@@ -160,7 +161,7 @@ def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(
 
     def factor(J, mask):
         jax.debug.callback(lambda m: rows.append(int(m.sum())), mask)
-        return jnp.linalg.inv(J), mask
+        return J, mask
 
     def run(n_slots, need):
         rows.clear()
@@ -171,10 +172,10 @@ def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(
 
     Kinv, served, pd, ran = run(B, need)
     assert ran == [3, 1] and np.array_equal(served, np.asarray(need)) and np.array_equal(pd, served)
-    want = np.linalg.inv(np.asarray(jax.jit(jax.vmap(s.jacobian))(q, u), float))
+    want = np.asarray(jax.jit(jax.vmap(s.jacobian))(q, u))
     for i in range(B):
         if served[i]:
-            np.testing.assert_allclose(Kinv[i], want[i], rtol=1e-3, atol=1e-3 * np.abs(want[i]).max())
+            np.testing.assert_allclose(Kinv[i], want[i], rtol=0, atol=1e-5 * np.abs(want[i]).max())
         else:
             assert not Kinv[i].any()
     _, served, _, ran = run(2, need)
