@@ -43,8 +43,6 @@ needs ~10.
 """
 from __future__ import annotations
 
-from __future__ import annotations
-
 import dataclasses
 
 import jax
@@ -229,11 +227,9 @@ class MjxSettler(MjxPhysics):
                     chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"])), jnp.any(need)
 
     def _relinearise(self, s, u, need, check, n_slots: int, factor):
-        """Fresh stiffness inverses for the samples that ask (``need`` [B]): at most ``n_slots`` of them, first
-        come, first served (longest wait first, then largest residual), so none starves. Their Jacobians go
-        in equal chunks of at most ``jac_chunk`` samples, and only as many chunks as there are samples that
-        ask: an iteration where few samples need one (the tail of a batch, a settled pool) pays for a chunk,
-        not for the batch. Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
+        """Fresh stiffness inverses for at most ``n_slots`` of the samples that ask (``need`` [B]), longest wait
+        first, then largest residual; their Jacobians in equal chunks of <= ``jac_chunk``, only as many chunks
+        as there are askers. Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
         B = u.shape[0]
         k = -(-n_slots // self.jac_chunk)
         c = -(-n_slots // k)  # k chunks of c >= n_slots rows; rows past B are padding, never served
