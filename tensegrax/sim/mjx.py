@@ -131,11 +131,15 @@ class MjxSettler(MjxPhysics):
         B = q.shape[0]
         if B <= self.jac_chunk:
             return f(q, u)
-        k = -(-B // self.jac_chunk)
-        c = -(-B // k)
+        k, c = self._chunks(B)
         pad = lambda a: jnp.concatenate([a, a[:k * c - B]]).reshape((k, c) + a.shape[1:])
         J = jax.lax.map(lambda a: f(*a), (pad(q), pad(u)))
         return J.reshape((k * c,) + J.shape[2:])[:B]
+
+    def _chunks(self, n: int) -> tuple[int, int]:
+        """(k, c): n rows as k = ceil(n / jac_chunk) equal chunks of c = ceil(n / k) rows (k * c - n < k)."""
+        k = -(-n // self.jac_chunk)
+        return k, -(-n // k)
 
     def _inv(self, A: jax.Array) -> jax.Array:
         """Batched inverse [B, n, n]."""
@@ -231,8 +235,7 @@ class MjxSettler(MjxPhysics):
         first, then largest residual; their Jacobians in equal chunks of <= ``jac_chunk``, only as many chunks
         as there are askers. Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
         B = u.shape[0]
-        k = -(-n_slots // self.jac_chunk)
-        c = -(-n_slots // k)  # k chunks of c >= n_slots rows; rows past B are padding, never served
+        k, c = self._chunks(n_slots)  # k * c >= n_slots rows; rows past B are padding, never served
         prio = jnp.where(need, s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"]), -1.0)
         prio = jnp.concatenate([prio, jnp.full(k * c - B, -2.0, prio.dtype)]) if k * c > B else prio
         order = jax.lax.top_k(prio, k * c)[1]  # the askers first
