@@ -32,6 +32,10 @@ def main():
     ap.add_argument("--mode", default="chord", choices=("chord", "newton"))
     ap.add_argument("--jac-chunk", default="0",
                     help="comma list: samples per chunk of Jacobians (MjxSettler.jac_chunk; 0: its default)")
+    ap.add_argument("--res-chunk", default="0", help="comma list: samples per chunk of residuals "
+                    "(MjxSettler.res_chunk; 0: its default; at least the batch: every sample's residual each iteration)")
+    ap.add_argument("--max-halvings", default="default", help="comma list: MjxSettler.max_halvings "
+                    "(default: its own; none: a sample never stops before max_iter)")
     ap.add_argument("--relin-frac", default="0.375,1.0",
                     help="comma list: Jacobian slots per iteration as a fraction of the batch (MjxSettler.relin_frac)")
     ap.add_argument("--pools", default="0",
@@ -84,10 +88,12 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     """The C MuJoCo row, the agreement check and the MJX grid of one model (rows tagged with its name)."""
     settlers = {}
 
-    def settler(st, frac, pool=0, br=False, jc=0):  # one per configuration, shared by the agreement check and the grid
-        key = (st, frac, pool, br, jc)
+    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default"):  # one per configuration, shared by the agreement check and the grid
+        key = (st, frac, pool, br, jc, rc, mh)
         if key not in settlers:
-            settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=jc or None, relin_frac=frac,
+            kw = {} if mh == "default" else {"max_halvings": None if mh == "none" else int(mh)}
+            settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=jc or None, res_chunk=rc or None, **kw,
+                                       relin_frac=frac,
                                        pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1])
         return settlers[key]
 
@@ -124,13 +130,18 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     pools = [int(p) for p in a.pools.split(",")]
     broydens = [bool(int(x)) for x in a.broyden.split(",")]
     chunks = [int(x) for x in a.jac_chunk.split(",")]
-    grid = [(st, f, p, br, jc, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
-            for jc in chunks for b in a.batches.split(",")]
-    for st, frac, pool, br, jc, B in grid:
-        mj = settler(st, frac, pool, br, jc)
+    rchunks = [int(x) for x in a.res_chunk.split(",")]
+    halvings = a.max_halvings.split(",")
+    grid = [(st, f, p, br, jc, rc, mh, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
+            for jc in chunks for rc in rchunks for mh in halvings for b in a.batches.split(",")]
+    for st, frac, pool, br, jc, rc, mh, B in grid:
+        mj = settler(st, frac, pool, br, jc, rc, mh)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
-        name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "") + (f", jac chunk {mj.jac_chunk}" if len(chunks) > 1 else "")
+        name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "")
+                + (f", jac chunk {mj.jac_chunk}" if len(chunks) > 1 else "")
+                + (f", res chunk {mj.res_chunk}" if len(rchunks) > 1 else "")
+                + (f", halvings {mj.max_halvings}" if len(halvings) > 1 else "")
                 + (", closed-form K" if st[0] == "closed_form" else "")
                 + (", closed-form steps)" if st[1] == "closed_form" else ")"))
         try:
@@ -146,7 +157,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
             print(rows[-1], flush=True)
             dump()
             continue
-        rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br, "jac_chunk": mj.jac_chunk, "stiffness": st[0],
+        rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br,
+                     "jac_chunk": mj.jac_chunk, "res_chunk": mj.res_chunk, "max_halvings": mj.max_halvings, "stiffness": st[0],
                      "step_residual": st[1],
                      "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),

@@ -7,7 +7,9 @@ the best of --repeat timed calls after the compiling one): MJX's residual (the o
 the closed-form residual, the closed-form Jacobian (40 coloured JVPs, in the settler's chunks), the inverse of
 B stiffness matrices (jnp.linalg: LAPACK / cuSOLVER, and the plain-JAX Gauss-Jordan), the alternatives to a
 stored inverse (an LU or Cholesky factorisation and one solve with it), the Cholesky stability check, the
-chord step's matrix-vector product and the tangent update. States: the reference pose moved by N(0, --spread)
+chord step's matrix-vector product and the tangent update; then one whole loop iteration without Jacobians
+(chord step, residuals, acceptance) with all B samples stepping and with only 1 and 64 of them (a batch's
+tail), whose cost the residual's gather (``res_chunk``) sets. States: the reference pose moved by N(0, --spread)
 per tangent coordinate under random paper-range pressures.
 
 Then the settle of B fresh random inputs (a second call; --pool streams it) with its iterations and loop
@@ -76,6 +78,21 @@ def _stages(s: MjxSettler, q, u, r, A):
     }
 
 
+def _iteration_stages(s: MjxSettler, q, u, r) -> dict:
+    """{name: (function, args)}: one loop iteration (``MjxSettler._iterate``, no sample asking for a
+    Jacobian) with all B, 1 and 64 of the B samples stepping."""
+    B = u.shape[0]
+    c = {**s._start(s.const, u), "q": q, "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1), "fresh": jnp.zeros(B, bool)}
+    c["stale"] = jnp.zeros(B, bool)
+    none = jnp.zeros(B, bool)
+    it = lambda active: s._iterate(c, u, active, s._n_slots(B), none, s.residual)[0]["r"]
+    out = {f"iteration, all {B} stepping (res chunk {s.res_chunk})": (it, (jnp.ones(B, bool),))}
+    for n in (1, 64):
+        if n < B:
+            out[f"iteration, {n} of {B} stepping"] = (it, (jnp.arange(B) < n,))
+    return out
+
+
 def _settle_row(s: MjxSettler, B: int, rng, stage_s: dict) -> dict:
     """The settle of B random inputs (second call) and, for the batch loop, the stage cost model."""
     jax.block_until_ready(s.settle(np.broadcast_to(s.u_mid, (B, s.u_mid.shape[0]))).tip)
@@ -100,6 +117,7 @@ def main():
                     help="the committed asset (strut contact) or the contact-free model")
     ap.add_argument("--relin-frac", type=float, default=None, help="MjxSettler.relin_frac (default: its own)")
     ap.add_argument("--jac-chunk", type=int, default=None, help="MjxSettler.jac_chunk (default: its own)")
+    ap.add_argument("--res-chunk", type=int, default=None, help="MjxSettler.res_chunk (default: its own)")
     ap.add_argument("--pool", type=int, default=0, help="settle row: stream through P slots (0: the batch loop)")
     ap.add_argument("--spread", type=float, default=0.005, help="std of the states' tangent offsets")
     ap.add_argument("--repeat", type=int, default=3)
@@ -108,7 +126,8 @@ def main():
     a = ap.parse_args()
     if a.batch < 1 or a.repeat < 1 or a.spread < 0:
         raise SystemExit("profile_settle: --batch and --repeat must be positive and --spread not negative")
-    kw = {k: v for k, v in (("relin_frac", a.relin_frac), ("jac_chunk", a.jac_chunk)) if v is not None}
+    kw = {k: v for k, v in (("relin_frac", a.relin_frac), ("jac_chunk", a.jac_chunk),
+                                                ("res_chunk", a.res_chunk)) if v is not None}
     s = MjxSettler(xml=assets.sim_xml(strut_contact=a.contact == "on"), pool=a.pool or None, **kw)
     rng = np.random.default_rng(a.seed)
     B, nk = a.batch, s.layout.nk
@@ -118,13 +137,13 @@ def main():
     r = _highest(jax.vmap(s.residual))(q, u)
     A = _highest(s._jac_batched)(q, u)
     meta = {**run_meta(), "batch": B, "contact": a.contact, "spread": a.spread, "nk": nk,
-            "jac_chunk": s.jac_chunk, "linalg": s.linalg}
+            "jac_chunk": s.jac_chunk, "res_chunk": s.res_chunk, "linalg": s.linalg}
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     stages, stage_s = [], {}
     dump = lambda settle=None: out.write_text(json.dumps({"meta": meta, "stages": stages, "settle": settle}, indent=2))
     print(f"{'stage':<48} {'first s':>8} {'ms / call':>10} {'us / sample':>12}", flush=True)
-    for name, (f, args) in _stages(s, q, u, r, A).items():
+    for name, (f, args) in {**_stages(s, q, u, r, A), **_iteration_stages(s, q, u, r)}.items():
         first, best = _timed(_highest(f), args, a.repeat)
         stage_s[name] = best
         stages.append({"stage": name, "first_call_s": first, "seconds": best, "us_per_sample": 1e6 * best / B})

@@ -11,6 +11,7 @@ import pytest
 
 from tensegrax import robot
 from tensegrax.sim import make_settler, resolve_backend
+from tensegrax.sim import mjx_chunks
 from tensegrax.sim.mjx import MjxSettler
 
 
@@ -165,7 +166,7 @@ def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(
 
     def run(n_slots, need):
         rows.clear()
-        f = jax.jit(lambda st, u, need: s._relinearise(st, u, need, jnp.ones(B, bool), n_slots, factor))
+        f = jax.jit(lambda st, u, need: mjx_chunks.relinearise(s, st, u, need, jnp.ones(B, bool), n_slots, factor))
         Kinv, served, pd = (np.asarray(a) for a in f(st, u, need))
         jax.effects_barrier()
         return Kinv, served, pd, list(rows)
@@ -278,6 +279,59 @@ def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, mjx_settler, settle
     assert_agrees_with_c(eq, ec)
     assert mjx_settler.tol == 3e-2 and np.all(eq.residual < mjx_settler.tol)
     assert np.abs(eq.clearance - ec.clearance).max() < 2e-3  # a function of the nodes, computed by each backend
+
+
+@pytest.mark.slow  # ~20 s on 2 cores: two compiles of the loop on the closed-form residual
+@pytest.mark.parametrize("halvings", [3, 7, None])
+def test_a_sample_whose_newton_direction_does_not_descend_stops_after_max_halvings(mjx_settler, monkeypatch, halvings):
+    """Two samples from the reference pose, the second with its stiffness inverse negated (an ascent
+    direction, still taken at its q): every step of it is refused and halved, none asks for a Jacobian
+    (q has not moved), and after ``max_halvings`` refusals it stops unconverged while the first settles.
+    With max_halvings None it keeps halving."""
+    s = mjx_settler
+    monkeypatch.setattr(s, "max_halvings", halvings)
+    monkeypatch.setattr(s, "max_iter", 40)
+    u = jnp.asarray(robot.sample_uniform(np.random.default_rng(5), 2), jnp.float32)
+    c = s._start(s.const, u)
+    c["Kinv"] = c["Kinv"].at[1].multiply(-1.0)
+    seen = []  # per loop iteration: (sample 1 asks for a Jacobian, its step scale)
+
+    def watched(st, u, active, n_slots, check, resid, it=s._iterate):
+        out, asked = it(st, u, active, n_slots, check, resid)
+        jax.debug.callback(lambda a, sc: seen.append((bool(a), float(sc))), out["stale"][1], out["scale"][1])
+        return out, asked
+
+    monkeypatch.setattr(s, "_iterate", watched)
+    with jax.default_matmul_precision("highest"):
+        c, _ = jax.jit(lambda u, c: s._loop(u, c, s.statics.residual))(u, c)
+    jax.effects_barrier()
+    rmax, it = np.asarray(c["rmax"]), np.asarray(c["it"])
+    assert rmax[0] < s.tol
+    if halvings is not None:
+        assert rmax[1] >= s.tol and it[1] == halvings and bool(s._stalled(c)[1])
+        assert seen[:halvings] == [(False, 2.0 ** -k) for k in range(1, halvings + 1)]  # no Jacobian asked
+    else:  # it halves on (here until a step of ~1e-6 of the cap is let through by the residual's float32
+        # round-off and the sample, having moved, asks for a fresh stiffness and settles)
+        assert it[1] > 10 and not bool(s._stalled(c)[1])
+        assert seen[:10] == [(False, 2.0 ** -k) for k in range(1, 11)]
+
+
+@pytest.mark.slow  # ~45 s on 2 cores: one more settle compile
+def test_residuals_of_only_the_stepping_samples_settle_the_same_equilibria(mjx_batch, settler, agree_inputs):
+    """res_chunk 16 on 64 inputs: each iteration evaluates MJX's residual for the samples still stepping
+    only, in up to four chunks (the default, 64, is one vmap over the batch here). The equilibria are the
+    one-vmap settle's within float32 round-off of where the iterates stop, and agree with C MuJoCo.
+
+    Not all 64 need converge: MJX's contact residual differs by up to ~2e-4 of its size between vmaps of
+    16 and 64 rows (XLA vectorises them differently; 2e-6 without contact), and one straggler here
+    (input 43) then takes another path and sticks at ~1.8 N (the one-vmap settle converges it)."""
+    s = MjxSettler(res_chunk=16)
+    eq = s.settle(agree_inputs)
+    ref, _ = mjx_batch
+    ok = eq.converged
+    assert s.res_chunk == 16 and ok.sum() >= 63 and np.all(eq.residual[ok] < s.tol)
+    assert np.linalg.norm(eq.tip - ref.tip, axis=-1)[ok].max() < 5e-4
+    assert_agrees_with_c(eq, settler.settle(agree_inputs), rows=ok)
 
 
 @pytest.mark.slow  # 13-15 s on 2 cores: the everyday tier keeps under 5 minutes
@@ -419,17 +473,19 @@ def test_bad_pool_raises_at_construction(pool):
         MjxSettler(pool=pool)
 
 
+@pytest.mark.parametrize("name", ["jac_chunk", "res_chunk"])
 @pytest.mark.parametrize("chunk", [0, -8, 2.5, "8", True])
-def test_bad_jac_chunk_raises_at_construction(chunk):
-    with pytest.raises(ValueError, match="jac_chunk"):
-        MjxSettler(jac_chunk=chunk)
+def test_bad_chunk_raises_at_construction(name, chunk):
+    with pytest.raises(ValueError, match=name):
+        MjxSettler(**{name: chunk})
 
 
-def test_jacobian_chunk_follows_the_stiffness():
+def test_chunks_follow_the_stiffness_and_the_platform():
     # the closed form's Jacobian needs ~20x less working memory per sample than MJX's (BENCHMARKS)
-    cf = 64 if jax.default_backend() == "cpu" else 8192  # CPU caches favour small vmaps
-    assert MjxSettler().jac_chunk == cf and MjxSettler(stiffness="mjx").jac_chunk == 1024
-    assert MjxSettler(jac_chunk=64).jac_chunk == 64
+    cpu = jax.default_backend() == "cpu"  # CPU caches favour small vmaps
+    assert MjxSettler().jac_chunk == (64 if cpu else 512) and MjxSettler(stiffness="mjx").jac_chunk == 1024
+    assert MjxSettler().res_chunk == (64 if cpu else 2048)
+    assert MjxSettler(jac_chunk=64, res_chunk=8).jac_chunk == 64 and MjxSettler(res_chunk=8).res_chunk == 8
 
 
 @pytest.mark.parametrize("frac", [0.0, -0.5, 1.5, float("nan")])
@@ -523,6 +579,7 @@ def test_plain_jax_linalg_matches_lapack():
 _SHARDED = r"""
 import json, sys, numpy as np, jax
 from tensegrax import assets, robot
+from tensegrax.sim import mjx_chunks
 from tensegrax.sim.mjx import MjxSettler
 assert len(jax.devices()) == 4, jax.devices()
 u = np.load(sys.argv[1])

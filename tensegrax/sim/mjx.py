@@ -53,6 +53,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from .. import assets
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
+from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
 from .mjx_physics import MjxPhysics
 from .mjx_stream import work_queue
 from .newton import Const, MjxOptions, after, broyden_inverse_update, inv_gauss_jordan, is_pd_elimination
@@ -131,15 +132,10 @@ class MjxSettler(MjxPhysics):
         B = q.shape[0]
         if B <= self.jac_chunk:
             return f(q, u)
-        k, c = self._chunks(B)
+        k, c = chunks(B, self.jac_chunk)
         pad = lambda a: jnp.concatenate([a, a[:k * c - B]]).reshape((k, c) + a.shape[1:])
         J = jax.lax.map(lambda a: f(*a), (pad(q), pad(u)))
         return J.reshape((k * c,) + J.shape[2:])[:B]
-
-    def _chunks(self, n: int) -> tuple[int, int]:
-        """(k, c): n rows as k = ceil(n / jac_chunk) equal chunks of c = ceil(n / k) rows (k * c - n < k)."""
-        k = -(-n // self.jac_chunk)
-        return k, -(-n // k)
 
     def _inv(self, A: jax.Array) -> jax.Array:
         """Batched inverse [B, n, n]."""
@@ -176,14 +172,26 @@ class MjxSettler(MjxPhysics):
             q = jnp.where(warm[:, None], q0, q)
             r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), r)
             stale = stale | warm
-        # chk: the stability at q is known (from the start when no check is asked for); stable: its verdict
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, scale=jnp.ones(B),
+        # fresh: Kinv is the stiffness at q (the reference pose's is exact); chk: the stability at q is known
+        # (from the start when no check is asked for); stable: its verdict
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, fresh=~stale, scale=jnp.ones(B),
                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
                     chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
 
     def _unchecked(self, c):
         """[B] converged samples of solver state c whose stability is not known yet."""
         return (c["rmax"] < self.tol) & ~c["chk"]
+
+    def _stalled(self, c):
+        """[B] samples of solver state c that have stalled: their step along the Newton direction of the
+        stiffness at q was halved ``max_halvings`` times in a row without lowering the residual."""
+        if self.max_halvings is None:
+            return jnp.zeros_like(c["fresh"])
+        return c["fresh"] & (c["scale"] <= 2.0 ** -self.max_halvings)
+
+    def _stepping(self, c):
+        """[B] samples of solver state c that take steps: not converged and not stalled."""
+        return (c["rmax"] >= self.tol) & ~self._stalled(c)
 
     def _iterate(self, s, u, active, n_slots, check, resid):
         """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
@@ -202,7 +210,7 @@ class MjxSettler(MjxPhysics):
             return self._inv(after(J, pd) if self.linalg == "lapack" else J), pd
 
         def relinearise():
-            return self._relinearise(s, u, need, check, n_slots, factor)
+            return relinearise_askers(self, s, u, need, check, n_slots, factor)
 
         Kinv, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], no, no))
         checked = served & check
@@ -211,7 +219,7 @@ class MjxSettler(MjxPhysics):
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
         dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
         q_new = jax.vmap(self.integrate)(s["q"], dx)
-        r_new = jax.vmap(resid)(q_new, u)
+        r_new = residuals(resid, q_new, u, active, s["r"], self.res_chunk)  # the frozen keep theirs
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)
         finite = jnp.all(jnp.isfinite(r_new), axis=-1)
@@ -220,41 +228,18 @@ class MjxSettler(MjxPhysics):
         if self.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
             Kinv = broyden_inverse_update(Kinv, dx, r_new - s["r"], active & finite)
         q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
-        # Re-linearise after a failed step or a contraction slower than refresh_ratio.
+        # Re-linearise after a failed step or a contraction slower than refresh_ratio, unless the stiffness
+        # was taken at q (a refused step leaves q where it was: the same Jacobian again would be wasted).
+        fresh = (s["fresh"] | served) & ~ok & (not self.broyden)  # Broyden has changed Kinv since
         waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
-        stale = active & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
+        stale = active & ~fresh & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
         # one does not halve its step: that waits for the fresh stiffness
-        scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]), 1.0)
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, scale=scale,
+        scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]),
+                          jnp.where(active, 1.0, s["scale"]))
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, fresh=fresh, scale=scale,
                     it=s["it"] + active.astype(jnp.int32),
                     wait=jnp.where(waiting, s["wait"] + 1, 0),
                     chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"])), jnp.any(need)
-
-    def _relinearise(self, s, u, need, check, n_slots: int, factor):
-        """Fresh stiffness inverses for at most ``n_slots`` of the samples that ask (``need`` [B]), longest wait
-        first, then largest residual; their Jacobians in equal chunks of <= ``jac_chunk``, only as many chunks
-        as there are askers. Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
-        B = u.shape[0]
-        k, c = self._chunks(n_slots)  # k * c >= n_slots rows; rows past B are padding, never served
-        prio = jnp.where(need, s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"]), -1.0)
-        prio = jnp.concatenate([prio, jnp.full(k * c - B, -2.0, prio.dtype)]) if k * c > B else prio
-        order = jax.lax.top_k(prio, k * c)[1]  # the askers first
-        n_serve = jnp.minimum(jnp.sum(need), n_slots)
-        no = jnp.zeros(B, bool)
-
-        def chunk(carry):
-            i, Kinv, served, pd = carry
-            idx = jax.lax.dynamic_slice(order, (i * c,), (c,))
-            take = i * c + jnp.arange(c) < n_serve
-            at = jnp.minimum(idx, B - 1)
-            inv, ok = factor(jax.vmap(self.jacobian)(s["q"][at], u[at]), take & check[at])
-            w = jnp.where(take, idx, B)  # rows not served are dropped from the scatters
-            return (i + 1, Kinv.at[w].set(inv, mode="drop"), served.at[w].set(True, mode="drop"),
-                    pd.at[w].set(ok, mode="drop"))
-
-        _, Kinv, served, pd = jax.lax.while_loop(lambda cr: cr[0] * c < n_serve, chunk,
-                                                 (jnp.int32(0), s["Kinv"], no, no))
-        return Kinv, served, pd
 
     def _result(self, q, rmax, it, stable):
         """Equilibrium of final states q [B, nq]; stable [B]: the loop's stability verdict at q."""
@@ -273,7 +258,7 @@ class MjxSettler(MjxPhysics):
 
         def masks(s):  # (stepping, waiting for the stability check)
             c = s["c"]
-            return (c["rmax"] >= self.tol) & (s["k"] < self.max_iter), self._unchecked(c)
+            return self._stepping(c) & (s["k"] < self.max_iter), self._unchecked(c)
 
         def cond(s):
             active, check = masks(s)
@@ -301,7 +286,7 @@ class MjxSettler(MjxPhysics):
         nk = r.shape[-1]
         c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
                  Kinv=jnp.zeros((len(idx), nk, nk), r.dtype) if Kinv is None else Kinv[idx],
-                 stale=b if Kinv is None else jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
+                 stale=b if Kinv is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
                  chk=~b | (not self.check_stability), stable=out["stable"][idx])
         c, nj = self._loop(u[idx], c, self.residual)
         put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))

@@ -2,7 +2,7 @@
 samples finish, so a large batch does not run as long as its slowest member.
 
 The slots iterate together (:meth:`~tensegrax.sim.mjx.MjxSettler._iterate`); a sample leaves its slot when
-it has converged (and its stability is checked) or spent ``max_iter`` iterations, and up to ceil(P / 8)
+it has converged (and its stability is checked), stalled or spent ``max_iter`` iterations, and up to ceil(P / 8)
 empty slots per iteration take the next inputs, started as in the batch path (the reference pose's
 stiffness K0 + u.Kc, or a given start). Each iteration's residuals and Jacobians go to samples that still
 need them.
@@ -44,10 +44,10 @@ def work_queue(solver, const: Const, U: jax.Array, pool: int, Q0: jax.Array | No
         c, idx = s["c"], s["idx"]
         live = idx < N
         u = U[jnp.minimum(idx, N - 1)]
-        active = live & (c["rmax"] >= solver.tol)  # a slot that spent max_iter was emptied last iteration
+        active = live & solver._stepping(c)  # a slot that spent max_iter or stalled was emptied last iteration
         c, asked = solver._iterate(c, u, active, n_slots, live & solver._unchecked(c), resid)
         conv = c["rmax"] < solver.tol
-        done = live & ((conv & c["chk"]) | (~conv & (c["it"] >= solver.max_iter)))
+        done = live & ((conv & c["chk"]) | (~conv & ((c["it"] >= solver.max_iter) | solver._stalled(c))))
         out = write(s["out"], c, done, idx)
         idx = jnp.where(done, N, idx)
         # refill: the first n_fill empty slots (top_k keeps index order among ties) take the next inputs

@@ -41,11 +41,28 @@ class MjxOptions:
       paper preset's CPU run acquired; 150 settles 255 within 0.25 mm of C MuJoCo. A loop spends
       the extra iterations only while some sample still needs them.
     max_step: per-iteration cap on any tangent coordinate [m or rad].
-    jac_chunk: samples per Jacobian evaluation (sequential chunks above it). None (default): with
-      the closed-form Jacobian (0.52 MB of XLA temporaries per sample) 8,192 on an accelerator
-      (~4.3 GB) and 64 on CPU (per sample 1.65 ms in chunks of 64 vs 2.85 ms in one vmap of 1,024);
+    max_halvings: a sample stops (unconverged) when its step along the Newton direction of the stiffness
+      at its state has been halved this many times in a row without lowering the residual norm.
+      Default 20: the step is then at most ``max_step`` x 2^-20 = 5e-8 m or rad, below float32's
+      resolution of positions near 1 m, so q no longer moves and further halvings, one loop iteration
+      each, only keep the batch waiting (a few such samples a batch, stuck where the closed-form
+      stiffness and MJX's contact rows disagree, ran to ``max_iter``). Converging samples were seen
+      with up to 15 halvings in a row (CPU, 3 x 256 random inputs). None: never stop early.
+      A step refused with the stiffness taken at q asks for no new Jacobian either: q has not moved,
+      so the Jacobian would be the same.
+    jac_chunk: samples per Jacobian evaluation (sequential chunks above it; only the samples that ask
+      are evaluated). None (default): with the closed-form Jacobian (0.52 MB of XLA temporaries per
+      sample) 512 on an accelerator (one H100, B = 8,192 with contact: 3,425 converged eq/s at 512,
+      3,394 at 256, 3,034 at 1,024, 859 at 8,192, where one straggler's Jacobian costs the batch's)
+      and 64 on CPU (per sample 1.65 ms in chunks of 64 vs 2.85 ms in one vmap of 1,024);
       through MJX 1,024 (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples
       at once asked for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
+    res_chunk: samples per residual evaluation. Each iteration evaluates MJX's residual only for the
+      samples still stepping, gathered and evaluated in equal chunks of at most ``res_chunk``, as many
+      chunks as there are such samples (:mod:`tensegrax.sim.mjx_chunks`), so a batch's tail of a few
+      stragglers, or a draining pool, does not pay for the whole batch. A batch of at most
+      ``res_chunk`` is one vmap over all of it, as without the gather. None (default): 64 on CPU,
+      2,048 on an accelerator.
     relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
       that needs a re-linearisation gets one (the Jacobians of the askers only, in chunks of
       ``jac_chunk``). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
@@ -95,11 +112,13 @@ class MjxOptions:
     tol: float | None = None
     max_iter: int = 150
     max_step: float = 0.05
+    max_halvings: int | None = 20
     jacobian_mode: str = "chord"
     refresh_ratio: float = 0.5
     check_stability: bool = True
     colored: bool = True
     jac_chunk: int | None = None
+    res_chunk: int | None = None
     relin_frac: float | None = None
     pool: int | None = None
     linalg: str = "auto"
@@ -113,7 +132,7 @@ class MjxOptions:
                             ("jacobian_mode", JACOBIAN_MODES)):
             if getattr(self, name) not in modes:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
-        for name in ("jac_chunk", "pool"):
+        for name in ("jac_chunk", "res_chunk", "pool", "max_halvings"):
             check_int(name, getattr(self, name), none_ok=True)
         check_int("max_iter", self.max_iter)
         check_number("max_step", self.max_step, above=0)
@@ -134,12 +153,13 @@ class MjxOptions:
                                  f"{n_devices} devices; got {sizes!r}")
             sizes = tuple(sorted({int(b) for b in sizes}))
         on_cpu = platform == "cpu"  # measured (BENCHMARKS): small vmaps are faster per sample on a CPU's caches
-        jac_chunk = self.jac_chunk or (1024 if self.stiffness == "mjx" else 64 if on_cpu else 8192)
+        jac_chunk = self.jac_chunk or (1024 if self.stiffness == "mjx" else 64 if on_cpu else 512)
+        res_chunk = self.res_chunk or (64 if on_cpu else 2048)
         linalg = self.linalg if self.linalg != "auto" else "jax" if on_cpu and n_devices > 1 else "lapack"
         return dataclasses.replace(
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
             relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
-            jac_chunk=int(jac_chunk), linalg=linalg, batch_sizes=sizes,
+            jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
             pool=None if self.pool is None else int(self.pool))
 
 @struct.dataclass
