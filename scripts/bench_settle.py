@@ -34,6 +34,8 @@ def main():
                     help="comma list: samples per chunk of Jacobians (MjxSettler.jac_chunk; 0: its default)")
     ap.add_argument("--res-chunk", default="0", help="comma list: samples per chunk of residuals "
                     "(MjxSettler.res_chunk; 0: its default; at least the batch: every sample's residual each iteration)")
+    ap.add_argument("--tail", default="on", help="comma list of on/off: MjxSettler.tail_chunks (a tail of "
+                    "stragglers in one small chunk)")
     ap.add_argument("--max-halvings", default="default", help="comma list: MjxSettler.max_halvings "
                     "(default: its own; none: a sample never stops before max_iter)")
     ap.add_argument("--relin-frac", default="0.375,1.0",
@@ -66,6 +68,8 @@ def main():
     def dump():  # after every row, so a run cut short by a time limit keeps what it measured
         out.write_text(json.dumps({"meta": meta, "agreement": agree, "rows": rows}, indent=2))
 
+    if set(a.tail.split(",")) - {"on", "off"}:
+        raise SystemExit(f"--tail takes on and/or off; got {a.tail!r}")
     for contact in a.contact.split(","):
         if contact not in ("on", "off"):
             raise SystemExit(f"--contact takes on and/or off; got {contact!r}")
@@ -88,11 +92,12 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     """The C MuJoCo row, the agreement check and the MJX grid of one model (rows tagged with its name)."""
     settlers = {}
 
-    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default"):  # one per configuration, shared by the agreement check and the grid
-        key = (st, frac, pool, br, jc, rc, mh)
+    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default", tl="on"):  # one per configuration, shared by the agreement check and the grid
+        key = (st, frac, pool, br, jc, rc, mh, tl)
         if key not in settlers:
             kw = {} if mh == "default" else {"max_halvings": None if mh == "none" else int(mh)}
             settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=jc or None, res_chunk=rc or None, **kw,
+                                       tail_chunks=tl == "on",
                                        relin_frac=frac,
                                        pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1])
         return settlers[key]
@@ -132,16 +137,18 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     chunks = [int(x) for x in a.jac_chunk.split(",")]
     rchunks = [int(x) for x in a.res_chunk.split(",")]
     halvings = a.max_halvings.split(",")
-    grid = [(st, f, p, br, jc, rc, mh, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
-            for jc in chunks for rc in rchunks for mh in halvings for b in a.batches.split(",")]
-    for st, frac, pool, br, jc, rc, mh, B in grid:
-        mj = settler(st, frac, pool, br, jc, rc, mh)
+    tails = a.tail.split(",")
+    grid = [(st, f, p, br, jc, rc, mh, tl, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
+            for jc in chunks for rc in rchunks for mh in halvings for tl in tails for b in a.batches.split(",")]
+    for st, frac, pool, br, jc, rc, mh, tl, B in grid:
+        mj = settler(st, frac, pool, br, jc, rc, mh, tl)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
         name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "")
                 + (f", jac chunk {mj.jac_chunk}" if len(chunks) > 1 else "")
                 + (f", res chunk {mj.res_chunk}" if len(rchunks) > 1 else "")
                 + (f", halvings {mj.max_halvings}" if len(halvings) > 1 else "")
+                + (f", tail {tl}" if len(tails) > 1 else "")
                 + (", closed-form K" if st[0] == "closed_form" else "")
                 + (", closed-form steps)" if st[1] == "closed_form" else ")"))
         try:
@@ -158,7 +165,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
             dump()
             continue
         rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br,
-                     "jac_chunk": mj.jac_chunk, "res_chunk": mj.res_chunk, "max_halvings": mj.max_halvings, "stiffness": st[0],
+                     "jac_chunk": mj.jac_chunk, "res_chunk": mj.res_chunk, "max_halvings": mj.max_halvings,
+                     "tail_chunks": mj.tail_chunks, "stiffness": st[0],
                      "step_residual": st[1],
                      "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),

@@ -13,10 +13,10 @@ tail), whose cost the residual's gather (``res_chunk``) sets. States: the refere
 per tangent coordinate under random paper-range pressures.
 
 Then the settle of B fresh random inputs (a second call; --pool streams it) with its iterations and loop
-iterations with Jacobians, and for the batch loop its floor from the stage times: iterations max x (MJX
-residual + chord step + update over all B, which every loop iteration pays until the slowest sample is done);
-the rest of the measured time is the Jacobians (only the chunks of samples that ask), their inverses and the
-loop's own work (masks, top_k, scatters).
+iterations with Jacobians, and for the batch loop its floor from the stage times: iterations max x one loop
+iteration with a single sample stepping (what every loop iteration pays until the slowest sample is done);
+the rest of the measured time is the iterations with more samples stepping, the Jacobians (only the chunks
+of samples that ask) and their inverses.
 Prints a table, writes JSON.
 """
 from __future__ import annotations
@@ -105,7 +105,8 @@ def _settle_row(s: MjxSettler, B: int, rng, stage_s: dict) -> dict:
            "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
            "jacobian_iterations": int(np.sum(s.last_jacobians))}
     if s.pool is None and B <= (s.batch_sizes or (B,))[-1]:
-        per_iter = sum(stage_s[k] for k in stage_s if k.startswith(("residual, MJX", "chord", "tangent")))
+        per_iter = stage_s.get(f"iteration, 1 of {B} stepping", stage_s[f"iteration, all {B} stepping "
+                                                                      f"(res chunk {s.res_chunk})"])
         row.update(jacobian_slots=s._n_slots(s.padded_size(B)), floor_s=row["iters_max"] * per_iter)
     return row
 
@@ -155,7 +156,7 @@ def main():
           f"{row['eq_per_s']:.0f} eq/s, iterations mean {row['iters_mean']:.1f} max {row['iters_max']}, "
           f"{row['jacobian_iterations']} with Jacobians", flush=True)
     if "floor_s" in row:
-        print(f"floor: {row['iters_max']} loop iterations x (MJX residual + step + update over {B}) = "
+        print(f"floor: {row['iters_max']} loop iterations x one with 1 of {B} stepping (no Jacobian) = "
               f"{row['floor_s']:.2f} s of the {row['seconds']:.2f} s measured")
 
 

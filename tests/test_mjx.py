@@ -480,6 +480,12 @@ def test_bad_chunk_raises_at_construction(name, chunk):
         MjxSettler(**{name: chunk})
 
 
+@pytest.mark.parametrize("tail", [1, 0, None, "yes"])
+def test_bad_tail_chunks_raises_at_construction(tail):
+    with pytest.raises(ValueError, match="tail_chunks"):
+        MjxSettler(tail_chunks=tail)
+
+
 def test_chunks_follow_the_stiffness_and_the_platform():
     # the closed form's Jacobian needs ~20x less working memory per sample than MJX's (BENCHMARKS)
     cpu = jax.default_backend() == "cpu"  # CPU caches favour small vmaps

@@ -219,7 +219,7 @@ class MjxSettler(MjxPhysics):
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
         dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
         q_new = jax.vmap(self.integrate)(s["q"], dx)
-        r_new = residuals(resid, q_new, u, active, s["r"], self.res_chunk)  # the frozen keep theirs
+        r_new = residuals(resid, q_new, u, active, s["r"], self.res_chunk, self.tail_chunks)  # the frozen keep theirs
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)
         finite = jnp.all(jnp.isfinite(r_new), axis=-1)

@@ -62,7 +62,13 @@ class MjxOptions:
       chunks as there are such samples (:mod:`tensegrax.sim.mjx_chunks`), so a batch's tail of a few
       stragglers, or a draining pool, does not pay for the whole batch. A batch of at most
       ``res_chunk`` is one vmap over all of it, as without the gather. None (default): 64 on CPU,
-      2,048 on an accelerator.
+      2,048 on an accelerator (one H100, B = 8,192 with contact: 8,321-9,029 converged eq/s at 2,048,
+      8,760 at 1,024, 8,578 at 512, 7,265 at 4,096, 4,322 at 8,192, every residual each iteration).
+    tail_chunks: a tail of at most 1/32 of a chunk's rows (Jacobians or residuals) is evaluated as one
+      small chunk of that many rows, so the last stragglers do not pay for a whole chunk each iteration
+      (default True; one H100, B = 8,192: 8,046 -> 9,963 converged eq/s; 32,768: 11,374 -> 12,160).
+      It costs a second compile of the Jacobian and the residual per batch shape (the settle's first
+      call on the H100: 14.5 -> 25.5 s); False: one chunk shape, for runs that settle few batches.
     relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
       that needs a re-linearisation gets one (the Jacobians of the askers only, in chunks of
       ``jac_chunk``). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
@@ -119,6 +125,7 @@ class MjxOptions:
     colored: bool = True
     jac_chunk: int | None = None
     res_chunk: int | None = None
+    tail_chunks: bool = True
     relin_frac: float | None = None
     pool: int | None = None
     linalg: str = "auto"
@@ -135,6 +142,8 @@ class MjxOptions:
         for name in ("jac_chunk", "res_chunk", "pool", "max_halvings"):
             check_int(name, getattr(self, name), none_ok=True)
         check_int("max_iter", self.max_iter)
+        if not isinstance(self.tail_chunks, bool):
+            raise ValueError(f"tail_chunks must be True or False; got {self.tail_chunks!r}")
         check_number("max_step", self.max_step, above=0)
         if self.tol is not None:
             check_number("tol", self.tol, above=0)
