@@ -34,8 +34,8 @@ def main():
                     help="comma list: samples per chunk of Jacobians (MjxSettler.jac_chunk; 0: its default)")
     ap.add_argument("--res-chunk", default="0", help="comma list: samples per chunk of residuals "
                     "(MjxSettler.res_chunk; 0: its default; at least the batch: every sample's residual each iteration)")
-    ap.add_argument("--tail", default="on", help="comma list of on/off: MjxSettler.tail_chunks (a tail of "
-                    "stragglers in one small chunk)")
+    ap.add_argument("--tail", default="default", help="comma list of default/on/off: MjxSettler.tail_chunks "
+                    "(a tail of stragglers in one small chunk; default: its own, on for an accelerator)")
     ap.add_argument("--max-halvings", default="default", help="comma list: MjxSettler.max_halvings "
                     "(default: its own; none: a sample never stops before max_iter)")
     ap.add_argument("--relin-frac", default="0.375,1.0",
@@ -68,8 +68,8 @@ def main():
     def dump():  # after every row, so a run cut short by a time limit keeps what it measured
         out.write_text(json.dumps({"meta": meta, "agreement": agree, "rows": rows}, indent=2))
 
-    if set(a.tail.split(",")) - {"on", "off"}:
-        raise SystemExit(f"--tail takes on and/or off; got {a.tail!r}")
+    if set(a.tail.split(",")) - {"default", "on", "off"}:
+        raise SystemExit(f"--tail takes default, on and/or off; got {a.tail!r}")
     for contact in a.contact.split(","):
         if contact not in ("on", "off"):
             raise SystemExit(f"--contact takes on and/or off; got {contact!r}")
@@ -92,12 +92,12 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     """The C MuJoCo row, the agreement check and the MJX grid of one model (rows tagged with its name)."""
     settlers = {}
 
-    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default", tl="on"):  # one per configuration, shared by the agreement check and the grid
+    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default", tl="default"):  # one per configuration, shared by the agreement check and the grid
         key = (st, frac, pool, br, jc, rc, mh, tl)
         if key not in settlers:
             kw = {} if mh == "default" else {"max_halvings": None if mh == "none" else int(mh)}
             settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=jc or None, res_chunk=rc or None, **kw,
-                                       tail_chunks=tl == "on",
+                                       tail_chunks=None if tl == "default" else tl == "on",
                                        relin_frac=frac,
                                        pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1])
         return settlers[key]

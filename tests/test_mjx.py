@@ -334,6 +334,21 @@ def test_residuals_of_only_the_stepping_samples_settle_the_same_equilibria(mjx_b
     assert_agrees_with_c(eq, settler.settle(agree_inputs), rows=ok)
 
 
+@pytest.mark.slow  # ~60 s on 2 cores: a settle compile with two chunk shapes
+def test_a_tail_chunk_settles_the_same_equilibria(mjx_batch, settler, agree_inputs):
+    """tail_chunks (off by default on CPU) with res_chunk 32 on 64 inputs: the last stragglers' Jacobians
+    (chunks of 64) and residuals (chunks of 32) come in chunks of 2 and 1 rows. Both settles stop within
+    the contact tolerance (3e-2 N), each up to ~0.6 mm from C MuJoCo's tips on these inputs, so their tips
+    are compared at the issue's 1 mm (measured: 0.51 mm at most, 2e-6-4e-5 m for most), and agree with C."""
+    s = MjxSettler(tail_chunks=True, res_chunk=32)
+    eq = s.settle(agree_inputs)
+    ref, _ = mjx_batch
+    ok = eq.converged
+    assert s.tail_chunks and ok.sum() >= 63 and np.all(eq.residual[ok] < s.tol)
+    assert np.linalg.norm(eq.tip - ref.tip, axis=-1)[ok].max() < 1e-3
+    assert_agrees_with_c(eq, settler.settle(agree_inputs), rows=ok)
+
+
 @pytest.mark.slow  # 13-15 s on 2 cores: the everyday tier keeps under 5 minutes
 def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settler, coordinated, agree_inputs):
     """The one-sided bends need more chord iterations than random inputs (the budget of 40 that once
@@ -480,7 +495,7 @@ def test_bad_chunk_raises_at_construction(name, chunk):
         MjxSettler(**{name: chunk})
 
 
-@pytest.mark.parametrize("tail", [1, 0, None, "yes"])
+@pytest.mark.parametrize("tail", [1, 0, "yes", 1.0])
 def test_bad_tail_chunks_raises_at_construction(tail):
     with pytest.raises(ValueError, match="tail_chunks"):
         MjxSettler(tail_chunks=tail)
@@ -491,6 +506,7 @@ def test_chunks_follow_the_stiffness_and_the_platform():
     cpu = jax.default_backend() == "cpu"  # CPU caches favour small vmaps
     assert MjxSettler().jac_chunk == (64 if cpu else 512) and MjxSettler(stiffness="mjx").jac_chunk == 1024
     assert MjxSettler().res_chunk == (64 if cpu else 2048)
+    assert MjxSettler().tail_chunks is (not cpu) and MjxSettler(tail_chunks=True).tail_chunks is True
     assert MjxSettler(jac_chunk=64, res_chunk=8).jac_chunk == 64 and MjxSettler(res_chunk=8).res_chunk == 8
 
 

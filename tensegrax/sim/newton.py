@@ -65,10 +65,11 @@ class MjxOptions:
       2,048 on an accelerator (one H100, B = 8,192 with contact: 8,321-9,029 converged eq/s at 2,048,
       8,760 at 1,024, 8,578 at 512, 7,265 at 4,096, 4,322 at 8,192, every residual each iteration).
     tail_chunks: a tail of at most 1/32 of a chunk's rows (Jacobians or residuals) is evaluated as one
-      small chunk of that many rows, so the last stragglers do not pay for a whole chunk each iteration
-      (default True; one H100, B = 8,192: 8,046 -> 9,963 converged eq/s; 32,768: 11,374 -> 12,160).
-      It costs a second compile of the Jacobian and the residual per batch shape (the settle's first
-      call on the H100: 14.5 -> 25.5 s); False: one chunk shape, for runs that settle few batches.
+      small chunk of that many rows, so the last stragglers do not pay for a whole chunk each iteration.
+      It costs a second compile of the Jacobian and the residual per batch shape. None (default): True
+      on an accelerator (one H100, B = 8,192: 8,046 -> 9,963 converged eq/s, 32,768: 11,374 -> 12,160;
+      first call 14.5 -> 25.5 s), False on CPU (2 cores, B = 256: 1.10-1.21x a settle, first call
+      23.9 -> 39.6 s, so it pays only after dozens of settles of one shape).
     relin_frac: Jacobian slots per iteration as a fraction of the local batch. 1.0: every sample
       that needs a re-linearisation gets one (the Jacobians of the askers only, in chunks of
       ``jac_chunk``). Below 1: at most ceil(relin_frac * B) of the samples that ask are re-linearised
@@ -125,7 +126,7 @@ class MjxOptions:
     colored: bool = True
     jac_chunk: int | None = None
     res_chunk: int | None = None
-    tail_chunks: bool = True
+    tail_chunks: bool | None = None
     relin_frac: float | None = None
     pool: int | None = None
     linalg: str = "auto"
@@ -142,8 +143,8 @@ class MjxOptions:
         for name in ("jac_chunk", "res_chunk", "pool", "max_halvings"):
             check_int(name, getattr(self, name), none_ok=True)
         check_int("max_iter", self.max_iter)
-        if not isinstance(self.tail_chunks, bool):
-            raise ValueError(f"tail_chunks must be True or False; got {self.tail_chunks!r}")
+        if self.tail_chunks is not None and not isinstance(self.tail_chunks, bool):
+            raise ValueError(f"tail_chunks must be True, False or None; got {self.tail_chunks!r}")
         check_number("max_step", self.max_step, above=0)
         if self.tol is not None:
             check_number("tol", self.tol, above=0)
@@ -169,6 +170,7 @@ class MjxOptions:
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
             relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
             jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
+            tail_chunks=not on_cpu if self.tail_chunks is None else self.tail_chunks,
             pool=None if self.pool is None else int(self.pool))
 
 @struct.dataclass
