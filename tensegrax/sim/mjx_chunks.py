@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 
-TAIL = 32  # a tail chunk holds size // TAIL rows (none below TAIL)
+TAIL = 32  # a tail chunk holds c // TAIL rows of a chunk of c (no tail chunk when c < TAIL)
 
 
 def chunks(n: int, size: int) -> tuple[int, int]:
@@ -45,7 +45,8 @@ def relinearise(solver, s, u, need, check, n_slots: int, factor):
     """Fresh stiffness inverses for at most ``n_slots`` of the samples that ask (``need`` [B]), longest wait
     first, then largest residual; their Jacobians (``solver.jacobian``) in equal chunks of <= ``solver.jac_chunk``,
     only as many chunks as there are askers (a tail in one small chunk with ``solver.tail_chunks``).
-    ``factor(J, mask)`` gives (inverses, PD verdicts) of a chunk. Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
+    ``factor(J, mask)`` gives (inverses, PD verdicts) of a chunk.
+    Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
     B = u.shape[0]
     k, c = chunks(n_slots, solver.jac_chunk)  # k * c >= n_slots rows; rows past B are padding, never served
     prio = jnp.where(need, s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"]), -1.0)
@@ -75,8 +76,8 @@ def residuals(resid, q, u, active, r_old, size: int, tail: bool = True):
     k, c = chunks(B, size)
     idx = jnp.nonzero(active, size=k * c, fill_value=B)[0]  # the active rows first, in order; then B
 
-    def step(r, ix, take):
+    def step(r, ix, take):  # rows past the active ones are B (the fill), dropped from the scatter
         at = jnp.minimum(ix, B - 1)
-        return r.at[jnp.where(take, ix, B)].set(jax.vmap(resid)(q[at], u[at]), mode="drop")
+        return r.at[ix].set(jax.vmap(resid)(q[at], u[at]), mode="drop")
 
     return over_chunks(idx, jnp.sum(active), c, step, r_old, tail)
