@@ -185,3 +185,55 @@ def test_bad_settle_options_raise_at_construction(kw):
         MujocoSettler(**kw)
     with pytest.raises(ValueError, match=name):
         MjxOptions(**kw)
+
+
+def test_bad_c_jacobian_is_refused():
+    from tensegrax.sim.mujoco_c import MujocoSettler
+
+    for bad in ("colored", "", None, 1):
+        with pytest.raises(ValueError, match="jacobian must be one of"):
+            MujocoSettler(jacobian=bad)
+    assert MujocoSettler(nthread=2).jacobian == "coloured" and MujocoSettler(nthread=8).jacobian == "mujoco"
+
+
+def test_coloured_jacobian_is_mjd_inverse_fds(settler):
+    """The coloured forward differences (41 force evaluations) give mjd_inverseFD's matrix (113) to round-off,
+    at the start pose and at equilibria with and without strut contact, and the same settles."""
+    from tensegrax.sim.mujoco_c import MujocoSettler
+
+    a, b = MujocoSettler(nthread=1, jacobian="mujoco"), MujocoSettler(nthread=1, jacobian="coloured")
+    u = robot.sample_uniform(np.random.default_rng(7), 24)
+    eq, q = a.settle(u, return_qpos=True)
+    touching = eq.contact_force > 0
+    assert touching.any() and (~touching).any()
+    d, K = mujoco.MjData(a.model), np.zeros((a.model.nv, a.model.nv))
+    for i in range(len(u)):
+        for qq in (q[i], a.qpos_ref):
+            d.qpos[:], d.ctrl[:] = qq, u[i]
+            a.residual(d)
+            A, B = a.tangent_stiffness(d, K), b.tangent_stiffness(d, K)
+            assert np.abs(A - B).max() <= 1e-12 * np.abs(A).max()
+            assert np.array_equal(d.qpos, qq)  # d is left at its own qpos
+    eb = b.settle(u)
+    assert np.array_equal(eb.iterations, eq.iterations) and np.array_equal(eb.converged, eq.converged)
+    assert np.abs(eb.tip - eq.tip).max() < 1e-9
+
+
+def test_stiffness_pattern_covers_the_pairs_mujoco_collides():
+    """The C backend's contact candidates hold every pair MJX's collision filter (MuJoCo's rules) keeps; a
+    model colliding by contype/conaffinity gets its pairs from those bits."""
+    from tensegrax import assets
+    from tensegrax.sim.common import candidate_contact_pairs
+    from tensegrax.sim.mjx_physics import contact_pairs
+
+    m = mujoco.MjModel.from_xml_string(assets.model_xml())
+    cand = {tuple(sorted(p)) for p in candidate_contact_pairs(m).tolist()}
+    assert {tuple(sorted(p)) for p in contact_pairs(m).tolist()} <= cand and len(cand) == 30
+    free = mujoco.MjModel.from_xml_string(assets.without_strut_contact(assets.model_xml()))
+    assert len(candidate_contact_pairs(free)) == len(contact_pairs(free)) == 0
+    xml = """<mujoco><worldbody><body><freejoint/><geom size=".1"/></body><body pos="1 0 0"><freejoint/>
+             <geom size=".1"/></body><body pos="2 0 0"><freejoint/><geom size=".1" contype="2" conaffinity="2"/>
+             </body></worldbody></mujoco>"""
+    two = mujoco.MjModel.from_xml_string(xml)
+    assert {tuple(p) for p in candidate_contact_pairs(two).tolist()} == {(0, 1)}
+    assert {tuple(p) for p in contact_pairs(two).tolist()} <= {(0, 1)}

@@ -149,3 +149,52 @@ def _pairs(rows, cols, n: int = 8) -> str:
     pairs = [f"({r}, {c})" for r, c in zip(rows[:n], cols[:n])]
     more = f" and {len(rows) - n} more" if len(rows) > n else ""
     return ", ".join(pairs) + more
+
+
+def stiffness_pattern(m, contact_pairs, dofs) -> np.ndarray:
+    """Structural sparsity [k, k] of the rest force's Jacobian over the dofs ``dofs`` [k] of MjModel m.
+
+    Two dofs couple only if they move the same kinematic tree (a strut and, for base struts, its slider),
+    trees that share a tendon, or trees with geoms in one of ``contact_pairs`` [C, 2] (geom ids)."""
+    import mujoco
+
+    body = m.body_rootid[m.dof_bodyid[np.asarray(dofs)]]
+    coupled = np.eye(m.nbody, dtype=bool)
+    for t in range(m.ntendon):
+        adr, num = m.tendon_adr[t], m.tendon_num[t]
+        bodies = [int(m.body_rootid[m.site_bodyid[m.wrap_objid[w]]]) for w in range(adr, adr + num)
+                  if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_SITE]
+        coupled[np.ix_(bodies, bodies)] = True
+    for g1, g2 in np.asarray(contact_pairs, int).reshape(-1, 2):
+        a, b = m.body_rootid[m.geom_bodyid[g1]], m.body_rootid[m.geom_bodyid[g2]]
+        coupled[a, b] = coupled[b, a] = True
+    return coupled[np.ix_(body, body)]
+
+
+def candidate_contact_pairs(m) -> np.ndarray:
+    """Geom pairs [C, 2] that C MuJoCo may collide, or a superset: the explicit ``<pair>``s and every pair of
+    geoms on different bodies that contype/conaffinity let collide (parent, weld and ``<exclude>`` filters
+    only remove pairs, so leaving them out errs on the safe side); none with contact disabled."""
+    import mujoco
+
+    if m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        return np.zeros((0, 2), int)
+    pairs = [(int(a), int(b)) for a, b in zip(m.pair_geom1, m.pair_geom2)]
+    ct, ca, body = m.geom_contype, m.geom_conaffinity, m.geom_bodyid
+    pairs += [(a, b) for a in range(m.ngeom) for b in range(a + 1, m.ngeom)
+              if body[a] != body[b] and ((ct[a] & ca[b]) or (ct[b] & ca[a]))]
+    return np.array(pairs, int).reshape(-1, 2)
+
+
+def colour_columns(pattern: np.ndarray) -> np.ndarray:
+    """Greedy colouring so that no row has nonzeros in two columns of one colour."""
+    n = pattern.shape[1]
+    color = -np.ones(n, int)
+    for j in range(n):
+        rows = pattern[:, j]
+        used = {color[k] for k in range(j) if (pattern[rows, k]).any()}
+        c = 0
+        while c in used:
+            c += 1
+        color[j] = c
+    return color

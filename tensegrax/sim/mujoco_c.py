@@ -5,7 +5,8 @@ orders of magnitude softer than its cables, so damped time stepping needs >10^4 
 10-20k steps of 0.5 ms, 0.6-1.2 s of CPU per equilibrium). The equilibrium is a root of the
 generalised force at rest, ``r(q) = qfrc_inverse(q, v=0, a=0) - qfrc_actuator(q, u)``
 (gravity, tendon springs, cylinder pulls and the soft end-stop constraints, all from ``mj_inverse``);
-Newton with MuJoCo's finite-difference Jacobian ``mjd_inverseFD`` finds it in ~10-20 iterations.
+Newton with finite-difference Jacobians of that force finds it in ~10-20 iterations; they are taken one
+colour of the stiffness' structural sparsity at a time (41 force evaluations, not ``mjd_inverseFD``'s 113).
 The strut-spin dofs (no stiffness) are left out of the linear solves, a trust region and
 backtracking keep large moves safe, and the final tangent stiffness must be positive (apart from the 20 spin modes) for a
 sample to count as converged: unstable equilibria are flagged, never returned as good.
@@ -24,8 +25,13 @@ import scipy.linalg
 from .. import assets
 from .. import geometry as geo
 from ..checks import check_int, check_number
-from .common import (Equilibrium, strut_clearance, strut_radius_of, tip_of,
-                     validate_pressures, validate_starts)
+from .common import (Equilibrium, candidate_contact_pairs, colour_columns, stiffness_pattern, strut_clearance,
+                     strut_radius_of, tip_of, validate_pressures, validate_starts)
+
+JACOBIANS = ("auto", "coloured", "mujoco")
+#: "auto" takes the coloured Jacobian up to this many threads (its Python loop holds the GIL between MuJoCo calls)
+COLOURED_MAX_THREADS = 2
+FD_EPS = 1e-7  # the forward-difference step of both Jacobians
 
 
 class MujocoSettler:
@@ -37,25 +43,36 @@ class MujocoSettler:
       tol: converged when max |r| < tol [N or N m].
       max_iter: Newton iteration budget per sample (MJX's default, 150: the hardest contact bends need
         ~140 from the reference pose; a sample stops as soon as it has converged).
+      jacobian: how the tangent stiffness is taken, by forward differences of step ``FD_EPS`` either way:
+        "coloured" perturbs at once all dofs of one colour of the stiffness' structural
+        sparsity (``common.stiffness_pattern``: 40 colours of the 92 non-spin dofs, 41 force
+        evaluations), "mujoco" calls ``mjd_inverseFD`` (each of the 112 dofs, 113 evaluations). The two
+        give the same matrix up to round-off. "auto" (default): coloured on up to ``COLOURED_MAX_THREADS``
+        threads, where it halves a settle's time (BENCHMARKS), else mjd_inverseFD, whose one C call a
+        Jacobian holds no lock.
     """
 
     #: ``settle`` takes a start (``qpos0``), one a sample: refinement warm-starts from the last equilibrium
     warm_starts = True
 
     def __init__(self, xml: str | None = None, nthread: int | None = None, tol: float = 1e-6,
-                 max_iter: int = 150, max_step: float = 0.05):
+                 max_iter: int = 150, max_step: float = 0.05, jacobian: str = "auto"):
         check_int("max_iter", max_iter)
+        if jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian must be one of {JACOBIANS}; got {jacobian!r}")
         check_number("tol", tol, above=0)
         check_number("max_step", max_step, above=0)
         self.xml = xml or assets.model_xml()
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.nthread = nthread or os.cpu_count() or 1
+        self.jacobian = jacobian if jacobian != "auto" else \
+            ("coloured" if self.nthread <= COLOURED_MAX_THREADS else "mujoco")
         self.tol, self.max_iter, self.max_step = tol, max_iter, max_step
         m = self.model
         self.strut_radius = strut_radius_of(m)
         self.contact = assets.has_contact(m)  # strut-strut contact on (the committed asset)
         # Where no two struts touch, the contact-free model has the same residual nearby and a cheaper
-        # finite-difference Jacobian (no collision pass in each of its 2 nv evaluations).
+        # finite-difference Jacobian (no collision pass in each of its force evaluations).
         self._free = _contact_free(m) if self.contact else None
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
@@ -69,6 +86,13 @@ class MujocoSettler:
         spin = [m.jnt_dofadr[j] + 2 for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL]
         assert len(spin) == geo.N_STRUTS
         self.keep = np.setdiff1d(np.arange(m.nv), spin)
+        # One forward difference a colour: no force row depends on two dofs of one colour, so each column
+        # is read off its colour's difference at the rows where the pattern allows it (a superset of the
+        # pairs MuJoCo collides keeps the pattern safe).
+        self._pattern = stiffness_pattern(m, candidate_contact_pairs(m), self.keep)
+        self._color = colour_columns(self._pattern)
+        self._fd_steps = np.zeros((int(self._color.max()) + 1, m.nv))
+        self._fd_steps[self._color, self.keep] = FD_EPS
         # At the start pose the residual and its stiffness are affine in the pressures (the pose fixes
         # tendon lengths and moment arms; actuator force = gain * ctrl), so every sample's first
         # Jacobian, K(u) = K0 + sum_c u_c Kc, comes from 41 precomputed ones, and the MJX settle's
@@ -94,18 +118,35 @@ class MujocoSettler:
         return {"r0": self._r0.copy(), "Rc": self._Rc.copy(), "K0": self._K0.copy(), "Kc": self._Kc.copy()}
 
     def tangent_stiffness(self, d: mujoco.MjData, K: np.ndarray) -> np.ndarray:
-        """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (``mjd_inverseFD``; K: [nv, nv] scratch).
+        """Symmetrised d r / d q [nk, nk] at d.qpos without the spin dofs (K: [nv, nv] scratch for ``mjd_inverseFD``).
 
         d's contacts must be those of d.qpos (a residual evaluated there): with none, the contact-free
-        model's Jacobian is taken, which is the same there."""
+        model's Jacobian is taken, which is the same there. d is left holding its own qpos' residual."""
         m = self.model
         if self._free is not None and d.ncon == 0:
             m, df = self._free, self._free_data()
             df.qpos[:], df.ctrl[:] = d.qpos, d.ctrl
             d = df
-        mujoco.mjd_inverseFD(m, d, 1e-7, True, K, None, None, None, None, None, None)
-        A = K[np.ix_(self.keep, self.keep)]
+        if self.jacobian == "mujoco":
+            mujoco.mjd_inverseFD(m, d, FD_EPS, True, K, None, None, None, None, None, None)
+            A = K[np.ix_(self.keep, self.keep)]
+        else:
+            A = self._coloured_jacobian(m, d)
         return 0.5 * (A + A.T)
+
+    def _coloured_jacobian(self, m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
+        """d r_i / d q_j [nk, nk] by forward differences of the force, one a colour (row i: perturbed dof)."""
+        q0 = d.qpos.copy()
+        f0 = _force(m, d).copy()
+        diff = np.empty((len(self._fd_steps), m.nv))
+        for c, step in enumerate(self._fd_steps):
+            d.qpos[:] = q0
+            mujoco.mj_integratePos(m, d.qpos, step, 1.0)
+            diff[c] = _force(m, d)
+        d.qpos[:] = q0
+        _force(m, d)
+        diff = (diff - f0) / FD_EPS
+        return diff[:, self.keep][self._color] * self._pattern
 
     def _data(self) -> mujoco.MjData:
         d = getattr(self._local, "d", None)
@@ -122,11 +163,7 @@ class MujocoSettler:
 
     def residual(self, d: mujoco.MjData) -> np.ndarray:
         """Generalised force [nv] needed to hold d.qpos at rest (0 at equilibrium)."""
-        d.qvel[:] = 0
-        d.qacc[:] = 0
-        mujoco.mj_inverse(self.model, d)
-        mujoco.mj_fwdActuation(self.model, d)
-        return d.qfrc_inverse - d.qfrc_actuator
+        return _force(self.model, d)
 
     def _solve_one(self, u: np.ndarray, qpos0: np.ndarray):
         m, d = self.model, self._data()
@@ -226,6 +263,15 @@ class MujocoSettler:
         if return_qpos:
             return eq, np.stack([o[5] for o in outs])
         return eq
+
+
+def _force(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
+    """Generalised force [nv] needed to hold d.qpos of model m at rest: qfrc_inverse(v = 0, a = 0) - qfrc_actuator."""
+    d.qvel[:] = 0
+    d.qacc[:] = 0
+    mujoco.mj_inverse(m, d)
+    mujoco.mj_fwdActuation(m, d)
+    return d.qfrc_inverse - d.qfrc_actuator
 
 
 def _contact_free(m: mujoco.MjModel) -> mujoco.MjModel:

@@ -13,6 +13,7 @@ import numpy as np
 from flax import struct
 
 from ..checks import check_int, check_number
+from .common import colour_columns, stiffness_pattern
 from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
@@ -207,40 +208,12 @@ class Layout:
         self.ball_q, self.ball_v = np.array(ball_q), np.array(ball_v)
         self.keep = np.setdiff1d(np.arange(m.nv), spin)
         self.nv, self.nk = m.nv, len(self.keep)
-        # Structural sparsity of the stiffness: two dofs couple only if they move the same kinematic
-        # tree (a strut and, for base struts, its slider), trees that share a tendon, or trees whose geoms can collide. A greedy distance-2 colouring of the
-        # columns lets one forward-mode pass per colour recover the whole Jacobian (40 passes, not 92).
-        body = m.body_rootid[m.dof_bodyid[self.keep]]
-        coupled = np.eye(m.nbody, dtype=bool)
-        for t in range(m.ntendon):
-            adr, num = m.tendon_adr[t], m.tendon_num[t]
-            bodies = {int(m.body_rootid[m.site_bodyid[m.wrap_objid[w]]]) for w in range(adr, adr + num)
-                      if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_SITE}
-            for a in bodies:
-                for b in bodies:
-                    coupled[a, b] = True
-        for g1, g2 in contact_pairs:  # a contact couples the trees of two geoms that can collide
-            a, b = m.body_rootid[m.geom_bodyid[g1]], m.body_rootid[m.geom_bodyid[g2]]
-            coupled[a, b] = coupled[b, a] = True
-        self.pattern = coupled[np.ix_(body, body)]
+        # Structural sparsity of the stiffness (a distance-2 colouring: one forward-mode pass per colour
+        # recovers the whole Jacobian, 40 passes, not 92): common.stiffness_pattern.
+        self.pattern = stiffness_pattern(m, contact_pairs, self.keep)
         self.color = colour_columns(self.pattern)
         self.ncolor = int(self.color.max()) + 1
         self.seeds = (self.color[:, None] == np.arange(self.ncolor)[None]).astype(np.float32)  # [nk, ncolor]
-
-
-
-def colour_columns(pattern: np.ndarray) -> np.ndarray:
-    """Greedy colouring so that no row has nonzeros in two columns of one colour."""
-    n = pattern.shape[1]
-    color = -np.ones(n, int)
-    for j in range(n):
-        rows = pattern[:, j]
-        used = {color[k] for k in range(j) if (pattern[rows, k]).any()}
-        c = 0
-        while c in used:
-            c += 1
-        color[j] = c
-    return color
 
 
 
