@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from . import assets, cli_checks, cli_ik, snapshot
+from . import assets, cli_checks, cli_ik, jaxcache, snapshot
 from .checks import MAX_POINTS
 from .data import RunFolderError
 from .cli_ik import CONTACT_HELP
@@ -347,6 +347,7 @@ def main(argv=None) -> int:
     sn.set_defaults(func=snapshot.run, prog="tensegrax snapshot")
     a = ap.parse_args(argv)
     a.command = "tensegrax " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
+    jaxcache.enable()  # a rerun reads its compiled programs back (tensegrax/jaxcache.py)
     try:
         with log_above_bars():
             return a.func(a)

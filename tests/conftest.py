@@ -1,4 +1,9 @@
 """Shared, expensive fixtures: one settler and one batch of random equilibria per session."""
+import atexit
+import os
+import shutil
+import tempfile
+
 import numpy as np
 import pytest
 
@@ -6,6 +11,12 @@ from tensegrax import formfind
 from tensegrax import geometry as geo
 from tensegrax import robot
 from tensegrax.sim.mujoco_c import MujocoSettler
+
+# The command line's compilation cache (tensegrax/jaxcache.py), in-process and in the CLI subprocesses, goes to
+# a folder of this session's, not the user's ~/.cache.
+if "TENSEGRAX_COMPILE_CACHE" not in os.environ:
+    os.environ["TENSEGRAX_COMPILE_CACHE"] = _CACHE = tempfile.mkdtemp(prefix="tensegrax-jax-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
