@@ -2,7 +2,8 @@
 
 Times the compiled epoch loop after a warm-up compile; the data are random paper-range pressures with
 a smooth synthetic 3-D map (speed does not depend on the data). ``--unroll 1,8`` times one row per
-unroll factor of the minibatch loop (TrainConfig.unroll) on the same data and key; ``--seeds 1,3`` one row per
+unroll factor of the minibatch loop (TrainConfig.unroll) on the same data and key, ``--row-align 1,16`` one per
+minibatch row alignment (TrainConfig.row_align; "auto" is the config's default on this backend); ``--seeds 1,3`` one row per
 count K of models trained together in one vmapped run (train.fit_seeds' program: K training seeds, the
 report's seed spread), whose ``train_s`` is the time of all K. Prints a table, writes JSON (a list of rows).
 """
@@ -25,13 +26,17 @@ def main():
     ap.add_argument("--n", type=int, default=40000)
     ap.add_argument("--epochs", type=int, default=500)
     ap.add_argument("--batch-size", type=int, default=100)
-    ap.add_argument("--unroll", default="1", help="comma list of minibatch-loop unroll factors")
+    ap.add_argument("--unroll", default="auto", help="comma list of minibatch-loop unroll factors (auto: "
+                    "TrainConfig's default for this backend)")
+    ap.add_argument("--row-align", default="auto", help="comma list of TrainConfig.row_align (auto: its default)")
     ap.add_argument("--flat", default="0", help="comma list of 0/1: Adam per parameter array / on one flat "
                     "vector (TrainConfig.flat_optimizer)")
     ap.add_argument("--seeds", default="1", help="comma list of K: models trained together, vmapped")
     ap.add_argument("--out", default="runs/bench_train.json")
     a = ap.parse_args()
-    unrolls = [int(x) for x in a.unroll.split(",")]
+    auto = lambda v: None if v == "auto" else int(v)
+    unrolls = [auto(x) for x in a.unroll.split(",")]
+    aligns = [auto(x) for x in a.row_align.split(",")]
     flats = [bool(int(x)) for x in a.flat.split(",")]
     seeds = [int(x) for x in a.seeds.split(",")]
     rng = np.random.default_rng(0)
@@ -44,10 +49,11 @@ def main():
     meta, rows = run_meta(), []
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"{'device':<26} {'N':>7} {'epochs':>6} {'batch':>5} {'unroll':>6} {'flat':>4} {'K':>3} {'compile s':>9} "
+    print(f"{'device':<26} {'N':>7} {'epochs':>6} {'batch':>5} {'unroll':>6} {'align':>5} {'flat':>4} {'K':>3} {'compile s':>9} "
           f"{'train s':>8} {'us/step':>8}")
-    for flat, k, K in [(f, k, K) for f in flats for k in unrolls for K in seeds]:
-        tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size, unroll=k, flat_optimizer=flat)
+    for flat, k, al, K in [(f, k, al, K) for f in flats for k in unrolls for al in aligns for K in seeds]:
+        tc = train.TrainConfig(epochs=a.epochs, batch_size=a.batch_size, unroll=k, row_align=al, flat_optimizer=flat)
+        k, al = tc.loop_shape()
         fn, args = _program(cfg, tc, p, ds, K)
         t = time.perf_counter()
         compiled = fn.lower(*args).compile()
@@ -56,12 +62,12 @@ def main():
         p2, _, m = compiled(*args)  # the compiled executable itself: no second compile
         jax.block_until_ready(m["loss"])
         dt = time.perf_counter() - t
-        rows.append({**meta, "n": a.n, "epochs": a.epochs, "batch_size": a.batch_size, "unroll": k, "flat_optimizer": flat,
+        rows.append({**meta, "n": a.n, "epochs": a.epochs, "batch_size": a.batch_size, "unroll": k, "row_align": al, "flat_optimizer": flat,
                      "seeds": K, "steps": steps,
                      "compile_s": comp, "train_s": dt, "us_per_step": 1e6 * dt / steps,
                      "final_loss": np.asarray(m["loss"])[..., -1].round(4).tolist(), "hidden": list(cfg.hidden)})
         r = rows[-1]
-        print(f"{r['device']:<26} {a.n:>7} {a.epochs:>6} {a.batch_size:>5} {k:>6} {int(flat):>4} {K:>3} {comp:>9.1f} "
+        print(f"{r['device']:<26} {a.n:>7} {a.epochs:>6} {a.batch_size:>5} {k:>6} {al:>5} {int(flat):>4} {K:>3} {comp:>9.1f} "
               f"{dt:>8.1f} {r['us_per_step']:>8.1f}", flush=True)
         out.write_text(json.dumps(rows, indent=2))  # after every row: a run cut short keeps what it measured
 

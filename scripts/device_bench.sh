@@ -13,7 +13,8 @@
 # RES_CHUNK (settle): comma list of MjxSettler.res_chunk (0: its default; at least the batch: every residual each iteration).
 # HALVINGS (settle): comma list of MjxSettler.max_halvings (default: its own; none: never stop a sample early).
 # TAIL (settle): comma list of default/on/off, MjxSettler.tail_chunks (a tail of stragglers in one small chunk).
-# TRAIN_EPOCHS (train, train_flags): epochs timed (default the paper's 500).
+# TRAIN_EPOCHS (train, train_flags): epochs timed (default the paper's 500); TRAIN_UNROLL, TRAIN_ALIGN, TRAIN_FLAT, TRAIN_SEEDS:
+#   comma lists of TrainConfig.unroll / row_align ("auto": its default on the device), flat_optimizer (0/1) and seeds.
 # csettle: the C MuJoCo settle on the machine's cores, both Jacobians (CS_JACOBIAN) at CS_THREADS threads.
 # STIFFNESS (settle): comma list of closed_form (default) and mjx, the Jacobians MjxSettler takes.
 # CONTACT (settle): on,off (default): the committed asset (strut contact) and the contact-free model, one run.
@@ -86,9 +87,9 @@ pack() { [ -d $REPRO ] || return 0
 trap 'kill $PACKER 2>/dev/null; rm -rf "$TMPD"' EXIT
 for job in ${JOBS:-train settle}; do
   case $job in
-    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --seeds "${TRAIN_SEEDS:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
+    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --seeds "${TRAIN_SEEDS:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
     train_flags) XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
-              timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-1}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
+              timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
               --c-samples "${C_SAMPLES:-2000}" --agree 64 --contact "${CONTACT:-on,off}" --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --jac-chunk "${JAC_CHUNK:-0}" --res-chunk "${RES_CHUNK:-0}" --max-halvings "${HALVINGS:-default}" --tail "${TAIL:-default}" --stiffness "${STIFFNESS:-closed_form}" --step-residual "${STEP_RESIDUAL:-mjx,closed_form}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
     csettle) timeout ${CSETTLE_TIMEOUT:-200} python3 scripts/bench_settle_cpu.py --n "${CS_N:-400}" --jacobian "${CS_JACOBIAN:-mujoco,coloured}" \

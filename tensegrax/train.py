@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from . import vae
 from .checks import check_int, check_number
@@ -27,14 +28,18 @@ from .checks import check_int, check_number
 class TrainConfig:
     """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7).
 
-    unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
-    A speed knob only: fewer loop iterations (on a GPU each one costs a device-to-host check of the
-    loop condition) for a larger program; results agree up to float32 reassociation.
-    flat_optimizer: Adam on all parameters as one flat vector (``optax.flatten``): one fused moment
-    and parameter update a step instead of one per layer array (the step's XLA program on CPU: 216 ->
-    171 fusions), for the launch-bound GPU step; the same arithmetic and result. Off by default: on
-    the 2-core CPU the step is ~20 % slower with it (5.0 -> 6.1 ms, the gradient concatenation and
-    the unflattening copy every step) and it is not yet measured on a GPU.
+    unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``);
+    None: 4 on a GPU (paper setting on an H200: 98.7 us a step, against 101.4 at 2 and 102.2 at 1), 1
+    elsewhere (on a CPU it gains nothing and lengthens the compile). A speed knob only: results agree
+    up to float32 reassociation.
+    row_align: a minibatch is computed on its rows padded with weight-0 rows to a multiple of this
+    (None: 16 on a GPU, 1 elsewhere). At the paper's batch of 100, XLA's GPU matrix products pad their
+    contraction over the rows to 112 in a kernel of its own before every weight gradient; given 112
+    rows (12 of weight 0) they do not (H200: 98.3 against 105.9 us a step at unroll 4). The minibatches and
+    the arithmetic on their rows are those of ``batch_size``: results agree up to float32 reassociation.
+    flat_optimizer: the Adam state's form, in memory and in checkpoints: one moment vector of all
+    parameters (``optax.flatten``'s state) or one per parameter array (the default). Training runs on
+    one flat parameter vector either way (:func:`make_train_fn`): the same arithmetic.
     clip_norm: each minibatch's gradient is clipped to this global norm before Adam (None: no clip).
     Active learning needs it. The acquisition seeks points where the model is unsure, and on the
     paper preset those lie far outside the data (tip z down to 0.77 m against 0.98-1.23 m in D_0, 16
@@ -52,17 +57,25 @@ class TrainConfig:
     batch_size: int = 100
     learning_rate: float = 1e-3
     gamma: float = 1.0
-    unroll: int = 1
+    unroll: int | None = None
+    row_align: int | None = None
     flat_optimizer: bool = False
     clip_norm: float | None = 1.0
 
     def __post_init__(self):
-        for k in ("epochs", "batch_size", "unroll"):
-            check_int(f"training config: {k}", getattr(self, k))
+        for k in ("epochs", "batch_size", "unroll", "row_align"):
+            if getattr(self, k) is not None or k in ("epochs", "batch_size"):
+                check_int(f"training config: {k}", getattr(self, k))
         check_number("training config: learning_rate", self.learning_rate, above=0)
         check_number("training config: gamma", self.gamma, least=0)
         if self.clip_norm is not None:
             check_number("training config: clip_norm", self.clip_norm, above=0)
+
+    def loop_shape(self) -> tuple[int, int]:
+        """(unroll, row_align) on this process's default backend."""
+        gpu = jax.default_backend() == "gpu"
+        return (self.unroll if self.unroll is not None else (4 if gpu else 1),
+                self.row_align if self.row_align is not None else (16 if gpu else 1))
 
 
 @struct.dataclass
@@ -111,15 +124,34 @@ def make_dataset(u, y, mask=None, capacity: int | None = None, n_u: int | None =
     return Dataset(u=jnp.asarray(u), y=jnp.asarray(y), mask=jnp.asarray(m))
 
 
-def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
+def _adam(tc: TrainConfig) -> optax.GradientTransformation:
     adam = optax.adam(tc.learning_rate)
-    if tc.clip_norm is not None:
-        adam = optax.chain(optax.clip_by_global_norm(tc.clip_norm), adam)
-    return optax.flatten(adam) if tc.flat_optimizer else adam
+    return adam if tc.clip_norm is None else optax.chain(optax.clip_by_global_norm(tc.clip_norm), adam)
+
+
+def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
+    """The optimiser on the network's parameter tree, its state in ``tc.flat_optimizer``'s form."""
+    return optax.flatten(_adam(tc)) if tc.flat_optimizer else _adam(tc)
 
 
 def init_opt_state(tc: TrainConfig, params):
     return make_optimizer(tc).init(params["net"])
+
+
+METRICS = ("loss", "recon", "kl", "task", "u_mse", "kl_units")
+
+
+def _state_flat(state, treedef):
+    """An optimiser state with every part shaped as the network (a per-array moment) raveled to one
+    vector: the state of the same optimiser on the flat parameter vector (optax.flatten's state)."""
+    is_net = lambda x: jax.tree_util.tree_structure(x) == treedef
+    return jax.tree_util.tree_map(lambda x: ravel_pytree(x)[0] if is_net(x) else x, state, is_leaf=is_net)
+
+
+def _state_like(flat, template, treedef, unravel):
+    """:func:`_state_flat`'s inverse: ``flat`` back into the form of ``template``."""
+    is_net = lambda x: jax.tree_util.tree_structure(x) == treedef
+    return jax.tree_util.tree_map(lambda t, f: unravel(f) if is_net(t) else f, template, flat, is_leaf=is_net)
 
 
 def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None):
@@ -130,48 +162,58 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
     dataset's capacity trains as one minibatch of all of its rows. The normalisation in
     ``params["norm"]`` is fixed (not trained). Not jitted here: wrap with ``jax.jit`` or trace it into a
     larger compiled step (active learning).
+
+    Inside, the parameters and Adam's moments are flat vectors, so a step's update is one fused
+    kernel, not one per parameter array; an epoch gathers its minibatches and draws their noise once,
+    and the minibatch loop carries the metrics' sums as one vector. The GPU step is launch-bound (a
+    512-256-128 network on 100 rows), so kernels per step are its cost.
     """
     E = tc.epochs if epochs is None else int(epochs)
-    opt = make_optimizer(tc)
-
-    def step(carry, xs):
-        net, opt_state, key, data, norm = carry
-        idx, valid = xs
-        key, k = jax.random.split(key)
-        w = valid.astype(jnp.float32)
-        u = jnp.where(valid[:, None], data.u[idx], 0.5 * (norm["u_lo"] + norm["u_hi"]))
-        y = jnp.where(valid[:, None], data.y[idx], norm["y_mean"])
-
-        def f(net_):
-            return vae.loss_terms(cfg, {"net": net_, "norm": norm}, k, u, y, w, tc.gamma)
-
-        (_, terms), g = jax.value_and_grad(f, has_aux=True)(net)
-        upd, new_opt = opt.update(g, opt_state, net)
-        new_net = optax.apply_updates(net, upd)
-        has = w.sum() > 0  # a minibatch of padding only leaves parameters and Adam state alone
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(has, a, b), new, old)
-        terms = jax.tree_util.tree_map(lambda t: t * w.sum(), terms)  # weighted sums -> epoch means
-        return (keep(new_net, net), keep(new_opt, opt_state), key, data, norm), (terms, w.sum())
-
-    def epoch(carry, key):
-        net, opt_state, data, norm = carry
-        N = data.capacity
-        bs = min(tc.batch_size, N)  # a batch larger than the dataset is one minibatch of all of it (static)
-        nb = -(-N // bs)
-        kp, ks = jax.random.split(key)
-        order = jnp.argsort(jnp.where(data.mask, jax.random.uniform(kp, (N,)), jnp.inf))  # valid first
-        idx = jnp.concatenate([order, jnp.zeros(nb * bs - N, order.dtype)]).reshape(nb, bs)
-        valid = (data.mask[idx] & (jnp.arange(nb * bs) < N).reshape(nb, bs))
-        (net, opt_state, _, _, _), (terms, wsum) = jax.lax.scan(step, (net, opt_state, ks, data, norm), (idx, valid),
-                                                                 unroll=tc.unroll)
-        W = jnp.maximum(wsum.sum(), 1e-12)
-        metrics = jax.tree_util.tree_map(lambda t: t.sum(0) / W, terms)
-        return (net, opt_state, data, norm), metrics
+    opt = _adam(tc)
+    unroll, align = tc.loop_shape()
+    n_eps = cfg.n_y + cfg.n_z + cfg.n_u
+    sizes = [cfg.n_z if k == "kl_units" else 1 for k in METRICS]
 
     def train(params, opt_state, data: Dataset, key):
-        keys = jax.random.split(key, E)
-        (net, opt_state, _, _), metrics = jax.lax.scan(epoch, (params["net"], opt_state, data, params["norm"]), keys)
-        return {"net": net, "norm": params["norm"]}, opt_state, metrics
+        norm = params["norm"]
+        theta, unravel = ravel_pytree(params["net"])
+        treedef = jax.tree_util.tree_structure(params["net"])
+
+        def step(carry, xs):
+            theta, s, acc = carry
+            u, y, valid, eps = xs
+            w = valid.astype(jnp.float32)
+            f = lambda th: vae.loss_terms_eps(cfg, {"net": unravel(th), "norm": norm}, eps, u, y, w, tc.gamma)
+            (_, terms), g = jax.value_and_grad(f, has_aux=True)(theta)
+            upd, s_new = opt.update(g, s, theta)
+            has = w.sum() > 0  # a minibatch of padding only leaves parameters and Adam state alone
+            theta = jnp.where(has, theta + upd, theta)
+            s = jax.tree_util.tree_map(lambda a, b: jnp.where(has, a, b), s_new, s)
+            sums = [jnp.ravel(terms[k]) * w.sum() for k in METRICS]  # weighted sums -> epoch means
+            return (theta, s, acc + jnp.concatenate(sums + [w.sum()[None]])), None
+
+        def epoch(carry, key):
+            N = data.capacity
+            bs = min(tc.batch_size, N)  # a batch larger than the dataset is one minibatch of all of it (static)
+            nb, rows = -(-N // bs), -(-bs // align) * align
+            kp, ke = jax.random.split(key)
+            order = jnp.argsort(jnp.where(data.mask, jax.random.uniform(kp, (N,)), jnp.inf))  # valid first
+            idx = jnp.concatenate([order, jnp.zeros(nb * bs - N, order.dtype)]).reshape(nb, bs)
+            valid = data.mask[idx] & (jnp.arange(nb * bs) < N).reshape(nb, bs)
+            pad = lambda a: jnp.pad(a, ((0, 0), (0, rows - bs)) + ((0, 0),) * (a.ndim - 2))
+            idx, valid = pad(idx), pad(valid)  # weight-0 rows up to the alignment
+            u = jnp.where(valid[..., None], data.u[idx], 0.5 * (norm["u_lo"] + norm["u_hi"]))
+            y = jnp.where(valid[..., None], data.y[idx], norm["y_mean"])
+            eps = pad(jax.random.normal(ke, (nb, bs, n_eps)))  # the same noise whatever the alignment
+            (theta, s, acc), _ = jax.lax.scan(step, (*carry, jnp.zeros(sum(sizes) + 1)), (u, y, valid, eps),
+                                              unroll=unroll)
+            W = jnp.maximum(acc[-1], 1e-12)
+            parts = jnp.split(acc[:-1] / W, np.cumsum(sizes)[:-1])
+            return (theta, s), {k: p if k == "kl_units" else p[0] for k, p in zip(METRICS, parts)}
+
+        s0 = _state_flat(opt_state, treedef)
+        (theta, s), metrics = jax.lax.scan(epoch, (theta, s0), jax.random.split(key, E))
+        return ({"net": unravel(theta), "norm": norm}, _state_like(s, opt_state, treedef, unravel), metrics)
 
     return train
 

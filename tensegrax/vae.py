@@ -67,7 +67,9 @@ class _Gauss(nn.Module):
 
 
 class VAENet(nn.Module):
-    """The two networks on normalised inputs. ``__call__`` only builds parameters (encode + decode)."""
+    """The two networks on normalised inputs: the parameters' structure and names. ``__call__`` only
+    builds parameters (:func:`init`); the model is evaluated by :func:`encode_n` / :func:`decode_n`,
+    pure functions of these parameters that give what ``encode`` / ``decode`` here give."""
 
     cfg: VAEConfig
 
@@ -143,14 +145,38 @@ def denorm_y(params, yn, sn=None):
 
 
 # ------------------------------------------------------------------------------ public model functions
+def _dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def _gauss_heads(heads, h, sigma_min: float):
+    """The Gaussian heads on one hidden layer h as one matrix product (a launch-bound GPU step pays
+    per kernel): [(mu, sigma) of each head], as :class:`_Gauss` computes them one by one."""
+    W = jnp.concatenate([hd[k]["kernel"] for hd in heads for k in ("mu", "sigma")], axis=1)
+    o = h @ W + jnp.concatenate([hd[k]["bias"] for hd in heads for k in ("mu", "sigma")])
+    sizes = [hd[k]["bias"].shape[0] for hd in heads for k in ("mu", "sigma")]
+    parts = jnp.split(o, np.cumsum(sizes)[:-1], axis=-1)
+    return [(parts[2 * i], nn.softplus(parts[2 * i + 1]) + sigma_min) for i in range(len(heads))]
+
+
 def encode_n(cfg, params, un):
-    """Encoder on normalised u: (mu_y, sigma_y, mu_z, sigma_z), normalised units."""
-    return VAENet(cfg).apply({"params": params["net"]}, un, method=VAENet.encode)
+    """Encoder on normalised u: (mu_y, sigma_y, mu_z, sigma_z), normalised units. A pure function of
+    ``params["net"]``, the same as :meth:`VAENet.encode` with both heads in one matrix product."""
+    net, act = params["net"], ACTIVATIONS[cfg.activation]
+    h = un
+    for i in range(len(cfg.hidden)):
+        h = act(_dense(net[f"enc_{i}"], h))
+    (my, sy), (mz, sz) = _gauss_heads([net["head_y"], net["head_z"]], h, cfg.sigma_min)
+    return my, sy, mz, sz
 
 
 def decode_n(cfg, params, yn, z):
-    """Decoder on normalised y and z: (mu_u, sigma_u), normalised units."""
-    return VAENet(cfg).apply({"params": params["net"]}, yn, z, method=VAENet.decode)
+    """Decoder on normalised y and z: (mu_u, sigma_u), normalised units (as :meth:`VAENet.decode`)."""
+    net, act = params["net"], ACTIVATIONS[cfg.activation]
+    h = jnp.concatenate([yn, z], axis=-1)
+    for i in range(len(cfg.hidden)):
+        h = act(_dense(net[f"dec_{i}"], h))
+    return _gauss_heads([net["head_u"]], h, cfg.sigma_min)[0]
 
 
 def encode(cfg, params, u):
@@ -230,7 +256,17 @@ def kl_std_normal(mu, sigma):
 
 
 def loss_terms(cfg, params, key, u, y, w, gamma: float):
-    """The paper's objective on a weighted batch, as a loss to minimise (= -L of eq. 6).
+    """The paper's objective on a weighted batch, as a loss to minimise (= -L of eq. 6); the noise of
+    its samples drawn from ``key`` (y, z and u in turn). See :func:`loss_terms_eps`."""
+    ky, kz, ku = jax.random.split(key, 3)
+    B = u.shape[0]
+    eps = jnp.concatenate([jax.random.normal(ky, (B, cfg.n_y)), jax.random.normal(kz, (B, cfg.n_z)),
+                           jax.random.normal(ku, (B, cfg.n_u))], axis=-1)
+    return loss_terms_eps(cfg, params, eps, u, y, w, gamma)
+
+
+def loss_terms_eps(cfg, params, eps, u, y, w, gamma: float):
+    """The paper's objective on a weighted batch with given standard normal noise eps [B, m + d + n].
 
     u: [B, n] MPa, y: [B, m] m, w: [B] row weights (0 for padding; rows are averaged with w).
     One reparameterised sample of y, z (encoder) and of u (decoder output units) per row:
@@ -240,12 +276,12 @@ def loss_terms(cfg, params, key, u, y, w, gamma: float):
     Returns (loss, dict(loss, recon, kl, task, kl_units [d], u_mse)).
     """
     un, yn = norm_u(params, u), norm_y(params, y)
-    ky, kz, ku = jax.random.split(key, 3)
+    ey, ez, eu = jnp.split(eps, [cfg.n_y, cfg.n_y + cfg.n_z], axis=-1)
     my, sy, mz, sz = encode_n(cfg, params, un)
-    ys = my + sy * jax.random.normal(ky, my.shape)
-    zs = mz + sz * jax.random.normal(kz, mz.shape)
+    ys = my + sy * ey
+    zs = mz + sz * ez
     mu, su = decode_n(cfg, params, ys, zs)
-    u_sample = mu + su * jax.random.normal(ku, mu.shape)  # reparameterised output units (Fig. 3)
+    u_sample = mu + su * eu  # reparameterised output units (Fig. 3)
     recon = gauss_logpdf(un, mu, su).sum(-1)
     kl_u = kl_std_normal(mz, sz)  # [B, d]
     kl = jnp.abs(kl_u.sum(-1))

@@ -84,6 +84,36 @@ def test_unrolled_minibatch_loop_trains_the_same(small_train):
     with pytest.raises(ValueError, match="unroll must be an integer >= 1, got 0"):
         train.TrainConfig(unroll=0)
 
+def test_row_alignment_adds_rows_of_weight_zero_only(small_train):
+    """TrainConfig.row_align pads each minibatch with weight-0 rows (a GPU's matrix products then need no
+    padding kernels of their own): the same training, up to float32 reassociation."""
+    tc, fn = small_train
+    p, u, y = _params(n=50)
+    d = train.make_dataset(u, y, capacity=80)
+    o, k = train.init_opt_state(tc, p), jax.random.PRNGKey(3)
+    p1, o1, m1 = jax.jit(train.make_train_fn(CFG, train.TrainConfig(epochs=2, batch_size=16, row_align=1)))(p, o, d, k)
+    p2, o2, m2 = jax.jit(train.make_train_fn(CFG, train.TrainConfig(epochs=2, batch_size=16, row_align=24)))(p, o, d, k)
+    for a, b in zip(jax.tree_util.tree_leaves((p1, o1)), jax.tree_util.tree_leaves((p2, o2))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m1["loss"]), np.asarray(m2["loss"]), rtol=1e-5)
+    # and off a GPU the default is no padding
+    assert train.TrainConfig().loop_shape() == ((4, 16) if jax.default_backend() == "gpu" else (1, 1))
+
+
+def test_the_pure_encoder_and_decoder_are_the_flax_modules():
+    """encode_n / decode_n (each Gaussian head pair in one matrix product) give what VAENet's methods give."""
+    p, u, y = _params(n=9)
+    un = vae.norm_u(p, jnp.asarray(u, jnp.float32))
+    net = vae.VAENet(CFG)
+    enc = net.apply({"params": p["net"]}, un, method=vae.VAENet.encode)
+    for a, b in zip(vae.encode_n(CFG, p, un), enc):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    z = jax.random.normal(jax.random.PRNGKey(1), (9, CFG.n_z))
+    dec = net.apply({"params": p["net"]}, enc[0], z, method=vae.VAENet.decode)
+    for a, b in zip(vae.decode_n(CFG, p, enc[0], z), dec):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
 def test_a_batch_larger_than_the_dataset_is_one_minibatch_of_all_of_it():
     """batch_size above the capacity trains as batch_size == capacity (no padding minibatch rows are
     allocated: a batch of 10**8 would otherwise ask XLA for terabytes)."""
