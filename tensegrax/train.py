@@ -29,9 +29,9 @@ class TrainConfig:
     """Epochs per call, batch size, Adam learning rate and the KL weight gamma (eq. 7).
 
     unroll: minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``);
-    None: 4 on a GPU (paper setting on an H200: 98.7 us a step, against 101.4 at 2 and 102.2 at 1), 1
-    elsewhere (on a CPU it gains nothing and lengthens the compile). A speed knob only: results agree
-    up to float32 reassociation.
+    None: 4 on a GPU (paper setting, rows aligned to 16, on an H200: 98.3 / 100.4 / 102.2 us a step at
+    4 / 2 / 1), 1 elsewhere (on a CPU it gains nothing and lengthens the compile). A speed knob only:
+    results agree up to float32 reassociation.
     row_align: a minibatch is computed on its rows padded with weight-0 rows to a multiple of this
     (None: 16 on a GPU, 1 elsewhere). At the paper's batch of 100, XLA's GPU matrix products pad their
     contraction over the rows to 112 in a kernel of its own before every weight gradient; given 112
