@@ -63,9 +63,8 @@ class TrainConfig:
     clip_norm: float | None = 1.0
 
     def __post_init__(self):
-        for k in ("epochs", "batch_size", "unroll", "row_align"):
-            if getattr(self, k) is not None or k in ("epochs", "batch_size"):
-                check_int(f"training config: {k}", getattr(self, k))
+        for k in ("epochs", "batch_size") + tuple(k for k in ("unroll", "row_align") if getattr(self, k) is not None):
+            check_int(f"training config: {k}", getattr(self, k))
         check_number("training config: learning_rate", self.learning_rate, above=0)
         check_number("training config: gamma", self.gamma, least=0)
         if self.clip_norm is not None:

@@ -83,6 +83,9 @@ def test_unrolled_minibatch_loop_trains_the_same(small_train):
     np.testing.assert_allclose(np.asarray(m1["loss"]), np.asarray(m3["loss"]), rtol=1e-5)
     with pytest.raises(ValueError, match="unroll must be an integer >= 1, got 0"):
         train.TrainConfig(unroll=0)
+    with pytest.raises(ValueError, match="row_align must be an integer >= 1, got 0"):
+        train.TrainConfig(row_align=0)
+
 
 def test_row_alignment_adds_rows_of_weight_zero_only(small_train):
     """TrainConfig.row_align pads each minibatch with weight-0 rows (a GPU's matrix products then need no
