@@ -45,8 +45,9 @@ def main():
                          "(MjxSettler.pool; rows with P >= batch are skipped)")
     ap.add_argument("--broyden", default="0", help="comma list of 0/1: without / with Broyden updates "
                     "of the stored inverses between Jacobians (MjxSettler.broyden)")
-    ap.add_argument("--stiffness", default="closed_form", help="comma list: mjx (Jacobians through MJX's pipeline) "
-                    "and/or closed_form (tensegrax.sim.statics; MjxSettler.stiffness)")
+    ap.add_argument("--stiffness", default="assembled", help="comma list: assembled (the closed form's Hessian element "
+                    "by element, tensegrax.sim.stiffness), closed_form (forward mode of tensegrax.sim.statics' rest "
+                    "force) and/or mjx (forward mode through MJX's pipeline); MjxSettler.stiffness")
     ap.add_argument("--step-residual", default="mjx", help="comma list: mjx (steps on MJX's residual) and/or "
                     "closed_form (steps on the closed form, MJX's residual decides at the end; MjxSettler.step_residual)")
     ap.add_argument("--contact", default="on", help="comma list of on/off: the committed asset (strut contact) "

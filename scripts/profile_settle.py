@@ -4,7 +4,8 @@
 
 Stages, each one jitted program vmapped over B states (float32 at full matmul precision, as in the settle;
 the best of --repeat timed calls after the compiling one): MJX's residual (the one that judges convergence),
-the closed-form residual, the closed-form Jacobian (40 coloured JVPs, in the settler's chunks), the inverse of
+the closed-form residual, the Jacobian (the settler's: by default the closed form's assembled Hessian, and the
+closed form's 40 coloured JVPs, in the settler's chunks), the inverse of
 B stiffness matrices (jnp.linalg: LAPACK / cuSOLVER, and the plain-JAX Gauss-Jordan), the alternatives to a
 stored inverse (an LU or Cholesky factorisation and one solve with it), the Cholesky stability check, the
 chord step's matrix-vector product and the tangent update; then one whole loop iteration without Jacobians
@@ -64,7 +65,9 @@ def _stages(s: MjxSettler, q, u, r, A):
     return {
         "residual, MJX": (jax.vmap(s.residual), (q, u)),
         "residual, closed form": (jax.vmap(s.statics.residual), (q, u)),
-        f"Jacobian, closed form (chunks of {s.jac_chunk})": (s._jac_batched, (q, u)),
+        f"Jacobian, {s.stiffness} (chunks of {s.jac_chunk})": (s._jac_batched, (q, u)),
+        **({f"Jacobian, closed_form's forward mode (chunks of {s.jac_chunk})":
+            (lambda q, u: s._jac_batched(q, u, "closed_form"), (q, u))} if s.stiffness != "closed_form" else {}),
         "inverse, jnp.linalg.inv": (jnp.linalg.inv, (A,)),
         "inverse, Gauss-Jordan (plain JAX)": (jax.vmap(inv_gauss_jordan), (A,)),
         "stability check, Cholesky": (jnp.linalg.cholesky, (A,)),

@@ -324,13 +324,16 @@ def test_residuals_of_only_the_stepping_samples_settle_the_same_equilibria(mjx_b
 
     Not all 64 need converge: MJX's contact residual differs by up to ~2e-4 of its size between vmaps of
     16 and 64 rows (XLA vectorises them differently; 2e-6 without contact), and one straggler here
-    (input 43) then takes another path and sticks at ~1.8 N (the one-vmap settle converges it)."""
+    (input 43) then takes another path and sticks at ~1.8 N (the one-vmap settle converges it).
+    Each settle stops somewhere within the contact tolerance (3e-2 N), so the tips are compared at the
+    issue's 1 mm, as in the tail-chunk test below (measured with the assembled stiffness: 0.54 mm at
+    most, 1e-6-1e-4 m for most; 0.5 mm was the bound while the Jacobians were forward mode)."""
     s = MjxSettler(res_chunk=16)
     eq = s.settle(agree_inputs)
     ref, _ = mjx_batch
     ok = eq.converged
     assert s.res_chunk == 16 and ok.sum() >= 63 and np.all(eq.residual[ok] < s.tol)
-    assert np.linalg.norm(eq.tip - ref.tip, axis=-1)[ok].max() < 5e-4
+    assert np.linalg.norm(eq.tip - ref.tip, axis=-1)[ok].max() < 1e-3
     assert_agrees_with_c(eq, settler.settle(agree_inputs), rows=ok)
 
 
@@ -458,7 +461,9 @@ def test_unstable_verdicts_flag_equilibria_without_moving_them(agree_inputs, set
 @pytest.mark.slow
 def test_split_and_padded_batches_compile_one_shape(agree_inputs, mjx_batch):
     """batch_sizes (16,) over 40 inputs: three calls of the one padded shape (a single compile), the
-    results in input order and equal to the one-call settle within the tolerance's reach."""
+    results in input order and equal to the one-call settle within the tolerance's reach: the issue's 1 mm,
+    as in the chunk tests (measured with the assembled stiffness: 0.54 mm at most, under 2e-5 m for most;
+    0.5 mm was the bound while the Jacobians were forward mode)."""
     s = MjxSettler(batch_sizes=(16,))
     assert [s.padded_size(b) for b in (1, 5, 16)] == [16, 16, 16]
     eq, q = s.settle(agree_inputs[:40], return_qpos=True)
@@ -467,7 +472,7 @@ def test_split_and_padded_batches_compile_one_shape(agree_inputs, mjx_batch):
     ref = mjx_batch[0]
     both = eq.converged & ref.converged[:40]
     assert both.mean() >= 38 / 40
-    assert np.linalg.norm(eq.tip - ref.tip[:40], axis=-1)[both].max() < 5e-4
+    assert np.linalg.norm(eq.tip - ref.tip[:40], axis=-1)[both].max() < 1e-3
     s.settle(agree_inputs[:3])  # a small call pads up to the one size: no new shape
     assert s._solve._cache_size() == 1
     menu = MjxSettler(batch_sizes=(256, 8, 256))
@@ -537,7 +542,7 @@ def test_closed_form_contact_law_matches_mjx(contact_case):
     place of MJX's collision and constraint rows) is as close to zero as MJX's own, against contact
     forces of tens of newtons, and its derivatives along random tangent directions equal MJX's there."""
     s, u, _, qc = contact_case
-    assert s.contact and s.stiffness == "closed_form" and s.tol == 3e-2 and s.relin_frac == 1.0
+    assert s.contact and s.stiffness == "assembled" and s.tol == 3e-2 and s.relin_frac == 1.0
     # only struts of one stage may touch, and they already share cylinders: the colouring of the
     # contact-free model (40 passes, not one per tangent coordinate)
     assert s.layout.ncolor == 40 < s.layout.nk

@@ -4,9 +4,10 @@ At an equilibrium q*(u) the reduced rest force vanishes, r(q*(u), u) = 0, so alo
 pressures ``K dx + (dr/du) du = 0``: the equilibrium moves by ``dx = -K^-1 (dr/du) du`` in the settle's
 tangent space (slides in m, ball joints as body-frame rotation vectors, strut spins left out), and qpos by
 the tangent map of :func:`tensegrax.sim.newton.integrate` applied to it. K is the tangent stiffness the Newton
-settle works with, here the forward-mode Jacobian of the closed-form rest force
-(:class:`~tensegrax.sim.statics.ClosedFormStatics`, which covers the cable springs, the cylinders, gravity,
-the cylinders' soft end stops and, in a model with contact, the frictionless strut contacts).
+settle works with, here the Hessian of the closed form's energy assembled element by element
+(:mod:`tensegrax.sim.stiffness`) from :class:`~tensegrax.sim.statics.ClosedFormStatics`, which covers the
+cable springs, the cylinders, gravity, the cylinders' soft end stops and, in a model with contact, the
+frictionless strut contacts.
 
 Why float64: the tower's sway modes are ~10^5 times softer than its cables, and in float32 the closed form's
 softest eigenvalue comes out 10 % off (docs/model.md, "MJX settle"), which is where the tip's sensitivity lives.
@@ -33,6 +34,7 @@ from .common import TOP_NODES
 from .mjx_physics import contact_pairs
 from .newton import Layout, integrate
 from .statics import ClosedFormStatics
+from .stiffness import AssembledStiffness
 
 _TOP = np.array(TOP_NODES, np.int32)
 
@@ -56,6 +58,7 @@ class ImplicitEquilibrium:
         with jax.enable_x64(True):
             self.statics64 = ClosedFormStatics(m, self._integrate, self.layout.nk, contact_pairs=pairs,
                                                dtype=jnp.float64)
+            self.stiffness64 = AssembledStiffness(m, self.statics64, self.layout.keep)
         self.statics32 = ClosedFormStatics(m, self._integrate, self.layout.nk, contact_pairs=pairs)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}")
                                   for i in range(geo.N_NODES)], np.int32)
@@ -71,14 +74,10 @@ class ImplicitEquilibrium:
     def _stiffness(self, q, u):
         """(K [nk, nk], dr/du [nk, 40]) at qpos q [nq] under u [40], float64 (call inside ``enable_x64``).
 
-        K by one forward-mode pass a colour of the structural sparsity (``newton.Layout``), then scattered."""
-        L = self.layout
+        K the closed form's Hessian assembled element by element (:mod:`tensegrax.sim.stiffness`)."""
         q, u = q.astype(jnp.float64), u.astype(jnp.float64)
         res = self.statics64.residual
-        f = lambda x: res(self._integrate(q, x), u)  # noqa: E731
-        x0 = jnp.zeros(L.nk, jnp.float64)
-        JS = jax.vmap(lambda v: jax.jvp(f, (x0,), (v,))[1])(jnp.asarray(L.seeds.T, jnp.float64))
-        K = jnp.where(L.pattern, JS[L.color].T, 0.0)
+        K = self.stiffness64(q, u)
         # r is affine in the clamped pressures, so dr/du is the slope inside the control range: taken at
         # its middle, a channel on a bound gets the slope into the box (the clamp's own derivative is
         # 1/2 there, jnp.clip's convention at a tie), and the box is the caller's to keep

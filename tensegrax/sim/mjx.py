@@ -12,10 +12,12 @@ needs ~10.
 * Coordinates: Newton works in the tangent space of qpos without the 20 strut-spin dofs (no stiffness):
   slides move additively, ball joints by a right-multiplied exponential map (the body-frame convention of
   ``mj_integratePos``), written here with a series-safe sinc so ``jax.jacfwd`` through it is exact at zero.
-* Jacobian: forward mode (40 coloured tangent directions) of the tower's closed-form rest force
-  (:mod:`tensegrax.sim.statics`, read from the same MjModel; a test holds it and its Jacobian to MJX's),
-  9-15x cheaper per sample than the same forward mode through MJX's pipeline on CPU (``stiffness="mjx"``
-  keeps that). Every residual, step acceptance and convergence verdict is MJX's own; the Jacobian only
+* Jacobian: the Hessian of the tower's closed-form energy (:mod:`tensegrax.sim.statics`, read from the same
+  MjModel; a test holds its rest force and Jacobian to MJX's), assembled element by element
+  (:mod:`tensegrax.sim.stiffness`: 5 forward-mode passes of the struts' point kinematics and a 3 x 3 or
+  12 x 12 block a tendon or contact pair). It equals the 40 coloured forward-mode passes of the closed
+  form's rest force (``stiffness="closed_form"``) to float64 round-off at 3.1x less CPU time a sample,
+  and those were 9-15x cheaper than the same passes through MJX's pipeline (``stiffness="mjx"``). Every residual, step acceptance and convergence verdict is MJX's own; the Jacobian only
   shapes the steps and decides stability. The first Jacobian of every sample is affine in the pressures
   at the reference pose, ``K0 + sum_c u_c K_c``, precomputed once, and so is the residual there
   (``r0 + sum_c u_c R_c``, u clamped to the control range as MuJoCo clamps ctrl); afterwards a chord
@@ -122,13 +124,14 @@ class MjxSettler(MjxPhysics):
         with jax.default_matmul_precision("highest"):
             return self._solve_batch(const, u, q0)
 
-    def _jac_batched(self, q, u):
-        """Jacobians [B, nk, nk], in sequential chunks of at most ``jac_chunk`` samples to bound memory.
+    def _jac_batched(self, q, u, stiffness: str | None = None):
+        """Jacobians [B, nk, nk], in sequential chunks of at most ``jac_chunk`` samples to bound memory
+        (``stiffness``: as :meth:`jacobian`, default the settler's).
 
         The chunks are equal (B split into k = ceil(B / jac_chunk) chunks, padded by < k repeated rows),
         so the Jacobian is traced once: ``lax.map``'s ``batch_size`` traces a second copy for a remainder.
         """
-        f = jax.vmap(self.jacobian)
+        f = jax.vmap(lambda a, b: self.jacobian(a, b, stiffness))
         B = q.shape[0]
         if B <= self.jac_chunk:
             return f(q, u)

@@ -17,6 +17,7 @@ from .. import geometry as geo
 from .common import strut_radius_of
 from .newton import Layout, integrate
 from .statics import ClosedFormStatics
+from .stiffness import AssembledStiffness
 
 # mujoco-mjx prints "Failed to import warp" (an optional backend this project does not use) on stdout,
 # which would break `tensegrax ik --json` and every one-line CLI message: kept out
@@ -61,8 +62,10 @@ def put_model(m: mujoco.MjModel):
 class MjxPhysics:
     """The MJX model of the tower and its pure functions of one state (qpos [nq], u [40] MPa).
 
-    stiffness: "closed_form" (Jacobians of :class:`~tensegrax.sim.statics.ClosedFormStatics`' rest force) or
-    "mjx" (through MJX's pipeline); colored: Jacobians by one JVP a colour of the structural sparsity.
+    stiffness: "assembled" (the Hessian of :class:`~tensegrax.sim.statics.ClosedFormStatics`' energy, element
+    by element: :mod:`~tensegrax.sim.stiffness`), "closed_form" (forward mode of its rest force) or "mjx"
+    (forward mode through MJX's pipeline); colored: those forward modes by one JVP a colour of the
+    structural sparsity.
     """
 
     def __init__(self, xml: str, stiffness: str = "closed_form", colored: bool = True):
@@ -73,12 +76,17 @@ class MjxPhysics:
         self.contact_pairs = contact_pairs(m)
         self.layout = Layout(m, self.contact_pairs)
         self.stiffness, self.colored = stiffness, bool(colored)
-        if stiffness == "closed_form":
+        if stiffness != "mjx":
             self.statics  # built now: a model the closed form does not describe is refused here
         self.mx = put_model(m)
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         self._d0 = mjx.make_data(self.mx)
+
+    @functools.cached_property
+    def assembled(self) -> AssembledStiffness:
+        """The closed form's tangent stiffness assembled element by element (``stiffness="assembled"``)."""
+        return AssembledStiffness(self.model, self.statics, self.layout.keep)
 
     @functools.cached_property
     def statics(self) -> ClosedFormStatics:
@@ -129,10 +137,13 @@ class MjxPhysics:
         return self.residual_full(qpos, u)[self.layout.keep]
 
     def jacobian(self, qpos: jax.Array, u: jax.Array, stiffness: str | None = None) -> jax.Array:
-        """Symmetrised tangent stiffness [nk, nk] = d residual / d tangent at qpos (forward mode), of
-        MJX's residual or of the closed form (``stiffness``, default the settler's)."""
+        """Symmetrised tangent stiffness [nk, nk] = d residual / d tangent at qpos: the closed form's assembled
+        Hessian, or forward mode of the closed form's or MJX's residual (``stiffness``, default the settler's)."""
+        mode = stiffness or self.stiffness
+        if mode == "assembled":
+            return self.assembled(qpos, u)
         L = self.layout
-        res = self.residual if (stiffness or self.stiffness) == "mjx" else self.statics.residual
+        res = self.residual if mode == "mjx" else self.statics.residual
         f = lambda dx: res(self.integrate(qpos, dx), u)
         x0 = jnp.zeros(L.nk, qpos.dtype)
         if self.colored:  # one JVP per colour, then scatter by the structural pattern

@@ -18,7 +18,8 @@ from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
 LINALG_MODES = ("auto", "lapack", "jax")
-STIFFNESS_MODES = ("mjx", "closed_form")
+STIFFNESS_MODES = ("mjx", "closed_form", "assembled")  # how Jacobians are taken
+RESIDUAL_MODES = ("mjx", "closed_form")  # which residual the iterations step on
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,10 +96,14 @@ class MjxOptions:
       consecutive calls of the largest. Each new shape costs a compile (~35 s on the H100 for this
       model) while the GPU is latency-bound below a few thousand samples, so on an accelerator
       :func:`~tensegrax.sim.make_settler` uses (256, 8192): a reproduction compiles two shapes, not seven.
-    stiffness: "closed_form" (default): Jacobians (the chord steps' stiffness and the stability
-      check) are forward-mode derivatives of :class:`~tensegrax.sim.statics.ClosedFormStatics`'
-      rest force, equal to MJX's within float32 round-off (tested) and 9-15x cheaper per sample on
-      CPU; a settle of 256 random inputs ran 5.3x faster at the same iteration count (BENCHMARKS).
+    stiffness: the Jacobians (the chord steps' stiffness and the stability check). "assembled"
+      (default): the Hessian of :class:`~tensegrax.sim.statics.ClosedFormStatics`' energy element by
+      element (:mod:`tensegrax.sim.stiffness`), equal to "closed_form" to float64 round-off and as close
+      to it in float32 as "closed_form" to its own float64 value (tested); on CPU 443 against
+      1,357 us a sample in chunks of 64, a settle of 256 random inputs with contact 1.84x faster
+      (BENCHMARKS). "closed_form": 40 coloured forward-mode passes of that rest force, equal to MJX's
+      derivatives within float32 round-off (tested) and 9-15x cheaper per sample on CPU; a settle of
+      256 random inputs ran 5.3x faster than with "mjx" at the same iteration count (BENCHMARKS).
       "mjx": the same derivatives through MJX's pipeline. Residuals are MJX's either way. Keep
       "mjx" for checks: in float32 through MJX's pipeline the two softest (sway) eigenvalues lose
       their sign (at the reference pose under mid pressures -0.14 N/m, where C MuJoCo's float64
@@ -133,11 +138,11 @@ class MjxOptions:
     linalg: str = "auto"
     broyden: bool = False
     batch_sizes: tuple[int, ...] | None = None
-    stiffness: str = "closed_form"
+    stiffness: str = "assembled"
     step_residual: str = "mjx"
 
     def __post_init__(self):
-        for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", STIFFNESS_MODES), ("linalg", LINALG_MODES),
+        for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
                             ("jacobian_mode", JACOBIAN_MODES)):
             if getattr(self, name) not in modes:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")

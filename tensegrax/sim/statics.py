@@ -23,10 +23,10 @@ model numbers MJX reads:
 
 The rest force is then ``r = d/dx [sum_b m_b (-g) . com_b(q + x) - sum_t F_t l_t(q + x)]`` at x = 0
 (F held at its value at q), the derivative taken in the settle's reduced tangent space (``integrate``),
-so a forward-mode Jacobian of it costs a fraction of MJX's (CPU: 1.5 vs 22.5 ms per sample). A test
-holds it and its Jacobian to MJX's; :class:`tensegrax.sim.mjx.MjxSettler` uses it only for Jacobians
-(``stiffness="closed_form"``, the default) while every residual, and so every convergence verdict,
-stays MJX's.
+so a forward-mode Jacobian of it costs a fraction of MJX's (CPU: 1.5 vs 22.5 ms per sample), and its
+Hessian assembled element by element (:mod:`tensegrax.sim.stiffness`) less again. A test holds it and
+its Jacobian to MJX's; :class:`tensegrax.sim.mjx.MjxSettler` uses it only for Jacobians while every
+residual, and so every convergence verdict, stays MJX's.
 """
 from __future__ import annotations
 
