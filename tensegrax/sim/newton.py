@@ -53,10 +53,11 @@ class MjxOptions:
       A step refused with the stiffness taken at q asks for no new Jacobian either: q has not moved,
       so the Jacobian would be the same.
     jac_chunk: samples per Jacobian evaluation (sequential chunks above it; only the samples that ask
-      are evaluated). None (default): with the closed-form Jacobian (0.52 MB of XLA temporaries per
-      sample) 512 on an accelerator (one H100, B = 8,192 with contact: 3,425 converged eq/s at 512,
-      3,394 at 256, 3,034 at 1,024, 859 at 8,192, where one straggler's Jacobian costs the batch's)
-      and 64 on CPU (per sample 1.65 ms in chunks of 64 vs 2.85 ms in one vmap of 1,024);
+      are evaluated). None (default): with the assembled or the closed-form Jacobian (XLA's temporaries
+      per sample on CPU, jax 0.10.2, chunks of 64: 0.21 and 0.91 MB) 512 on an accelerator (measured
+      with the closed form on one H100, B = 8,192 with contact: 3,425 converged eq/s at 512, 3,394 at
+      256, 3,034 at 1,024, 859 at 8,192, where one straggler's Jacobian costs the batch's) and 64 on
+      CPU (closed form: per sample 1.65 ms in chunks of 64 vs 2.85 ms in one vmap of 1,024);
       through MJX 1,024 (10.3 MB per sample by XLA's memory analysis, ~13.4 MB seen: 4,096 samples
       at once asked for 55 GB on CPU; 1,024 bounds it at ~14 GB on an 80 GB GPU).
     res_chunk: samples per residual evaluation. Each iteration evaluates MJX's residual only for the
