@@ -17,8 +17,9 @@ needs ~10.
   (:mod:`tensegrax.sim.stiffness`: 5 forward-mode passes of the struts' point kinematics and a 3 x 3 or
   12 x 12 block a tendon or contact pair). It equals the 40 coloured forward-mode passes of the closed
   form's rest force (``stiffness="closed_form"``) to float64 round-off at 3.1x less CPU time a sample,
-  and those were 9-15x cheaper than the same passes through MJX's pipeline (``stiffness="mjx"``). Every residual, step acceptance and convergence verdict is MJX's own; the Jacobian only
-  shapes the steps and decides stability. The first Jacobian of every sample is affine in the pressures
+  and those were 9-15x cheaper than the same passes through MJX's pipeline (``stiffness="mjx"``).
+  Every residual, step acceptance and convergence verdict is MJX's own; the Jacobian only shapes the
+  steps and decides stability. The first Jacobian of every sample is affine in the pressures
   at the reference pose, ``K0 + sum_c u_c K_c``, precomputed once, and so is the residual there
   (``r0 + sum_c u_c R_c``, u clamped to the control range as MuJoCo clamps ctrl); afterwards a chord
   scheme re-linearises only when a step fails or converges slowly. Only the samples that ask get a
