@@ -68,7 +68,7 @@ class MjxPhysics:
     structural sparsity.
     """
 
-    def __init__(self, xml: str, stiffness: str = "closed_form", colored: bool = True):
+    def __init__(self, xml: str, stiffness: str = "assembled", colored: bool = True):
         self.xml = xml
         self.model = m = mujoco.MjModel.from_xml_string(xml)
         self.strut_radius = strut_radius_of(m)
