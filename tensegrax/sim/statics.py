@@ -267,10 +267,19 @@ class ClosedFormStatics:
 
         return F + stop(l - self.range[:, 0]) - stop(self.range[:, 1] - l)
 
+    def potential(self, pos: jax.Array, quat: jax.Array, car: jax.Array) -> jax.Array:
+        """Gravity's potential [] J of the struts at frames pos, quat and the carriages at COMs car."""
+        com = pos + _quat_rotate(quat, self.strut_ipos)
+        return -(jnp.sum(self.strut_mass * (com @ self.gravity)) + jnp.sum(self.car_mass * (car @ self.gravity)))
+
+    def segment_ends(self, pos: jax.Array, quat: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Ends (a, b), each [C, 2, 3] m, of the contact pairs' two capsule axes at strut frames pos, quat."""
+        end = lambda e: pos[self.geom_strut] + _quat_rotate(quat[self.geom_strut], e)  # noqa: E731
+        return end(self.cap_a), end(self.cap_b)
+
     def gaps(self, pos: jax.Array, quat: jax.Array) -> jax.Array:
         """Surface gaps [C] m of the contact pairs (negative: interpenetrating) at strut frames pos, quat."""
-        end = lambda e: pos[self.geom_strut] + _quat_rotate(quat[self.geom_strut], e)  # noqa: E731 [C, 2, 3]
-        a, b = end(self.cap_a), end(self.cap_b)
+        a, b = self.segment_ends(pos, quat)
         return segment_distance(a[:, 0], b[:, 0], a[:, 1], b[:, 1], xp=jnp) - self.cap_r
 
     def contact_force(self, gap: jax.Array) -> jax.Array:
@@ -286,9 +295,7 @@ class ClosedFormStatics:
         def pot_len(x):
             q = self.integrate(qpos, x)
             pos, quat, car = self.frames(q)
-            com = pos + _quat_rotate(quat, self.strut_ipos)
-            pot = -(jnp.sum(self.strut_mass * (com @ self.gravity)) + jnp.sum(self.car_mass * (car @ self.gravity)))
-            return pot, self._lengths(self._sites(pos, quat)), self.gaps(pos, quat)
+            return self.potential(pos, quat, car), self._lengths(self._sites(pos, quat)), self.gaps(pos, quat)
 
         (pot, l, gap), pull = jax.vjp(pot_len, jnp.zeros(self.nk, qpos.dtype))
         return pull((jnp.ones_like(pot), -self.tendon_force(l, u), -self.contact_force(gap)))[0]

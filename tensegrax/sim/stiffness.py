@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from .common import segment_distance
-from .statics import ClosedFormStatics, _quat_rotate
+from .statics import ClosedFormStatics
 
 SLOTS = 5  # dofs a strut can have in the reduced tangent: <= 3 slides and the ball's two bends
 
@@ -75,7 +75,6 @@ class AssembledStiffness:
         for s, c in zip(*np.nonzero(self.slots >= 0)):
             flat[self.slots[s, c]] = s * SLOTS + c
         self.flat = flat  # each reduced dof's place in the strut-major [S * SLOTS] layout
-        C = st.geom_strut.shape[0]
         ts = st.site_strut[st.ends]  # [T, 2] struts of a tendon's two ends
         cs = st.geom_strut  # [C, 2]
         # blocks: tendons (a a, b b, a b, b a), contacts (likewise), then each strut's own term
@@ -83,19 +82,16 @@ class AssembledStiffness:
                                           cs[:, 0], cs[:, 1], cs[:, 0], cs[:, 1], np.arange(S)])
         self.block_cols = np.concatenate([ts[:, 0], ts[:, 1], ts[:, 1], ts[:, 0],
                                           cs[:, 0], cs[:, 1], cs[:, 1], cs[:, 0], np.arange(S)])
-        self.n_contacts, self.n_struts = C, S
+        self.n_struts = S
 
     # ------------------------------------------------------------------ pure functions of one state
     def _points(self, qpos, x):
         """(potential [], sites [nsite, 3], contact segment ends [C, 4, 3] as (a0, b0, a1, b1)) at integrate(qpos, x)."""
         st = self.statics
         pos, quat, car = st.frames(st.integrate(qpos, x))
-        com = pos + _quat_rotate(quat, st.strut_ipos)
-        pot = -(jnp.sum(st.strut_mass * (com @ st.gravity)) + jnp.sum(st.car_mass * (car @ st.gravity)))
-        end = lambda e: pos[st.geom_strut] + _quat_rotate(quat[st.geom_strut], e)  # noqa: E731 [C, 2, 3]
-        a, b = end(st.cap_a), end(st.cap_b)
+        a, b = st.segment_ends(pos, quat)
         caps = jnp.stack([a[:, 0], b[:, 0], a[:, 1], b[:, 1]], axis=1)
-        return pot, st._sites(pos, quat), caps
+        return st.potential(pos, quat, car), st._sites(pos, quat), caps
 
     def _element_terms(self, sites, caps, u):
         """Forces on the points (w_sites [nsite, 3], w_caps [C, 4, 3]: dE/dp with the tendon and contact
