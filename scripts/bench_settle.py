@@ -52,6 +52,8 @@ def main():
                     "closed_form (steps on the closed form, MJX's residual decides at the end; MjxSettler.step_residual)")
     ap.add_argument("--contact", default="on", help="comma list of on/off: the committed asset (strut contact) "
                     "and/or the contact-free model (--no-strut-contact)")
+    ap.add_argument("--factor", default="default", help="comma list of default/lu/inverse: MjxSettler.factor, "
+                    "what a sample keeps of its stiffness between Jacobians (default: the settler's own)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -93,14 +95,15 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     """The C MuJoCo row, the agreement check and the MJX grid of one model (rows tagged with its name)."""
     settlers = {}
 
-    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default", tl="default"):  # one per configuration, shared by the agreement check and the grid
-        key = (st, frac, pool, br, jc, rc, mh, tl)
+    def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default", tl="default", fa="default"):  # one per configuration, shared by the agreement check and the grid
+        key = (st, frac, pool, br, jc, rc, mh, tl, fa)
         if key not in settlers:
             kw = {} if mh == "default" else {"max_halvings": None if mh == "none" else int(mh)}
             settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=jc or None, res_chunk=rc or None, **kw,
                                        tail_chunks=None if tl == "default" else tl == "on",
                                        relin_frac=frac,
-                                       pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1])
+                                       pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1],
+                                       factor=None if fa == "default" else fa)
         return settlers[key]
 
     settler(stiff[0], fracs[0])
@@ -139,10 +142,12 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     rchunks = [int(x) for x in a.res_chunk.split(",")]
     halvings = a.max_halvings.split(",")
     tails = a.tail.split(",")
-    grid = [(st, f, p, br, jc, rc, mh, tl, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
-            for jc in chunks for rc in rchunks for mh in halvings for tl in tails for b in a.batches.split(",")]
-    for st, frac, pool, br, jc, rc, mh, tl, B in grid:
-        mj = settler(st, frac, pool, br, jc, rc, mh, tl)
+    factors = a.factor.split(",")
+    grid = [(st, f, p, br, jc, rc, mh, tl, fa, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
+            for jc in chunks for rc in rchunks for mh in halvings for tl in tails for fa in factors
+            for b in a.batches.split(",")]
+    for st, frac, pool, br, jc, rc, mh, tl, fa, B in grid:
+        mj = settler(st, frac, pool, br, jc, rc, mh, tl, fa)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
         name = (f"mjx ({a.mode}, relin {frac:g}" + (f", pool {pool}" if pool else "") + (", broyden" if br else "")
@@ -150,6 +155,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
                 + (f", res chunk {mj.res_chunk}" if len(rchunks) > 1 else "")
                 + (f", halvings {mj.max_halvings}" if len(halvings) > 1 else "")
                 + (f", tail {tl}" if len(tails) > 1 else "")
+                + (f", {mj.factor}" if len(factors) > 1 else "")
                 + (", closed-form K" if st[0] == "closed_form" else "")
                 + (", closed-form steps)" if st[1] == "closed_form" else ")"))
         try:
@@ -167,7 +173,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
             continue
         rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br,
                      "jac_chunk": mj.jac_chunk, "res_chunk": mj.res_chunk, "max_halvings": mj.max_halvings,
-                     "tail_chunks": mj.tail_chunks, "stiffness": st[0],
+                     "tail_chunks": mj.tail_chunks, "stiffness": st[0], "factor": mj.factor,
                      "step_residual": st[1],
                      "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),

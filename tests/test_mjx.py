@@ -157,7 +157,7 @@ def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(
     monkeypatch.setattr(s, "jac_chunk", 3)
     need = jnp.asarray([1, 0, 1, 1, 0, 0, 1], bool)
     st = dict(q=q, rmax=jnp.full(B, 0.5), wait=jnp.asarray([0, 0, 5, 1, 0, 0, 3], jnp.int32),
-              Kinv=jnp.zeros((B, nk, nk), jnp.float32))
+              Kf=jnp.zeros((B, nk, nk), jnp.float32))
     rows = []  # rows served by each chunk that ran
 
     def factor(J, mask):
@@ -167,18 +167,18 @@ def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(
     def run(n_slots, need):
         rows.clear()
         f = jax.jit(lambda st, u, need: mjx_chunks.relinearise(s, st, u, need, jnp.ones(B, bool), n_slots, factor))
-        Kinv, served, pd = (np.asarray(a) for a in f(st, u, need))
+        Kf, served, pd = (np.asarray(a) for a in f(st, u, need))
         jax.effects_barrier()
-        return Kinv, served, pd, list(rows)
+        return Kf, served, pd, list(rows)
 
-    Kinv, served, pd, ran = run(B, need)
+    Kf, served, pd, ran = run(B, need)
     assert ran == [3, 1] and np.array_equal(served, np.asarray(need)) and np.array_equal(pd, served)
     want = np.asarray(jax.jit(jax.vmap(s.jacobian))(q, u))
     for i in range(B):
         if served[i]:
-            np.testing.assert_allclose(Kinv[i], want[i], rtol=0, atol=1e-5 * np.abs(want[i]).max())
+            np.testing.assert_allclose(Kf[i], want[i], rtol=0, atol=1e-5 * np.abs(want[i]).max())
         else:
-            assert not Kinv[i].any()
+            assert not Kf[i].any()
     _, served, _, ran = run(2, need)
     assert ran == [2] and np.flatnonzero(served).tolist() == [2, 6]  # waits 5 and 3
     _, served, _, ran = run(B, jnp.zeros(B, bool))
@@ -284,7 +284,7 @@ def test_agrees_with_c_mujoco_on_64_random_inputs(mjx_batch, mjx_settler, settle
 @pytest.mark.slow  # ~20 s on 2 cores: two compiles of the loop on the closed-form residual
 @pytest.mark.parametrize("halvings", [3, 7, None])
 def test_a_sample_whose_newton_direction_does_not_descend_stops_after_max_halvings(mjx_settler, monkeypatch, halvings):
-    """Two samples from the reference pose, the second with its stiffness inverse negated (an ascent
+    """Two samples from the reference pose, the second with its stiffness negated (an ascent
     direction, still taken at its q): every step of it is refused and halved, none asks for a Jacobian
     (q has not moved), and after ``max_halvings`` refusals it stops unconverged while the first settles.
     With max_halvings None it keeps halving."""
@@ -293,7 +293,8 @@ def test_a_sample_whose_newton_direction_does_not_descend_stops_after_max_halvin
     monkeypatch.setattr(s, "max_iter", 40)
     u = jnp.asarray(robot.sample_uniform(np.random.default_rng(5), 2), jnp.float32)
     c = s._start(s.const, u)
-    c["Kinv"] = c["Kinv"].at[1].multiply(-1.0)
+    lu, piv = c["Kf"]  # the default factor, LU: -U negates the inverse
+    c["Kf"] = (lu.at[1].add(-2.0 * jnp.triu(lu[1])), piv)
     seen = []  # per loop iteration: (sample 1 asks for a Jacobian, its step scale)
 
     def watched(st, u, active, n_slots, check, resid, it=s._iterate):
@@ -689,6 +690,46 @@ def test_options_come_as_one_dataclass_with_keyword_overrides():
         MjxOptions(max_iter=0)
     with pytest.raises(ValueError, match="step_residual"):
         MjxOptions(step_residual="closed-form")
+
+
+def test_the_kept_factor_is_lu_where_lapack_serves_and_refuses_lu_where_it_cannot():
+    """factor None resolves to "lu" on one device without Broyden, to "inverse" with Broyden or the plain-JAX
+    linear algebra; an explicit "lu" there is refused with a one-line reason, as is an unknown mode."""
+    from tensegrax.sim.newton import MjxOptions
+
+    assert MjxOptions().resolved(True, "cpu", 1).factor == "lu"
+    assert MjxOptions().resolved(True, "gpu", 1).factor == "lu"
+    assert MjxOptions(broyden=True).resolved(True, "gpu", 1).factor == "inverse"
+    assert MjxOptions(linalg="jax").resolved(True, "gpu", 1).factor == "inverse"
+    assert MjxOptions().resolved(True, "cpu", 4).factor == "inverse"  # auto: Gauss-Jordan in shard_map on CPU
+    assert MjxOptions(factor="inverse").resolved(True, "cpu", 1).factor == "inverse"
+    for kw in ({"broyden": True}, {"linalg": "jax"}):
+        with pytest.raises(ValueError, match="factor='lu' needs"):
+            MjxOptions(factor="lu", **kw)
+    with pytest.raises(ValueError, match="factor='lu' needs LAPACK"):
+        MjxOptions(factor="lu").resolved(True, "cpu", 4)
+    with pytest.raises(ValueError, match="factor must be"):
+        MjxOptions(factor="cholesky")
+
+
+@pytest.mark.parametrize("factor", ["lu", "inverse"])
+def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, monkeypatch, factor):
+    """_chord(_factor(K), r) solves K x = r for both kept forms, on the tangent stiffnesses of 4 perturbed
+    states: these are ill-conditioned (condition ~1e6-1e8), so the test is the normwise backward error
+    |K x - r| / (|K| |x| + |r|) in float64, measured 0.3e-8-5e-8 for both forms (float32 eps 6e-8; a wrong
+    solve is O(1)); and _no_factor has the factor's shapes and dtypes."""
+    s, B = mjx_settler, 4
+    monkeypatch.setattr(s, "factor", factor)
+    q, u = _perturbed(s, B=B, seed=31)
+    K = jax.jit(jax.vmap(s.jacobian))(q, u)
+    r = jax.random.normal(jax.random.PRNGKey(3), (B, K.shape[-1]))
+    x = np.asarray(jax.jit(lambda K, r: s._chord(s._factor(K), r))(K, r), np.float64)
+    K64, r64 = np.asarray(K, np.float64), np.asarray(r, np.float64)
+    res = np.linalg.norm(np.einsum("bij,bj->bi", K64, x) - r64, axis=-1)
+    eta = res / (np.linalg.norm(K64, 2, axis=(1, 2)) * np.linalg.norm(x, axis=-1) + np.linalg.norm(r64, axis=-1))
+    assert np.all(eta < 1e-6), eta
+    kf, none = s._factor(K), s._no_factor(B, K.shape[-1], K.dtype)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), kf) == jax.tree.map(lambda a: (a.shape, a.dtype), none)
 
 
 @pytest.mark.slow  # two MJX programs (~2 min of compiles on 2 cores)

@@ -103,12 +103,12 @@ def test_a_tail_of_stragglers_is_one_small_chunk():
 def test_a_tail_of_askers_gets_its_jacobians_in_one_small_chunk():
     """relinearise on a stand-in solver (Jacobian = q q^T + u), B = 128, jac_chunk 64 (tail 2): two askers are
     served by one chunk of 2 rows, five by one chunk of 64, seventy by two; each asker gets its own Jacobian,
-    the others keep their inverse."""
+    the others keep their factorisation."""
     B, nk = 128, 3
     solver = types.SimpleNamespace(jac_chunk=64, tail_chunks=True, jacobian=lambda q, u: jnp.outer(q, q) + u[0])
     q = jax.random.normal(jax.random.PRNGKey(6), (B, nk))
     u = jnp.zeros((B, 1))
-    st = dict(q=q, rmax=jnp.full(B, 0.5), wait=jnp.zeros(B, jnp.int32), Kinv=jnp.full((B, nk, nk), -1.0))
+    st = dict(q=q, rmax=jnp.full(B, 0.5), wait=jnp.zeros(B, jnp.int32), Kf=jnp.full((B, nk, nk), -1.0))
     chunk_rows = []
 
     def factor(J, mask):
@@ -120,8 +120,8 @@ def test_a_tail_of_askers_gets_its_jacobians_in_one_small_chunk():
         need = np.zeros(B, bool)
         need[on] = True
         chunk_rows.clear()
-        Kinv, served, _ = (np.asarray(a) for a in f(jnp.asarray(need)))
+        Kf, served, _ = (np.asarray(a) for a in f(jnp.asarray(need)))
         jax.effects_barrier()
         assert chunk_rows == ran and np.array_equal(served, need)
-        np.testing.assert_allclose(Kinv[need], want[need], rtol=1e-6)
-        assert np.all(Kinv[~need] == -1.0)
+        np.testing.assert_allclose(Kf[need], want[need], rtol=1e-6)
+        assert np.all(Kf[~need] == -1.0)

@@ -141,9 +141,23 @@ class MjxSettler(MjxPhysics):
         J = jax.lax.map(lambda a: f(*a), (pad(q), pad(u)))
         return J.reshape((k * c,) + J.shape[2:])[:B]
 
-    def _inv(self, A: jax.Array) -> jax.Array:
-        """Batched inverse [B, n, n]."""
+    def _factor(self, A: jax.Array):
+        """What the chord steps keep of stiffnesses A [B, n, n] (``factor``): LU factors and pivots
+        ([B, n, n], [B, n]) or the batched inverse [B, n, n]."""
+        if self.factor == "lu":
+            return jax.vmap(jax.scipy.linalg.lu_factor)(A)
         return jnp.linalg.inv(A) if self.linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
+
+    def _no_factor(self, n: int, nk: int, dtype):
+        """Zeros in the shape of n samples' :meth:`_factor` (for samples that ask for a Jacobian first)."""
+        shape = jax.eval_shape(self._factor, jax.ShapeDtypeStruct((n, nk, nk), dtype))
+        return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
+
+    def _chord(self, Kf, r: jax.Array) -> jax.Array:
+        """K^-1 r [B, n] from the kept factorisations Kf of :meth:`_factor`."""
+        if self.factor == "lu":
+            return jax.vmap(jax.scipy.linalg.lu_solve)(Kf, r)
+        return jnp.einsum("bij,bj->bi", Kf, r)
 
     def _is_pd(self, A: jax.Array) -> jax.Array:
         """Batched positive-definiteness [B] of symmetric A [B, n, n]."""
@@ -169,16 +183,16 @@ class MjxSettler(MjxPhysics):
         q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
         uc = jnp.clip(u, const.ctrl_lo, const.ctrl_hi)
         r = self.start_residual(const, uc)
-        Kinv = self._inv(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
+        Kf = self._factor(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
         stale = jnp.full(B, self.jacobian_mode == "newton")
         if q0 is not None:
             warm = jnp.any(q0 != const.qpos_ref, axis=-1)
             q = jnp.where(warm[:, None], q0, q)
             r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), r)
             stale = stale | warm
-        # fresh: Kinv is the stiffness at q (the reference pose's is exact); chk: the stability at q is known
+        # Kf: the kept stiffness factorisation (_factor); fresh: Kf is the stiffness at q (the reference pose's is exact); chk: the stability at q is known
         # (from the start when no check is asked for); stable: its verdict
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, fresh=~stale, scale=jnp.ones(B),
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=~stale, scale=jnp.ones(B),
                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
                     chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
 
@@ -208,17 +222,17 @@ class MjxSettler(MjxPhysics):
         no = jnp.zeros_like(need)
 
         def factor(J, mask):
-            """(inverses, PD verdicts) of J; the Cholesky only on iterations where a checked sample
-            (mask) holds a slot, and the inverse after it (newton.after: never two LAPACK kernels at once)."""
+            """(factorisations, PD verdicts) of J; the Cholesky only on iterations where a checked sample
+            (mask) holds a slot, and the factorisation after it (newton.after: never two LAPACK kernels at once)."""
             pd = jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), lambda: jnp.zeros(J.shape[0], bool))
-            return self._inv(after(J, pd) if self.linalg == "lapack" else J), pd
+            return self._factor(after(J, pd) if self.linalg == "lapack" else J), pd
 
         def relinearise():
             return relinearise_askers(self, s, u, need, check, n_slots, factor)
 
-        Kinv, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kinv"], no, no))
+        Kf, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kf"], no, no))
         checked = served & check
-        dx = -jnp.einsum("bij,bj->bi", Kinv, s["r"])
+        dx = -self._chord(Kf, s["r"])
         smax = jnp.max(jnp.abs(dx), axis=-1)
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
         dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
@@ -230,17 +244,17 @@ class MjxSettler(MjxPhysics):
         ok = active & (n_new < n_old) & finite
         sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
         if self.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
-            Kinv = broyden_inverse_update(Kinv, dx, r_new - s["r"], active & finite)
+            Kf = broyden_inverse_update(Kf, dx, r_new - s["r"], active & finite)  # factor "inverse" (resolved)
         q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
         # Re-linearise after a failed step or a contraction slower than refresh_ratio, unless the stiffness
         # was taken at q (a refused step leaves q where it was: the same Jacobian again would be wasted).
-        fresh = (s["fresh"] | served) & ~ok & (not self.broyden)  # Broyden has changed Kinv since
+        fresh = (s["fresh"] | served) & ~ok & (not self.broyden)  # Broyden has changed Kf since
         waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
         stale = active & ~fresh & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
         # one does not halve its step: that waits for the fresh stiffness
         scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]),
                           jnp.where(active, 1.0, s["scale"]))
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kinv=Kinv, stale=stale, fresh=fresh, scale=scale,
+        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=fresh, scale=scale,
                     it=s["it"] + active.astype(jnp.int32),
                     wait=jnp.where(waiting, s["wait"] + 1, 0),
                     chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"])), jnp.any(need)
@@ -276,10 +290,10 @@ class MjxSettler(MjxPhysics):
         s = jax.lax.while_loop(cond, body, dict(c=c, nj=jnp.int32(0), k=jnp.int32(0)))
         return s["c"], s["nj"]
 
-    def _verify(self, u: jax.Array, out, Kinv, F: int):
+    def _verify(self, u: jax.Array, out, Kf, F: int):
         """MJX's residual at results ``out`` (q, rmax, it, stable of pressures u [N]) of steps on the closed
         form: the F worst samples at or above ``tol`` iterate on MJX's residual from where they are (with
-        their stiffness inverses Kinv [N], else a fresh Jacobian); returns (out with MJX's max |r|, iterations
+        their stiffness factorisations Kf [N] (:meth:`_factor`), else a fresh Jacobian); returns (out with MJX's max |r|, iterations
         with a re-linearisation)."""
         N = u.shape[0]
         r = jax.vmap(self.residual)(out["q"], u)
@@ -289,8 +303,8 @@ class MjxSettler(MjxPhysics):
         b = bad[idx]
         nk = r.shape[-1]
         c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
-                 Kinv=jnp.zeros((len(idx), nk, nk), r.dtype) if Kinv is None else Kinv[idx],
-                 stale=b if Kinv is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
+                 Kf=self._no_factor(len(idx), nk, r.dtype) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
+                 stale=b if Kf is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
                  chk=~b | (not self.check_stability), stable=out["stable"][idx])
         c, nj = self._loop(u[idx], c, self.residual)
         put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))
@@ -301,7 +315,7 @@ class MjxSettler(MjxPhysics):
         c, nj = self._loop(u, self._start(const, u, q0), self._step_residual)
         out = {k: c[k] for k in ("q", "rmax", "it", "stable")}
         if self.step_residual == "closed_form":  # MJX's residual decides, for every sample of the batch
-            out, nj2 = self._verify(u, out, c["Kinv"], u.shape[0])
+            out, nj2 = self._verify(u, out, c["Kf"], u.shape[0])
             nj = nj + nj2
         return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], nj[None]
 

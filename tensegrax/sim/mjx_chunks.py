@@ -42,11 +42,11 @@ def over_chunks(order, n, c: int, step, init, tail: bool = True):
 
 
 def relinearise(solver, s, u, need, check, n_slots: int, factor):
-    """Fresh stiffness inverses for at most ``n_slots`` of the samples that ask (``need`` [B]), longest wait
+    """Fresh stiffness factorisations for at most ``n_slots`` of the samples that ask (``need`` [B]), longest wait
     first, then largest residual; their Jacobians (``solver.jacobian``) in equal chunks of <= ``solver.jac_chunk``,
     only as many chunks as there are askers (a tail in one small chunk with ``solver.tail_chunks``).
-    ``factor(J, mask)`` gives (inverses, PD verdicts) of a chunk.
-    Returns (inverses [B], served [B], PD verdicts [B] of the served ones)."""
+    ``factor(J, mask)`` gives (factorisations, a pytree of [chunk, ...] arrays, and PD verdicts) of a chunk.
+    Returns (factorisations [B], served [B], PD verdicts [B] of the served ones)."""
     B = u.shape[0]
     k, c = chunks(n_slots, solver.jac_chunk)  # k * c >= n_slots rows; rows past B are padding, never served
     prio = jnp.where(need, s["wait"].astype(jnp.float32) + s["rmax"] / (1.0 + s["rmax"]), -1.0)
@@ -56,14 +56,14 @@ def relinearise(solver, s, u, need, check, n_slots: int, factor):
     no = jnp.zeros(B, bool)
 
     def step(acc, idx, take):
-        Kinv, served, pd = acc
+        Kf, served, pd = acc
         at = jnp.minimum(idx, B - 1)
-        inv, ok = factor(jax.vmap(solver.jacobian)(s["q"][at], u[at]), take & check[at])
+        f, ok = factor(jax.vmap(solver.jacobian)(s["q"][at], u[at]), take & check[at])
         w = jnp.where(take, idx, B)  # rows not served are dropped from the scatters
-        return (Kinv.at[w].set(inv, mode="drop"), served.at[w].set(True, mode="drop"),
+        return (jax.tree.map(lambda a, b: a.at[w].set(b, mode="drop"), Kf, f), served.at[w].set(True, mode="drop"),
                 pd.at[w].set(ok, mode="drop"))
 
-    return over_chunks(order, n_serve, c, step, (s["Kinv"], no, no), solver.tail_chunks)
+    return over_chunks(order, n_serve, c, step, (s["Kf"], no, no), solver.tail_chunks)
 
 
 def residuals(resid, q, u, active, r_old, size: int, tail: bool = True):

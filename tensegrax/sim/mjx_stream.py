@@ -60,7 +60,7 @@ def work_queue(solver, const: Const, U: jax.Array, pool: int, Q0: jax.Array | No
         def fill():
             fresh = solver._start(const, U[newc], starts(newc))
             put = lambda a, b: a.at[p].set(jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), b, a[p]))
-            return {k: put(c[k], fresh[k]) for k in c}
+            return jax.tree.map(put, c, fresh)
 
         c = jax.lax.cond(jnp.any(take), fill, lambda: c)
         idx = idx.at[p].set(jnp.where(take, new, idx[p]))

@@ -18,6 +18,7 @@ from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
 LINALG_MODES = ("auto", "lapack", "jax")
+FACTOR_MODES = ("lu", "inverse")  # what a sample keeps of its stiffness between Jacobians
 STIFFNESS_MODES = ("mjx", "closed_form", "assembled")  # how Jacobians are taken
 RESIDUAL_MODES = ("mjx", "closed_form")  # which residual the iterations step on
 
@@ -118,6 +119,13 @@ class MjxOptions:
       takes the worst quarter of its batch that far; any beyond it are reported unconverged). Measured
       on CPU it can cost more than it saves: a sample the closed form's steps do not settle spends
       both budgets (docs/model.md), so it is off by default.
+    factor: what a sample keeps of its stiffness K between Jacobians, each chord step solving K dx = -r
+      with it. "lu": LU factors and pivots (``jax.scipy.linalg.lu_factor``), one triangular solve pair a
+      step; "inverse": K^-1 (``jnp.linalg.inv`` or Gauss-Jordan), one matrix-vector product a step. None
+      (default): "lu", except "inverse" with ``broyden`` (its update acts on K^-1) or ``linalg="jax"``
+      (no LAPACK call there). The settle takes a Jacobian in nearly every iteration, so the
+      factorisation's cost counts, not the solve's (one H200, B = 8,192, us a sample: inverse 0.94 + product
+      0.03 against LU 0.42 + solve 0.12; BENCHMARKS).
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
@@ -137,6 +145,7 @@ class MjxOptions:
     relin_frac: float | None = None
     pool: int | None = None
     linalg: str = "auto"
+    factor: str | None = None
     broyden: bool = False
     batch_sizes: tuple[int, ...] | None = None
     stiffness: str = "assembled"
@@ -150,6 +159,11 @@ class MjxOptions:
         for name in ("jac_chunk", "res_chunk", "pool", "max_halvings"):
             check_int(name, getattr(self, name), none_ok=True)
         check_int("max_iter", self.max_iter)
+        if self.factor is not None and self.factor not in FACTOR_MODES:
+            raise ValueError(f"factor must be None or one of {FACTOR_MODES}; got {self.factor!r}")
+        if self.factor == "lu" and (self.broyden or self.linalg == "jax"):
+            raise ValueError("factor='lu' needs the LAPACK path without Broyden updates (linalg 'auto' or "
+                             "'lapack', broyden False); use factor='inverse' or None")
         if self.tail_chunks is not None and not isinstance(self.tail_chunks, bool):
             raise ValueError(f"tail_chunks must be True, False or None; got {self.tail_chunks!r}")
         check_number("max_step", self.max_step, above=0)
@@ -173,10 +187,14 @@ class MjxOptions:
         jac_chunk = self.jac_chunk or (1024 if self.stiffness == "mjx" else 64 if on_cpu else 512)
         res_chunk = self.res_chunk or (64 if on_cpu else 2048)
         linalg = self.linalg if self.linalg != "auto" else "jax" if on_cpu and n_devices > 1 else "lapack"
+        if self.factor == "lu" and linalg == "jax":
+            raise ValueError(f"factor='lu' needs LAPACK, and linalg 'auto' means 'jax' on {n_devices} CPU devices; "
+                             "use factor='inverse' or None")
         return dataclasses.replace(
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
             relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
             jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
+            factor=self.factor or ("inverse" if self.broyden or linalg == "jax" else "lu"),
             tail_chunks=not on_cpu if self.tail_chunks is None else self.tail_chunks,
             pool=None if self.pool is None else int(self.pool))
 
