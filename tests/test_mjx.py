@@ -293,8 +293,7 @@ def test_a_sample_whose_newton_direction_does_not_descend_stops_after_max_halvin
     monkeypatch.setattr(s, "max_iter", 40)
     u = jnp.asarray(robot.sample_uniform(np.random.default_rng(5), 2), jnp.float32)
     c = s._start(s.const, u)
-    lu, piv = c["Kf"]  # the default factor, LU: -U negates the inverse
-    c["Kf"] = (lu.at[1].add(-2.0 * jnp.triu(lu[1])), piv)
+    c["Kf"] = c["Kf"].at[1].multiply(-1.0)  # the default factor, the inverse
     seen = []  # per loop iteration: (sample 1 asks for a Jacobian, its step scale)
 
     def watched(st, u, active, n_slots, check, resid, it=s._iterate):
@@ -692,17 +691,17 @@ def test_options_come_as_one_dataclass_with_keyword_overrides():
         MjxOptions(step_residual="closed-form")
 
 
-def test_the_kept_factor_is_lu_where_lapack_serves_and_refuses_lu_where_it_cannot():
-    """factor None resolves to "lu" on one device without Broyden, to "inverse" with Broyden or the plain-JAX
-    linear algebra; an explicit "lu" there is refused with a one-line reason, as is an unknown mode."""
+def test_the_kept_factor_is_the_inverse_unless_lu_is_asked_for_where_lapack_serves():
+    """factor None resolves to "inverse" (with or without Broyden or the plain-JAX linear algebra), "lu" stays
+    "lu" on one device; "lu" where it cannot serve (Broyden, plain JAX, "auto" on several CPU devices) is
+    refused with a one-line reason, as is an unknown mode."""
     from tensegrax.sim.newton import MjxOptions
 
-    assert MjxOptions().resolved(True, "cpu", 1).factor == "lu"
-    assert MjxOptions().resolved(True, "gpu", 1).factor == "lu"
-    assert MjxOptions(broyden=True).resolved(True, "gpu", 1).factor == "inverse"
-    assert MjxOptions(linalg="jax").resolved(True, "gpu", 1).factor == "inverse"
-    assert MjxOptions().resolved(True, "cpu", 4).factor == "inverse"  # auto: Gauss-Jordan in shard_map on CPU
-    assert MjxOptions(factor="inverse").resolved(True, "cpu", 1).factor == "inverse"
+    for kw in ({}, {"broyden": True}, {"linalg": "jax"}):
+        assert MjxOptions(**kw).resolved(True, "gpu", 1).factor == "inverse"
+    assert MjxOptions().resolved(True, "cpu", 4).factor == "inverse"
+    assert MjxOptions(factor="lu").resolved(True, "cpu", 1).factor == "lu"
+    assert MjxOptions(factor="lu").resolved(True, "gpu", 1).factor == "lu"
     for kw in ({"broyden": True}, {"linalg": "jax"}):
         with pytest.raises(ValueError, match="factor='lu' needs"):
             MjxOptions(factor="lu", **kw)
@@ -730,6 +729,20 @@ def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, monkeypatch, fact
     assert np.all(eta < 1e-6), eta
     kf, none = s._factor(K), s._no_factor(B, K.shape[-1], K.dtype)
     assert jax.tree.map(lambda a: (a.shape, a.dtype), kf) == jax.tree.map(lambda a: (a.shape, a.dtype), none)
+
+
+@pytest.mark.slow  # a settler of its own (~40 s of compiles on 2 cores)
+def test_a_settle_on_lu_factors_agrees_with_c_mujoco(agree_inputs, settler):
+    """factor="lu": 16 random inputs with contact settle and their tips agree with C MuJoCo's within 1 mm.
+    At least 15 must converge, not all: stragglers near a contact's kink settle with one float32 round-off
+    and not another (measured: all 16 here; over 3,392 random inputs 5 unconverged with "lu", 3 with
+    "inverse", 2 of them the same input)."""
+    s = MjxSettler(factor="lu")
+    u = agree_inputs[:16]
+    eq, ec = s.settle(u), settler.settle(u)
+    both = eq.converged & ec.converged
+    assert s.factor == "lu" and eq.converged.sum() >= 15 and both.sum() >= 15
+    assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
 
 
 @pytest.mark.slow  # two MJX programs (~2 min of compiles on 2 cores)

@@ -84,7 +84,7 @@ class MjxOptions:
       99.98 % converged (BENCHMARKS.md). With contact 1.0: the touching bends change their active
       contacts as they move and need fresh stiffness (CPU, 8 bends + 8 others: 71-103 iterations and all
       converged at 1.0; 100-150 and one stalled at 0.375).
-    broyden: False (default): a sample's stiffness inverse is kept until its next Jacobian slot
+    broyden: False (default): a sample's stiffness (``factor``) is kept until its next Jacobian slot
       (chord steps). True: every step also applies the "good" Broyden rank-1 update to it,
       H += (dx - H dr) (dx^T H) / (dx^T H dr) with the step dx and residual change dr, O(nk^2) per
       sample instead of a Jacobian's 40 JVPs and O(nk^3) inverse, so chord steps contract faster
@@ -121,11 +121,13 @@ class MjxOptions:
       both budgets (docs/model.md), so it is off by default.
     factor: what a sample keeps of its stiffness K between Jacobians, each chord step solving K dx = -r
       with it. "lu": LU factors and pivots (``jax.scipy.linalg.lu_factor``), one triangular solve pair a
-      step; "inverse": K^-1 (``jnp.linalg.inv`` or Gauss-Jordan), one matrix-vector product a step. None
-      (default): "lu", except "inverse" with ``broyden`` (its update acts on K^-1) or ``linalg="jax"``
-      (no LAPACK call there). The settle takes a Jacobian in nearly every iteration, so the
-      factorisation's cost counts, not the solve's (one H200, B = 8,192, us a sample: inverse 0.94 + product
-      0.03 against LU 0.42 + solve 0.12; BENCHMARKS).
+      step (not with ``broyden``, whose update acts on K^-1, nor ``linalg="jax"``); "inverse": K^-1
+      (``jnp.linalg.inv`` or Gauss-Jordan), one matrix-vector product a step. None (default): "inverse".
+      The settle takes a Jacobian in nearly every iteration, so the factorisation's cost counts, not the
+      solve's (one H200, B = 8,192, us a sample: inverse 0.94 + product 0.03, LU 0.42 + solve 0.12). On the
+      2-core box "lu" settles 256 random inputs with contact 1.3x faster; the two converge as often
+      (BENCHMARKS), but their float32 round-off differs, so a straggler near a contact's kink may settle
+      with one and not the other. The GPU settle with "lu" is not measured yet.
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
@@ -194,7 +196,7 @@ class MjxOptions:
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
             relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
             jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
-            factor=self.factor or ("inverse" if self.broyden or linalg == "jax" else "lu"),
+            factor=self.factor or "inverse",
             tail_chunks=not on_cpu if self.tail_chunks is None else self.tail_chunks,
             pool=None if self.pool is None else int(self.pool))
 
