@@ -716,7 +716,9 @@ def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, monkeypatch, fact
     """_chord(_factor(K), r) solves K x = r for both kept forms, on the tangent stiffnesses of 4 perturbed
     states: these are ill-conditioned (condition ~1e6-1e8), so the test is the normwise backward error
     |K x - r| / (|K| |x| + |r|) in float64, measured 0.3e-8-5e-8 for both forms (float32 eps 6e-8; a wrong
-    solve is O(1)); and _no_factor has the factor's shapes and dtypes."""
+    solve is O(1)); and newton.no_factor has the factor's shapes and dtypes."""
+    from tensegrax.sim.newton import no_factor
+
     s, B = mjx_settler, 4
     monkeypatch.setattr(s, "factor", factor)
     q, u = _perturbed(s, B=B, seed=31)
@@ -727,7 +729,7 @@ def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, monkeypatch, fact
     res = np.linalg.norm(np.einsum("bij,bj->bi", K64, x) - r64, axis=-1)
     eta = res / (np.linalg.norm(K64, 2, axis=(1, 2)) * np.linalg.norm(x, axis=-1) + np.linalg.norm(r64, axis=-1))
     assert np.all(eta < 1e-6), eta
-    kf, none = s._factor(K), s._no_factor(B, K.shape[-1], K.dtype)
+    kf, none = s._factor(K), no_factor(B, K.shape[-1], K.dtype, factor)
     assert jax.tree.map(lambda a: (a.shape, a.dtype), kf) == jax.tree.map(lambda a: (a.shape, a.dtype), none)
 
 

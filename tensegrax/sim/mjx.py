@@ -59,7 +59,8 @@ from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, va
 from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
 from .mjx_physics import MjxPhysics
 from .mjx_stream import work_queue
-from .newton import Const, MjxOptions, after, broyden_inverse_update, inv_gauss_jordan, is_pd_elimination
+from .newton import (Const, MjxOptions, after, broyden_inverse_update, factorise, is_pd_elimination, no_factor,
+                     solve_factor)
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -142,22 +143,12 @@ class MjxSettler(MjxPhysics):
         return J.reshape((k * c,) + J.shape[2:])[:B]
 
     def _factor(self, A: jax.Array):
-        """What the chord steps keep of stiffnesses A [B, n, n] (``factor``): LU factors and pivots
-        ([B, n, n], [B, n]) or the batched inverse [B, n, n]."""
-        if self.factor == "lu":
-            return jax.vmap(jax.scipy.linalg.lu_factor)(A)
-        return jnp.linalg.inv(A) if self.linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
-
-    def _no_factor(self, n: int, nk: int, dtype):
-        """Zeros in the shape of n samples' :meth:`_factor` (for samples that ask for a Jacobian first)."""
-        shape = jax.eval_shape(self._factor, jax.ShapeDtypeStruct((n, nk, nk), dtype))
-        return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
+        """What the chord steps keep of stiffnesses A [B, n, n] (``factor``; :func:`newton.factorise`)."""
+        return factorise(A, self.factor, self.linalg)
 
     def _chord(self, Kf, r: jax.Array) -> jax.Array:
         """K^-1 r [B, n] from the kept factorisations Kf of :meth:`_factor`."""
-        if self.factor == "lu":
-            return jax.vmap(jax.scipy.linalg.lu_solve)(Kf, r)
-        return jnp.einsum("bij,bj->bi", Kf, r)
+        return solve_factor(Kf, r, self.factor)
 
     def _is_pd(self, A: jax.Array) -> jax.Array:
         """Batched positive-definiteness [B] of symmetric A [B, n, n]."""
@@ -303,7 +294,7 @@ class MjxSettler(MjxPhysics):
         b = bad[idx]
         nk = r.shape[-1]
         c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
-                 Kf=self._no_factor(len(idx), nk, r.dtype) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
+                 Kf=no_factor(len(idx), nk, r.dtype, self.factor) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
                  stale=b if Kf is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
                  chk=~b | (not self.check_stability), stable=out["stable"][idx])
         c, nj = self._loop(u[idx], c, self.residual)

@@ -266,6 +266,30 @@ def inv_gauss_jordan(A: jax.Array) -> jax.Array:
     return jax.lax.fori_loop(0, n, step, M)[:, n:]
 
 
+def factorise(A: jax.Array, factor: str, linalg: str):
+    """What the chord steps keep of stiffnesses A [B, n, n] (:attr:`MjxOptions.factor`): LU factors and
+    pivots ([B, n, n], [B, n]; LAPACK / cuSOLVER) or the inverse [B, n, n] (``jnp.linalg.inv``, or plain-JAX
+    Gauss-Jordan where ``linalg`` is "jax")."""
+    if factor == "lu":
+        return jax.vmap(jax.scipy.linalg.lu_factor)(A)
+    return jnp.linalg.inv(A) if linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
+
+
+def solve_factor(Kf, r: jax.Array, factor: str) -> jax.Array:
+    """K^-1 r [B, n] from factorisations Kf of :func:`factorise`."""
+    if factor == "lu":
+        return jax.vmap(jax.scipy.linalg.lu_solve)(Kf, r)
+    return jnp.einsum("bij,bj->bi", Kf, r)
+
+
+def no_factor(n: int, nk: int, dtype, factor: str):
+    """Zeros in the shapes and dtypes of n samples' :func:`factorise` (for samples that ask for a Jacobian
+    before their first step)."""
+    if factor == "lu":
+        return jnp.zeros((n, nk, nk), dtype), jnp.zeros((n, nk), jnp.int32)
+    return jnp.zeros((n, nk, nk), dtype)
+
+
 def is_pd_elimination(A: jax.Array) -> jax.Array:
     """Whether the symmetric A [n, n] is positive definite: all pivots of unpivoted elimination > 0.
 
