@@ -123,11 +123,11 @@ class MjxOptions:
       with it. "lu": LU factors and pivots (``jax.scipy.linalg.lu_factor``), one triangular solve pair a
       step (not with ``broyden``, whose update acts on K^-1, nor ``linalg="jax"``); "inverse": K^-1
       (``jnp.linalg.inv`` or Gauss-Jordan), one matrix-vector product a step. None (default): "inverse".
-      The settle takes a Jacobian in nearly every iteration, so the factorisation's cost counts, not the
-      solve's (one H200, B = 8,192, us a sample: inverse 0.94 + product 0.03, LU 0.42 + solve 0.12). On the
-      2-core box "lu" settles 256 random inputs with contact 1.3x faster; the two converge as often
-      (BENCHMARKS), but their float32 round-off differs, so a straggler near a contact's kink may settle
-      with one and not the other. The GPU settle with "lu" is not measured yet.
+      A sample takes a Jacobian in nearly every iteration. On the 2-core box, where the factorisation
+      dominates, "lu" settles 256 / 1,024 random inputs with contact 1.29x / 1.38x faster; on one H200 it
+      is ~3 % slower (the factorisation 0.42 against 0.94 us a sample, but the two triangular solves of
+      every step cost more than that saves; BENCHMARKS). The two converge as often, but their float32 round-off
+      differs, so a straggler near a contact's kink may settle with one and not the other.
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
