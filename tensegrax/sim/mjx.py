@@ -181,8 +181,9 @@ class MjxSettler(MjxPhysics):
             q = jnp.where(warm[:, None], q0, q)
             r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), r)
             stale = stale | warm
-        # Kf: the kept stiffness factorisation (_factor); fresh: Kf is the stiffness at q (the reference pose's is exact); chk: the stability at q is known
-        # (from the start when no check is asked for); stable: its verdict
+        # Kf: the kept stiffness factorisation (_factor); fresh: Kf is the stiffness at q (the reference
+        # pose's is exact); chk: the stability at q is known (from the start when no check is asked for);
+        # stable: its verdict
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=~stale, scale=jnp.ones(B),
                     it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
                     chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
@@ -284,8 +285,8 @@ class MjxSettler(MjxPhysics):
     def _verify(self, u: jax.Array, out, Kf, F: int):
         """MJX's residual at results ``out`` (q, rmax, it, stable of pressures u [N]) of steps on the closed
         form: the F worst samples at or above ``tol`` iterate on MJX's residual from where they are (with
-        their stiffness factorisations Kf [N] (:meth:`_factor`), else a fresh Jacobian); returns (out with MJX's max |r|, iterations
-        with a re-linearisation)."""
+        their stiffness factorisations Kf [N] of :meth:`_factor`, else a fresh Jacobian); returns (out with
+        MJX's max |r|, iterations with a re-linearisation)."""
         N = u.shape[0]
         r = jax.vmap(self.residual)(out["q"], u)
         rmax = jnp.max(jnp.abs(r), axis=-1)
