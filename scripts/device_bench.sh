@@ -6,7 +6,8 @@
 # AL_WARM (al): on,off runs bench_al with the robot's warm starts on and off (MJX: host rounds); warm: bench_warm.py.
 # train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
-# reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates.
+# reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates; REPRO_FRESH=1 starts it
+# from an empty folder (XLA's cache in .jaxcache is kept: a second call on a warm machine compiles nothing).
 # ablate: the final model trained on other data or in other ways (scripts/ablate_final_model.py) on that folder;
 #   by default the final model (all+ynormD0) with gamma 0.8 and wider + longer, 3 seeds each (ABLATE_VARIANTS, ABLATE_SEEDS).
 # JAC_CHUNK (settle): comma list of MjxSettler.jac_chunk (0: its default); profile: scripts/profile_settle.py at PROFILE_BATCH.
@@ -15,6 +16,7 @@
 # TAIL (settle): comma list of default/on/off, MjxSettler.tail_chunks (a tail of stragglers in one small chunk).
 # TRAIN_EPOCHS (train, train_flags): epochs timed (default the paper's 500); TRAIN_UNROLL, TRAIN_ALIGN, TRAIN_FLAT, TRAIN_SEEDS:
 #   comma lists of TrainConfig.unroll / row_align ("auto": its default on the device), flat_optimizer (0/1) and seeds.
+# TRAIN_SETS (train): comma list of dataset sizes timed alone, vmapped over one, and in one vmapped run (bench_train --sets).
 # csettle: the C MuJoCo settle on the machine's cores, both Jacobians (CS_JACOBIAN) at CS_THREADS threads.
 # STIFFNESS (settle): comma list of assembled (default), closed_form and mjx, the Jacobians MjxSettler takes.
 # FACTOR (settle): comma list of default, lu and inverse: what MjxSettler keeps of a stiffness (MjxOptions.factor).
@@ -32,7 +34,8 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   && export PYTHONPATH=$TMPD/site:$PWD || exit 1
 export PYTHONUNBUFFERED=1 OUT=${OUT:-runs}
 # XLA's persistent cache in an ignored folder: a later call on the still-warm machine skips the compiles
-export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
+# (CACHE_MIN_S: programs compiling faster are not stored; the command line's own default is 1 s, tensegrax/jaxcache.py)
+export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${CACHE_MIN_S:-2}
 mkdir -p "$OUT"
 # Posture renders (Fig. 6) need EGL: the image has none, so the GL loaders may travel as .debs in .gl/
 # (see .library/device/README). MUJOCO_GL=egl is exported only if a test render works with it; with
@@ -88,7 +91,7 @@ pack() { [ -d $REPRO ] || return 0
 trap 'kill $PACKER 2>/dev/null; rm -rf "$TMPD"' EXIT
 for job in ${JOBS:-train settle}; do
   case $job in
-    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --seeds "${TRAIN_SEEDS:-1}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 5 ;;
+    train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --seeds "${TRAIN_SEEDS:-1}" --sets "${TRAIN_SETS:-}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 12 ;;
     train_flags) XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
               timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
@@ -120,7 +123,7 @@ for job in ${JOBS:-train settle}; do
     ablate) timeout -s ABRT ${ABLATE_TIMEOUT:-540} python3 scripts/ablate_final_model.py --run $REPRO --backend mjx \
               --variants "${ABLATE_VARIANTS:-all+ynormD0+g0.8,all+ynormD0+wide+long}" --seeds ${ABLATE_SEEDS:-3} \
               --out "$OUT/ablate_final_model.json" 2>&1 | logged ablate | tail -n 12 ;;
-    reproduce) mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx \
+    reproduce) [ "${REPRO_FRESH:-0}" = 1 ] && rm -rf $REPRO; mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${REPRO_TIMEOUT:-550} python3 -m tensegrax.cli reproduce --preset paper --backend mjx \
               --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 | logged reproduce | tail -n 40
            pack ;;
   esac

@@ -91,7 +91,7 @@ def _train(a) -> int:
     import jax
     from tqdm import tqdm
 
-    from . import data, robot, train, vae
+    from . import checkpoint, data, robot, train, vae
     from .sim.common import actuator_bounds
 
     hidden = cli_checks.train_args(a)
@@ -105,7 +105,7 @@ def _train(a) -> int:
         raise SystemExit(f"tensegrax train: {a.data}: {e}" if str(a.data) not in str(e) else f"tensegrax train: {e}")
     if ok.sum() < 2:
         raise SystemExit(f"tensegrax train: {a.data} has {int(ok.sum())} usable rows (a model needs 2 or more)")
-    if train.latest_step(pathlib.Path(a.out) / "checkpoint") is not None:  # a refusal is the only line
+    if checkpoint.latest_step(pathlib.Path(a.out) / "checkpoint") is not None:  # a refusal is the only line
         raise SystemExit(f"tensegrax train: {a.out} already holds a trained model; choose another --out "
                          "(nothing there is overwritten)")
     if note:
@@ -137,7 +137,7 @@ def _train(a) -> int:
 
         params, opt_state, m = train.fit(cfg, tc, params, opt_state, ds, key, a.epochs,
                                          chunk=min(a.chunk_epochs, a.epochs), on_chunk=log)
-    train.save_checkpoint(out / "checkpoint", a.epochs, params, opt_state, cfg, tc,
+    checkpoint.save_checkpoint(out / "checkpoint", a.epochs, params, opt_state, cfg, tc,
                           extra={"data": str(a.data), "seed": a.seed, "n_valid": int(ok.sum())})
     print(json.dumps({"out": str(out), "epochs": a.epochs, "n_valid": int(ok.sum()), "final_loss": float(m["loss"][-1]),
                       "active_units(kl>0.1)": int((m["kl_units"][-1] > 0.1).sum()),

@@ -231,7 +231,7 @@ def load_model(run, which: str = "active"):
     """
     import pathlib
 
-    from . import train, vae
+    from . import checkpoint, vae
 
     if which not in MODELS:
         raise ValueError(f"model must be one of {', '.join(MODELS)}; got {which!r}")
@@ -245,20 +245,20 @@ def load_model(run, which: str = "active"):
     except (TypeError, ValueError) as e:
         raise ValueError(f"{al / 'run.json'} holds no readable run configuration ({e})") from None
     ev = run / "eval" / f"{which}_model"
-    if al != run and train.latest_step(ev) is not None:
+    if al != run and checkpoint.latest_step(ev) is not None:
         if which == "all":
             u = measured(al)[0]
         else:
             with np.load(al / ("final.npz" if which == "active" else "initial.npz")) as d:
                 u = d["u"][d["settled"] & np.isfinite(d["y"]).all(1)] if "settled" in d.files else d["u"]
-        params = train.restore_tree(ev, {"params": train.params_template(cfg)}, train.latest_step(ev))["params"]
+        params = checkpoint.restore_tree(ev, {"params": checkpoint.params_template(cfg)}, checkpoint.latest_step(ev))["params"]
         return cfg, params, u
     if which != "active":
         raise ValueError(f"{run} has no trained {which} model (eval/{which}_model): run `tensegrax reproduce`")
-    step = train.latest_step(al / "ckpt")
+    step = checkpoint.latest_step(al / "ckpt")
     if step is None:
         raise ValueError(f"{run} has no model checkpoint yet (ckpt/ is empty)")
-    st = train.restore_saved(al / "ckpt", step)
+    st = checkpoint.restore_saved(al / "ckpt", step)
     d = st["data"]
     return cfg, st["params"], np.asarray(d["u"])[np.asarray(d["mask"]) > 0]
 

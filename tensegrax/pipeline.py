@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 from . import acquisition as acq
-from . import active, evaluate, train, vae
+from . import active, checkpoint, evaluate, train, vae
 from .checks import check_number, is_int
 from .data import RunFolderError, measure_resumable, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
 from .presets import PRESETS, Preset, get_preset
@@ -156,7 +156,7 @@ def _check_config(out: pathlib.Path, meta: dict, ck: pathlib.Path, step: int | N
     finished by another robot), else the newest checkpoint's configuration (older runs)."""
     run_json = out / "run.json"
     old = (read_run_json(run_json) if run_json.exists()
-           else train.restore_newest(ck, lambda s: train.restore_meta(ck, s)[1])[1] if step is not None else None)
+           else checkpoint.restore_newest(ck, lambda s: checkpoint.restore_meta(ck, s)[1])[1] if step is not None else None)
     now = json.loads(json.dumps(meta))
     if old is not None and "preset" in old:  # runs recorded the evaluation's fields too: not part of the run
         old = {**old, "preset": {k: v for k, v in old["preset"].items() if k not in Preset.EVALUATION_FIELDS}}
@@ -194,7 +194,7 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
     opt_state = train.init_opt_state(tc, params)
     if step is not None:  # the newest readable round (a damaged newest one is set aside with a warning)
         target = _to_tree(active.init_state(params, opt_state, data0, kal))
-        step, tree = train.restore_newest(ck, lambda s: train.restore_tree(ck, target, s))
+        step, tree = checkpoint.restore_newest(ck, lambda s: checkpoint.restore_tree(ck, target, s))
         state = _from_tree(tree)
         save_text_atomic(log_path, "".join(ln + "\n" for ln in _log_lines_through(log_path, step)))
         if progress:
@@ -210,7 +210,7 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
     jax.block_until_ready(params)
     phases.mark("initial_train_s", t_phase)
     state = active.init_state(params, opt_state, data0, kal)
-    train.save_tree(ck, 0, _to_tree(state), meta)
+    checkpoint.save_tree(ck, 0, _to_tree(state), meta)
     save_text_atomic(log_path, "")
     return state
 
@@ -256,7 +256,7 @@ class _Saver:
     def __call__(self, state: active.ALState) -> None:
         if int(state.t) > self.saved:
             self.replaced.save()
-            train.save_tree(self.ck, int(state.t), _to_tree(state), self.meta)
+            checkpoint.save_tree(self.ck, int(state.t), _to_tree(state), self.meta)
             self.saved, self.t = int(state.t), time.perf_counter()
 
 
@@ -331,7 +331,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     P = preset
     meta = {"preset": P.run_config(), "seed": int(seed), "robot": robot_name}
     ck = out / "ckpt"
-    step = train.latest_step(ck)
+    step = checkpoint.latest_step(ck)
     _check_config(out, meta, ck, step)
 
     lo, hi = (np.asarray(b, float) for b in robot.bounds)

@@ -74,42 +74,63 @@ class _Eval:
 Y_NORM = {"all": "random"}
 
 
-def _models(ev: _Eval, sets: dict, name: str, n: int) -> list:
-    """The ``name`` models of training seeds 0..n-1, each read back from eval/ or trained from scratch: the
-    missing ones together, in one vmapped run (:func:`train.fit_seeds`); y normalised as :data:`Y_NORM` says."""
-    u, y = sets[name]
+def _models(ev: _Eval, sets: dict, n: int) -> dict:
+    """{name: the models of training seeds 0..n-1} for every set, each read back from eval/ or trained from
+    scratch, y normalised as :data:`Y_NORM` says. The missing ones train in vmapped runs: on an accelerator all
+    of them in one (:func:`train.fit_sets`; K models there cost little more than one), on a CPU one a set
+    (:func:`train.fit_seeds`). A model is the same either way, up to float rounding."""
     cfg, tc = ev.preset.vae, ev.preset.train
-    rng = jax.random.PRNGKey(ev.seed + 101)
-    tags = [name if k == 0 else f"{name}_seed{k}" for k in range(n)]  # seed 0 keeps the key and folder it always had
-    other = Y_NORM.get(name)  # the set whose tips normalise this model's (None: its own)
-    norm = {"y_norm": other} if other else {}
-    keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), **norm,
-                   epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {})) for k in range(n)]
-    got = [load_model(ev.out / "eval" / f"{t}_model", key, cfg) for t, key in zip(tags, keys)]
-    todo = [k for k in range(n) if got[k] is None]
-    for t, hit in zip(tags, got):
-        ev.cached[t] = hit is not None
-    if len(todo) < n:
-        ev.say(f"the {name} model, training seeds {[k for k in range(n) if k not in todo]}: read back from eval/ "
-               "(same data, configuration and seed)")
-    if todo:
-        ev.say(f"training the {name} model from scratch on {len(u)} points, training seeds {todo}")
-        from tqdm import tqdm
-
-        with tqdm(total=ev.preset.initial_epochs, unit="epoch", desc=f"train the {name} model",
-                  disable=not ev.progress) as bar:
-            def tick(done, m):
-                bar.update(done - bar.n)
-                bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}")
-
-            fresh = train.fit_seeds(cfg, tc, ev.bounds, u, y, [rng if k == 0 else jax.random.fold_in(rng, k)
-                                                               for k in todo], ev.preset.initial_epochs,
-                                    y_norm=None if other is None else sets[other][1],
-                                    on_chunk=tick)
-        for k, hit in zip(todo, fresh):
-            save_model(ev.out / "eval" / f"{tags[k]}_model", keys[k], *hit)
-            got[k] = hit
+    tag = lambda name, k: name if k == 0 else f"{name}_seed{k}"  # seed 0 keeps the key and folder it always had
+    got, todo = {}, []
+    for name, (u, y) in sets.items():
+        norm = {"y_norm": Y_NORM[name]} if name in Y_NORM else {}
+        keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), **norm,
+                       epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {}))
+                for k in range(n)]
+        got[name] = [load_model(ev.out / "eval" / f"{tag(name, k)}_model", key, cfg) for k, key in enumerate(keys)]
+        for k, hit in enumerate(got[name]):
+            ev.cached[tag(name, k)] = hit is not None
+        if any(hit is not None for hit in got[name]):
+            ev.say(f"the {name} model, training seeds {[k for k in range(n) if got[name][k] is not None]}: read back "
+                   "from eval/ (same data, configuration and seed)")
+        todo += [(name, k, keys[k]) for k in range(n) if got[name][k] is None]
+    groups = [todo] if _one_run() else [[t for t in todo if t[0] == s] for s in sets]
+    for group in filter(None, groups):
+        for (name, k, key), hit in zip(group, _train_group(ev, sets, group)):
+            save_model(ev.out / "eval" / f"{tag(name, k)}_model", key, *hit)
+            got[name][k] = hit
     return got
+
+
+def _one_run() -> bool:
+    """Whether every missing model trains in one vmapped run (on an accelerator) rather than one run a set."""
+    return jax.default_backend() != "cpu"
+
+
+def _train_group(ev: _Eval, sets: dict, group: list) -> list:
+    """The models of ``group`` [(set name, training seed, digest)] trained from scratch in one vmapped run."""
+    from tqdm import tqdm
+
+    names = list(dict.fromkeys(t[0] for t in group))
+    seeds = sorted({t[1] for t in group})
+    ev.say(f"training the {', '.join(names)} model{'s' if len(names) > 1 else ''} from scratch on "
+           f"{' / '.join(str(len(sets[s][0])) for s in names)} points, training seeds {seeds}")
+    rng = jax.random.PRNGKey(ev.seed + 101)
+    keys = [rng if k == 0 else jax.random.fold_in(rng, k) for _, k, _ in group]
+    with tqdm(total=ev.preset.initial_epochs, unit="epoch", desc=f"train the {', '.join(names)} model",
+              disable=not ev.progress) as bar:
+        def tick(done, m):
+            bar.update(done - bar.n)
+            bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}")
+
+        cfg, tc, E = ev.preset.vae, ev.preset.train, ev.preset.initial_epochs
+        if len(names) == 1:
+            u, y = sets[names[0]]
+            other = Y_NORM.get(names[0])
+            return train.fit_seeds(cfg, tc, ev.bounds, u, y, keys, E, on_chunk=tick,
+                                   y_norm=None if other is None else sets[other][1])
+        data = [(*sets[name], sets[Y_NORM[name]][1] if name in Y_NORM else None) for name, _, _ in group]
+        return train.fit_sets(cfg, tc, ev.bounds, data, keys, E, on_chunk=tick)
 
 
 def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) -> evaluate.ReferenceSet:
@@ -310,7 +331,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     warm = robot if getattr(robot, "warm", None) is not None else settler
     ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, settle_with=warm, say=say, cached={}, progress=progress,
                bounds=tuple(np.asarray(b, float) for b in robot.bounds))
-    seeds = {name: _models(ev, sets, name, model_seeds) for name in sets}  # same seeds and epochs: only the data differ
+    seeds = _models(ev, sets, model_seeds)  # same seeds and epochs: only the data differ
     models = {name: s[0] for name, s in seeds.items()}
 
     mid = settler.settle(0.5 * (ev.bounds[0] + ev.bounds[1])[None])

@@ -9,7 +9,7 @@ import shutil
 
 import numpy as np
 
-from . import evaluate, train, vae
+from . import checkpoint, evaluate, vae
 from .data import save_npz_atomic
 
 
@@ -40,14 +40,14 @@ def load_model(directory, key: str, cfg: vae.VAEConfig) -> tuple[dict, dict] | N
     """(params, per-epoch metrics) stored in ``directory`` if trained under ``key``, else None."""
     directory = pathlib.Path(directory)
     mpath = directory.parent / (directory.name + ".metrics.npz")
-    step = train.latest_step(directory)
-    if step is None or not mpath.exists() or train.restore_meta(directory, step)[1].get("key") != key:
+    step = checkpoint.latest_step(directory)
+    if step is None or not mpath.exists() or checkpoint.restore_meta(directory, step)[1].get("key") != key:
         return None
     with np.load(mpath) as d:
         if str(d["key"]) != key:
             return None
         metrics = {k: d[k] for k in d.files if k != "key"}
-    return train.restore_tree(directory, {"params": train.params_template(cfg)}, step)["params"], metrics
+    return checkpoint.restore_tree(directory, {"params": checkpoint.params_template(cfg)}, step)["params"], metrics
 
 
 def save_model(directory, key: str, params, metrics: dict) -> None:
@@ -57,4 +57,4 @@ def save_model(directory, key: str, params, metrics: dict) -> None:
     if directory.exists():  # a model of another key: orbax would not overwrite its step
         shutil.rmtree(directory)
     save_npz_atomic(directory.parent / (directory.name + ".metrics.npz"), key=np.array(key), **metrics)
-    train.save_tree(directory, len(metrics["loss"]), {"params": params}, {"key": key}, keep=1)
+    checkpoint.save_tree(directory, len(metrics["loss"]), {"params": params}, {"key": key}, keep=1)

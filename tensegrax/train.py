@@ -1,4 +1,4 @@
-"""Training the VAE: E epochs over a fixed-capacity masked dataset in one compiled call; orbax checkpoints.
+"""Training the VAE: E epochs over a fixed-capacity masked dataset in one compiled call (checkpoints: :mod:`tensegrax.checkpoint`).
 
 The compiled function is a nested ``lax.scan`` (epochs outside, minibatches inside), as brax's
 ``training/agents/bc``. Per epoch the valid rows are shuffled to the front (a random key per row,
@@ -11,7 +11,6 @@ fixed-size buffer).
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -217,25 +216,31 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
     return train
 
 
+#: how a stack of K models is vmapped: over parameters, Adam state and keys, with one dataset ("seeds") or a
+#: dataset each ("sets"); None: one model, not vmapped
+_AXES = {None: None, "seeds": (0, 0, None, 0), "sets": (0, 0, 0, 0)}
+
+
 def _fit_chunks(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, key, epochs: int,
-                chunk: int, on_chunk, seeds: bool, _cache: dict = {}):  # noqa: B006 - compiled-function cache
-    """:func:`fit`'s loop, for one model (``seeds`` False) or a stack of models with a key each, vmapped
-    over their leading axis (``seeds`` True; metrics [K, epochs, ...]). Compiled per (config, chunk, seeds)."""
-    split = jax.vmap(jax.random.split) if seeds else jax.random.split
+                chunk: int, on_chunk, stack: str | None, _cache: dict = {}):  # noqa: B006 - compiled-function cache
+    """:func:`fit`'s loop, for one model (``stack`` None) or a stack of models with a key each, vmapped over their
+    leading axis as :data:`_AXES` says (metrics [K, epochs, ...]). Compiled per (config, chunk, stack)."""
+    axes = _AXES[stack]
+    split = jax.vmap(jax.random.split) if axes else jax.random.split
     done, parts = 0, []
     while done < epochs:
         e = min(chunk, epochs - done)
-        ck = (cfg, tc, e, seeds)
+        ck = (cfg, tc, e, stack)
         if ck not in _cache:
             fn = make_train_fn(cfg, tc, epochs=e)
-            _cache[ck] = jax.jit(jax.vmap(fn, in_axes=(0, 0, None, 0)) if seeds else fn)
-        key, k = jnp.swapaxes(split(key), 0, 1) if seeds else split(key)
+            _cache[ck] = jax.jit(jax.vmap(fn, in_axes=axes) if axes else fn)
+        key, k = jnp.swapaxes(split(key), 0, 1) if axes else split(key)
         params, opt_state, m = _cache[ck](params, opt_state, data, k)
         parts.append(jax.tree_util.tree_map(np.asarray, m))
         done += e
         if on_chunk is not None:
             on_chunk(done, parts[-1])
-    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=int(seeds)), *parts)
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=int(axes is not None)), *parts)
     return params, opt_state, metrics
 
 
@@ -247,7 +252,7 @@ def fit(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, k
     Returns (params, opt_state, metrics concatenated over all epochs). Compiled functions are cached
     per (config, chunk length), so repeated fits of the same shapes compile once.
     """
-    return _fit_chunks(cfg, tc, params, opt_state, data, key, epochs, chunk, on_chunk, seeds=False)
+    return _fit_chunks(cfg, tc, params, opt_state, data, key, epochs, chunk, on_chunk, None)
 
 
 def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int):
@@ -260,6 +265,29 @@ def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epo
     return params, m
 
 
+def _fit_fresh(cfg, tc, bounds, datasets: list, y_norms: list, keys, epochs: int, chunk: int, on_chunk) -> list:
+    """Fresh models, one a key (initialised and normalised as :func:`fit_from_scratch`'s, y by ``y_norms[k]``),
+    trained together: datasets holds one Dataset for all (vmapped over the models, or not vmapped for one) or
+    one a model of the same capacity. Returns [(params, metrics)]; on_chunk gets metrics [K, epochs, ...]."""
+    inits, kts = [], []
+    for key, yn in zip(keys, y_norms):
+        kinit, kt = jax.random.split(key)
+        inits.append(vae.init(cfg, kinit, bounds, yn))
+        kts.append(kt)
+    if len(keys) == 1:  # one model: the plain program (on a GPU a vmap of one runs ~1.4x slower a step)
+        lift = None if on_chunk is None else lambda done, m: on_chunk(done, jax.tree_util.tree_map(lambda a: a[None], m))
+        p, _, m = _fit_chunks(cfg, tc, inits[0], init_opt_state(tc, inits[0]), datasets[0], kts[0], epochs, chunk,
+                              lift, None)
+        return [(p, m)]
+    stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+    shared = len(datasets) == 1
+    params, _, metrics = _fit_chunks(cfg, tc, stack(inits), stack([init_opt_state(tc, p) for p in inits]),
+                                     datasets[0] if shared else stack(datasets), jnp.stack(kts), epochs, chunk,
+                                     on_chunk, "seeds" if shared else "sets")
+    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    return [(pick(params, i), pick(metrics, i)) for i in range(len(inits))]
+
+
 def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: int, chunk: int = 50,
               y_norm=None, on_chunk=None) -> list:
     """K fresh models, one a key of ``keys``, trained together in one vmapped run on the same data: a model is
@@ -268,147 +296,23 @@ def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: i
     little more time than one. ``y_norm``: the tips whose mean and spread normalise y (default ``y``).
     on_chunk(epochs_done, metrics_of_chunk [K, epochs, ...]) after every chunk, as :func:`fit`'s.
     Returns [(params, per-epoch metrics)] in the keys' order."""
-    inits, kts = [], []
-    for key in keys:
-        kinit, kt = jax.random.split(key)
-        inits.append(vae.init(cfg, kinit, bounds, y if y_norm is None else y_norm))
-        kts.append(kt)
-    stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
-    params, kts = stack(inits), jnp.stack(kts)
-    opt_state = stack([init_opt_state(tc, p) for p in inits])
     ds = make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
-    params, _, metrics = _fit_chunks(cfg, tc, params, opt_state, ds, kts, epochs, chunk, on_chunk, seeds=True)
-    pick = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
-    return [(pick(params, i), pick(metrics, i)) for i in range(len(inits))]
+    return _fit_fresh(cfg, tc, bounds, [ds], [y if y_norm is None else y_norm] * len(keys), keys, epochs, chunk,
+                      on_chunk)
 
 
-# ------------------------------------------------------------------------------ checkpoints (orbax)
-def save_tree(directory, step: int, tree, meta: dict, keep: int = 3):
-    """Save a pytree of arrays and a JSON ``meta`` under ``directory/step`` (orbax; atomic per step)."""
-    import orbax.checkpoint as ocp
-
-    directory = pathlib.Path(directory).absolute()
-    with ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep)) as mgr:
-        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
-        mgr.wait_until_finished()
-
-
-def complete_steps(directory) -> list[int]:
-    """Steps (ascending) that orbax finalised in ``directory``: integer-named folders with their
-    ``_CHECKPOINT_METADATA``. A step folder without it is a save cut short, not a checkpoint (orbax's own
-    ``latest_step`` would count it)."""
-    d = pathlib.Path(directory)
-    if not d.is_dir():
-        return []
-    return sorted(int(p.name) for p in d.iterdir()
-                  if p.is_dir() and p.name.isdigit() and (p / "_CHECKPOINT_METADATA").exists())
-
-
-def latest_step(directory) -> int | None:
-    """The newest complete step in ``directory`` (None if there is none)."""
-    steps = complete_steps(directory)
-    return steps[-1] if steps else None
-
-
-def set_aside(directory, keep_through: int | None) -> list[str]:
-    """Rename every step folder of ``directory`` above ``keep_through`` (all of them for None) to
-    ``<step>.unreadable`` (kept, not deleted), so that orbax, which skips a save at or below its newest
-    step, writes the next ones. Returns the new names."""
-    moved = []
-    for p in sorted(pathlib.Path(directory).iterdir()):
-        if p.is_dir() and p.name.isdigit() and (keep_through is None or int(p.name) > keep_through):
-            dest = p.with_name(p.name + ".unreadable")
-            n = 1
-            while dest.exists():
-                dest, n = p.with_name(f"{p.name}.unreadable{n}"), n + 1
-            p.rename(dest)
-            moved.append(dest.name)
-    return moved
-
-
-def restore_newest(directory, restore):
-    """(step, restore(step)) of the newest complete step of ``directory`` that can be read, or (None, None)
-    when it has none. A step that cannot be read (a corrupted file) is set aside with a warning on stderr
-    that names it and the error, and the one before it is tried; so are step folders that never completed.
-    Raises RuntimeError when no step can be read (they are all set aside then)."""
-    import sys
-
-    steps = complete_steps(directory)
-    errors = []
-    for step in reversed(steps):
-        try:
-            value = restore(step)
-        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds for a damaged file
-            errors.append(f"step {step}: {type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}")
-            print(f"warning: checkpoint {pathlib.Path(directory) / str(step)} cannot be read ({errors[-1]}); "
-                  "trying the one before", file=sys.stderr)
-            continue
-        moved = set_aside(directory, step)
-        if moved:
-            print(f"warning: resuming from step {step}; set aside {', '.join(moved)} in {directory}", file=sys.stderr)
-        return step, value
-    if steps:
-        set_aside(directory, None)
-        raise RuntimeError(f"no checkpoint in {directory} can be read ({'; '.join(errors)}); all set aside")
-    return None, None
-
-
-def restore_meta(directory, step: int | None = None) -> tuple[int, dict]:
-    """(step, meta) of ``step`` (default: latest). Raises FileNotFoundError if there is no checkpoint."""
-    import orbax.checkpoint as ocp
-
-    directory = pathlib.Path(directory).absolute()
-    step = latest_step(directory) if step is None else step
-    if step is None:
-        raise FileNotFoundError(f"no checkpoint in {directory}")
-    with ocp.CheckpointManager(directory) as mgr:
-        return step, mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-
-
-def restore_tree(directory, target, step: int):
-    """The pytree saved at ``step``, restored into the structure, shapes and dtypes of ``target``."""
-    import orbax.checkpoint as ocp
-
-    directory = pathlib.Path(directory).absolute()
-    with ocp.CheckpointManager(directory) as mgr:
-        return mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))["state"]
-
-
-def restore_saved(directory, step: int):
-    """The pytree saved at ``step`` in its own structure, on this machine's first device: a checkpoint written
-    on another machine (a GPU run packed for a CPU) restores without a target, which orbax refuses because the
-    saved shardings name devices this machine does not have."""
-    import orbax.checkpoint as ocp
-
-    directory = pathlib.Path(directory).absolute()
-    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    saved = ocp.StandardCheckpointHandler().metadata(directory / str(step) / "state")
-    target = jax.tree_util.tree_map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), saved)
-    return restore_tree(directory, target, step)
-
-
-def save_checkpoint(directory, step: int, params, opt_state, cfg: vae.VAEConfig, tc: TrainConfig,
-                    extra: dict | None = None, keep: int = 3):
-    """Save params (incl. normalisation), optimiser state and configs under ``directory/step``."""
-    meta = {"vae": dataclasses.asdict(cfg), "train": dataclasses.asdict(tc), **(extra or {})}
-    save_tree(directory, step, {"params": params, "opt_state": opt_state}, meta, keep=keep)
-
-
-def configs_from_meta(meta: dict) -> tuple[vae.VAEConfig, TrainConfig]:
-    cfg = vae.VAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["vae"].items()})
-    return cfg, TrainConfig(**meta["train"])
-
-
-def params_template(cfg: vae.VAEConfig):
-    """Parameters of the right structure and shapes (values meaningless), a restore target."""
-    return vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
-                    np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))
-
-
-def load_checkpoint(directory, step: int | None = None):
-    """Returns (params, opt_state, VAEConfig, TrainConfig, meta) of ``step`` (default: latest)."""
-    step, meta = restore_meta(directory, step)
-    cfg, tc = configs_from_meta(meta)
-    params0 = params_template(cfg)
-    state = restore_tree(directory, {"params": params0, "opt_state": init_opt_state(tc, params0)}, step)
-    return state["params"], state["opt_state"], cfg, tc, meta
+def fit_sets(cfg: vae.VAEConfig, tc: TrainConfig, bounds, sets: list, keys, epochs: int, chunk: int = 50,
+             on_chunk=None) -> list:
+    """K fresh models, model k trained on ``sets[k]`` = (u, y, y_norm or None) with ``keys[k]``, together in one
+    vmapped run: each dataset padded to the largest's rows. Model k is the one :func:`fit_seeds` gives for its
+    set and key alone, up to the float rounding of batched products: an epoch shuffles the padding behind the
+    valid rows, its minibatches of padding only leave the model alone, and a row's random draws do not depend
+    on the capacity (jax's partitionable threefry, on by default; a test holds both). Each model still takes
+    the steps of the largest set, so on a GPU, where K models cost little more than one, this pays; on a CPU
+    training them one by one does. Returns [(params, per-epoch metrics)] in the sets' order."""
+    if len(sets) != len(keys):
+        raise ValueError(f"fit_sets: {len(sets)} sets but {len(keys)} keys")
+    cap = max(len(s[0]) for s in sets)
+    ds = [make_dataset(u, y, capacity=cap, n_u=cfg.n_u, n_y=cfg.n_y) for u, y, _ in sets]
+    return _fit_fresh(cfg, tc, bounds, ds, [y if yn is None else yn for _, y, yn in sets], keys, epochs, chunk,
+                      on_chunk)

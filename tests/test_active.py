@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tensegrax import acquisition as acq
-from tensegrax import active, data, pipeline, snapshot, toy, train, vae
+from tensegrax import active, checkpoint, data, pipeline, snapshot, toy, train, vae
 from tensegrax.robot import Measurement
 
 CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=1, hidden=(64, 32))
@@ -235,7 +235,7 @@ def test_rounds_between_checkpoints_are_redone_exactly_and_an_error_keeps_the_ro
         pipeline.run_active_learning(tmp_path / "bad", p, ToyRobot(), progress=False, checkpoint_s=-1)
     run = lambda out, rob, **kw: pipeline.run_active_learning(out, p, rob, seed=1, progress=False, **kw)
     run(tmp_path / "a", ToyRobot(), checkpoint_s=0)
-    assert train.complete_steps(tmp_path / "a" / "ckpt") == [2, 3, 4]  # every round (orbax keeps 3)
+    assert checkpoint.complete_steps(tmp_path / "a" / "ckpt") == [2, 3, 4]  # every round (orbax keeps 3)
 
     class Fails(ToyRobot):  # the robot fails in round 3's measurement
         calls = 0
@@ -249,11 +249,11 @@ def test_rounds_between_checkpoints_are_redone_exactly_and_an_error_keeps_the_ro
     b = tmp_path / "b"
     with pytest.raises(RuntimeError, match="robot stopped"):
         run(b, Fails(), checkpoint_s=1e9)
-    assert train.complete_steps(b / "ckpt") == [0, 2]  # model 0, and the last round done
+    assert checkpoint.complete_steps(b / "ckpt") == [0, 2]  # model 0, and the last round done
     assert len((b / "rounds.jsonl").read_text().splitlines()) == 2
     assert set(np.load(b / "replaced.npz")["round"]) <= {1, 2}
     run(b, ToyRobot(), checkpoint_s=1e9)
-    assert train.complete_steps(b / "ckpt") == [0, 2, 4]  # a checkpoint when the rounds end
+    assert checkpoint.complete_steps(b / "ckpt") == [0, 2, 4]  # a checkpoint when the rounds end
     # a kill after round 4's line and rows but before its checkpoint: the resume redoes rounds 3 and 4
     import shutil
 
@@ -397,7 +397,7 @@ def test_a_damaged_newest_round_checkpoint_resumes_from_the_one_before(tmp_path,
     err = capsys.readouterr().err
     assert "ckpt/3 cannot be read" in err and "resuming from step 2" in err
     assert s["rounds"] == 3 and s["rounds_run"] == 1
-    assert train.complete_steps(ck)[-1] == 3 and (ck / "3.unreadable").is_dir() and (ck / "4.unreadable").is_dir()
+    assert checkpoint.complete_steps(ck)[-1] == 3 and (ck / "3.unreadable").is_dir() and (ck / "4.unreadable").is_dir()
     assert [json.loads(x)["round"] for x in (tmp_path / "rounds.jsonl").read_text().splitlines()] == [1, 2, 3]
 
 

@@ -138,7 +138,7 @@ def test_cli_refuses_bad_overrides_before_any_work(tmp_path, args, match):
 def test_train_command_writes_metrics_and_checkpoint(tmp_path):
     import json
 
-    from tensegrax import cli, data, robot, train
+    from tensegrax import checkpoint, cli, data, robot
 
     rng = np.random.default_rng(0)
     u = robot.sample_uniform(rng, 120)
@@ -152,7 +152,7 @@ def test_train_command_writes_metrics_and_checkpoint(tmp_path):
                      "--hidden", "32,32", "--out", str(out), "--quiet"]) == 0
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1, 2, 3] and len(rows[0]["kl_units"]) == 37
-    params, _, cfg, tc, meta = train.load_checkpoint(out / "checkpoint")
+    params, _, cfg, tc, meta = checkpoint.load_checkpoint(out / "checkpoint")
     assert cfg.hidden == (32, 32) and tc.epochs == 3 and meta["n_valid"] == 119
 
 

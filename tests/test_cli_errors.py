@@ -83,14 +83,14 @@ def test_train_refuses_bad_datasets(tmp_path, dataset):
 def test_train_takes_a_batch_larger_than_the_data_as_one_minibatch(tmp_path, dataset):
     """--batch-size 1e8 on 12 rows used to allocate 2.7 TB (a traceback); padding rows weigh nothing, so one
     minibatch of the 12 rows is the same training, and the checkpoint records it."""
-    from tensegrax import train
+    from tensegrax import checkpoint
 
     out = tmp_path / "out"
     r = _cli("train", "--data", str(dataset), "--out", str(out), "--epochs", "1", "--batch-size", "100000000",
              "--quiet", "--hidden", "16")
     assert r.returncode == 0, r.stderr
     assert "--batch-size 100000000 is more than the 12 usable rows: one minibatch of 12 an epoch" in r.stderr
-    meta = train.restore_meta(out / "checkpoint", train.latest_step(out / "checkpoint"))[1]
+    meta = checkpoint.restore_meta(out / "checkpoint", checkpoint.latest_step(out / "checkpoint"))[1]
     assert meta["train"]["batch_size"] == 12
 
 

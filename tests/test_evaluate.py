@@ -471,6 +471,48 @@ def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
     assert store.load_reference(f, "b") is None
 
 
+def test_reproduce_trains_its_models_alike_in_one_run_or_one_a_set(tmp_path, monkeypatch):
+    """reproduce's models (reproduction._models): all of them in one vmapped run (an accelerator's way) or one
+    run a set (a CPU's) are the same models; a rerun reads back the saved ones and trains only what is missing."""
+    from tensegrax import presets, reproduction, toy, train, vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 16))
+    P = dataclasses.replace(presets.PRESETS["small"], vae=cfg, train=train.TrainConfig(epochs=2, batch_size=16),
+                            initial_epochs=2)
+    rng = np.random.default_rng(0)
+    sets = {"random": toy.sample(rng, 48), "active": toy.sample(rng, 48), "all": toy.sample(rng, 80)}
+
+    def models(out, one_run):
+        monkeypatch.setattr(reproduction, "_one_run", lambda: one_run)
+        said = []
+        ev = reproduction._Eval(out=out, preset=P, seed=0, settler=None, settle_with=None, bounds=toy.BOUNDS,
+                                say=said.append, cached={}, progress=False)
+        return reproduction._models(ev, sets, 2), said, ev.cached
+
+    one, said, _ = models(tmp_path / "a", True)
+    assert said == ["training the random, active, all models from scratch on 48 / 48 / 80 points, training seeds [0, 1]"]
+    apart, said, _ = models(tmp_path / "b", False)
+    assert len(said) == 3 and said[2].startswith("training the all model from scratch on 80 points")
+    for name in sets:
+        assert len(one[name]) == 2
+        for (p1, m1), (p2, m2) in zip(one[name], apart[name]):
+            np.testing.assert_allclose(m1["loss"], m2["loss"], rtol=1e-4)
+            for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
+                np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(one["all"][0][0]["norm"]["y_mean"], sets["random"][1].mean(0), rtol=1e-5)  # Y_NORM
+    assert not np.allclose(one["random"][0][1]["loss"], one["random"][1][1]["loss"])  # the seeds differ
+
+    import shutil
+
+    shutil.rmtree(tmp_path / "a" / "eval" / "active_seed1_model")
+    again, said, cached = models(tmp_path / "a", True)
+    assert said[-1] == "training the active model from scratch on 48 points, training seeds [1]"
+    assert cached == {"random": True, "random_seed1": True, "active": True, "active_seed1": False, "all": True,
+                      "all_seed1": True}
+    for a, b in zip(jax.tree_util.tree_leaves(again["active"][1][0]), jax.tree_util.tree_leaves(one["active"][1][0])):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+
+
 def test_feedforward_decoding_compiles_once_for_every_model():
     """vae_inverse_fn's decoding takes the model and its z* prior as arguments: two models of one configuration
     share one compiled program a target count, and each still decodes its own pressures."""

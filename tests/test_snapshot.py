@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from tensegrax import cli, train
+from tensegrax import checkpoint, cli
 from tensegrax import snapshot as snap
 
 
@@ -15,7 +15,7 @@ def run(tmp_path):
     r = tmp_path / "src" / "myrun"
     rng = np.random.default_rng(0)
     for step in range(4):  # keep=3: steps 1-3 stay
-        train.save_tree(r / "ckpt", step, {"w": rng.normal(size=(64, 64)), "t": np.full((), step, np.int32)}, {"s": step})
+        checkpoint.save_tree(r / "ckpt", step, {"w": rng.normal(size=(64, 64)), "t": np.full((), step, np.int32)}, {"s": step})
     (r / "ckpt" / "4.orbax-checkpoint-tmp-17").mkdir()
     (r / "ckpt" / "4.orbax-checkpoint-tmp-17" / "junk").write_bytes(b"x")
     np.savez(r / "initial.npz", u=rng.uniform(size=(500, 40)), y=rng.normal(size=(500, 3)))
@@ -34,11 +34,11 @@ def test_pack_keeps_what_a_resume_needs_in_checked_parts(run, tmp_path):
     dest = snap.unpack(tmp_path / "out" / "state.json", tmp_path / "dst")
     assert dest == tmp_path / "dst" / "myrun"
     assert sorted(p.name for p in (dest / "ckpt").iterdir()) == ["3"]  # newest complete step only
-    assert train.latest_step(dest / "ckpt") == 3
-    got = train.restore_tree(dest / "ckpt", {"w": np.zeros((64, 64)), "t": np.zeros((), np.int32)}, 3)
-    want = train.restore_tree(run / "ckpt", {"w": np.zeros((64, 64)), "t": np.zeros((), np.int32)}, 3)
+    assert checkpoint.latest_step(dest / "ckpt") == 3
+    got = checkpoint.restore_tree(dest / "ckpt", {"w": np.zeros((64, 64)), "t": np.zeros((), np.int32)}, 3)
+    want = checkpoint.restore_tree(run / "ckpt", {"w": np.zeros((64, 64)), "t": np.zeros((), np.int32)}, 3)
     np.testing.assert_array_equal(got["w"], want["w"])
-    assert train.restore_meta(dest / "ckpt")[1] == {"s": 3}
+    assert checkpoint.restore_meta(dest / "ckpt")[1] == {"s": 3}
     a, b = np.load(run / "initial.npz"), np.load(dest / "initial.npz")
     np.testing.assert_array_equal(a["u"], b["u"])
     assert (dest / "rounds.jsonl").read_text() == '{"round": 1}\n{"round": 2}\n'  # complete lines
@@ -90,7 +90,7 @@ def test_pack_rejects_bad_arguments(run, tmp_path):
 
 def test_a_checkpoint_written_on_other_devices_restores_here(tmp_path):
     """A GPU run packed for a CPU: its checkpoints name devices this machine lacks (here: CPU device 1 of a
-    2-device process). orbax refuses to restore such a tree without a target; ``train.restore_saved``
+    2-device process). orbax refuses to restore such a tree without a target; ``checkpoint.restore_saved``
     (what ``tensegrax ik --model RUN/active`` loads the active model with) puts it on this machine's device."""
     import os
     import subprocess
@@ -101,16 +101,16 @@ def test_a_checkpoint_written_on_other_devices_restores_here(tmp_path):
 
     save = textwrap.dedent(f"""
         import jax, jax.numpy as jnp
-        from tensegrax import train
+        from tensegrax import checkpoint
         d = jax.devices()[1]
         tree = {{"params": {{"w": jax.device_put(jnp.arange(6.0).reshape(2, 3), d)}}, "t": jax.device_put(jnp.int32(7), d)}}
-        train.save_tree({str(tmp_path / 'ck')!r}, 3, tree, {{"x": 1}})
+        checkpoint.save_tree({str(tmp_path / 'ck')!r}, 3, tree, {{"x": 1}})
     """)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     subprocess.run([sys.executable, "-c", save], check=True, env=env, timeout=300)
     with pytest.raises(ValueError, match="Topology mismatch"):  # the failure restore_saved exists for
         with ocp.CheckpointManager((tmp_path / "ck").absolute()) as mgr:
             mgr.restore(3, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
-    st = train.restore_saved(tmp_path / "ck", 3)
+    st = checkpoint.restore_saved(tmp_path / "ck", 3)
     np.testing.assert_array_equal(np.asarray(st["params"]["w"]), np.arange(6.0).reshape(2, 3))
     assert int(st["t"]) == 7 and st["t"].dtype == np.int32

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tensegrax import toy, train, vae
+from tensegrax import checkpoint, toy, train, vae
 
 CFG = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(64, 64, 64), activation="elu")
 
@@ -251,9 +251,9 @@ def test_checkpoint_roundtrip(toy_model, tmp_path):
     p, _, _, _ = toy_model
     tc = train.TrainConfig(epochs=3)
     o = train.init_opt_state(tc, p)
-    train.save_checkpoint(tmp_path / "ck", 7, p, o, CFG, tc, extra={"note": "x"})
-    assert train.latest_step(tmp_path / "ck") == 7
-    p2, o2, cfg2, tc2, meta = train.load_checkpoint(tmp_path / "ck")
+    checkpoint.save_checkpoint(tmp_path / "ck", 7, p, o, CFG, tc, extra={"note": "x"})
+    assert checkpoint.latest_step(tmp_path / "ck") == 7
+    p2, o2, cfg2, tc2, meta = checkpoint.load_checkpoint(tmp_path / "ck")
     assert cfg2 == CFG and tc2 == tc and meta["note"] == "x"
     for a, b in zip(jax.tree_util.tree_leaves((p, o)), jax.tree_util.tree_leaves((p2, o2))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -299,20 +299,20 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, caps
 
     ck = tmp_path / "ck"
     for s in range(3):
-        train.save_tree(ck, s, {"a": np.arange(3.0) + s}, {"step": s})
+        checkpoint.save_tree(ck, s, {"a": np.arange(3.0) + s}, {"step": s})
     os.remove(ck / "2" / "_CHECKPOINT_METADATA")
-    assert train.complete_steps(ck) == [0, 1] and train.latest_step(ck) == 1
+    assert checkpoint.complete_steps(ck) == [0, 1] and checkpoint.latest_step(ck) == 1
     for f in (ck / "1" / "state").rglob("*"):
         if f.is_file() and f.stat().st_size:
             f.write_bytes(b"garbage")
-    step, tree = train.restore_newest(ck, lambda s: train.restore_tree(ck, {"a": np.zeros(3)}, s))
+    step, tree = checkpoint.restore_newest(ck, lambda s: checkpoint.restore_tree(ck, {"a": np.zeros(3)}, s))
     assert step == 0 and np.array_equal(tree["a"], np.arange(3.0))
     err = capsys.readouterr().err
     assert f"checkpoint {ck / '1'} cannot be read" in err and "set aside 1.unreadable, 2.unreadable" in err
     assert sorted(p.name for p in ck.iterdir()) == ["0", "1.unreadable", "2.unreadable"]
-    train.save_tree(ck, 1, {"a": np.full(3, 7.0)}, {"step": 1})
-    assert train.latest_step(ck) == 1
-    assert np.array_equal(train.restore_tree(ck, {"a": np.zeros(3)}, 1)["a"], np.full(3, 7.0))
+    checkpoint.save_tree(ck, 1, {"a": np.full(3, 7.0)}, {"step": 1})
+    assert checkpoint.latest_step(ck) == 1
+    assert np.array_equal(checkpoint.restore_tree(ck, {"a": np.zeros(3)}, 1)["a"], np.full(3, 7.0))
     for f in (ck / "0" / "state").rglob("*"):  # nothing readable left: a clear error, all set aside
         if f.is_file() and f.stat().st_size:
             f.write_bytes(b"garbage")
@@ -320,8 +320,8 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, caps
         if f.is_file() and f.stat().st_size:
             f.write_bytes(b"garbage")
     with pytest.raises(RuntimeError, match="no checkpoint in .* can be read"):
-        train.restore_newest(ck, lambda s: train.restore_tree(ck, {"a": np.zeros(3)}, s))
-    assert train.complete_steps(ck) == [] and train.restore_newest(ck, lambda s: s) == (None, None)
+        checkpoint.restore_newest(ck, lambda s: checkpoint.restore_tree(ck, {"a": np.zeros(3)}, s))
+    assert checkpoint.complete_steps(ck) == [] and checkpoint.restore_newest(ck, lambda s: s) == (None, None)
 
 
 def test_vmapped_seeds_train_the_models_of_their_keys():
@@ -345,3 +345,42 @@ def test_vmapped_seeds_train_the_models_of_their_keys():
         for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(p1)):
             np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
     assert not np.allclose(together[0][1]["loss"], together[1][1]["loss"])
+
+
+def test_padding_to_a_larger_capacity_trains_the_same_model():
+    """A dataset padded with empty rows to a larger capacity (more minibatches an epoch) trains the model of the
+    unpadded one: the padding is shuffled behind the valid rows, minibatches of padding only change nothing,
+    and a row's draws do not depend on the capacity (jax's partitionable threefry, which this relies on)."""
+    assert jax.config.jax_threefry_partitionable
+    tc = train.TrainConfig(epochs=3, batch_size=32)
+    u, y = toy.sample(np.random.default_rng(4), 90)  # 3 minibatches; padded to 200 rows: 7
+    p0 = vae.init(CFG, jax.random.PRNGKey(2), toy.BOUNDS, y)
+    runs = [train.fit(CFG, tc, p0, train.init_opt_state(tc, p0), train.make_dataset(u, y, capacity=c), jax.random.PRNGKey(3),
+                      tc.epochs) for c in (90, 200)]
+    (pa, sa, ma), (pb, sb, mb) = runs
+    np.testing.assert_allclose(ma["loss"], mb["loss"], rtol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves((pa, sa)), jax.tree_util.tree_leaves((pb, sb))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)  # Adam's step count too: padding takes no step
+
+
+def test_vmapped_sets_train_the_models_of_their_data():
+    """train.fit_sets: models on datasets of different sizes (and another set's tips normalising one of them)
+    trained in one vmapped run are the models fit_seeds gives for each set alone, and a length mismatch is
+    refused in one line."""
+    tc = train.TrainConfig(epochs=3, batch_size=32)
+    (ua, ya), (ub, yb) = toy.sample(np.random.default_rng(5), 70), toy.sample(np.random.default_rng(6), 150)
+    keys = [jax.random.PRNGKey(7), jax.random.fold_in(jax.random.PRNGKey(7), 1)]
+    calls = []
+    together = train.fit_sets(CFG, tc, toy.BOUNDS, [(ua, ya, None), (ub, yb, ya)], keys, tc.epochs, chunk=2,
+                              on_chunk=lambda done, m: calls.append((done, m["loss"].shape)))
+    assert calls == [(2, (2, 2)), (3, (2, 1))]
+    alone = [train.fit_seeds(CFG, tc, toy.BOUNDS, ua, ya, keys[:1], tc.epochs, chunk=2)[0],
+             train.fit_seeds(CFG, tc, toy.BOUNDS, ub, yb, keys[1:], tc.epochs, chunk=2, y_norm=ya)[0]]
+    for (p, m), (p1, m1) in zip(together, alone):
+        assert m["loss"].shape == m1["loss"].shape == (tc.epochs,)
+        np.testing.assert_allclose(m["loss"], m1["loss"], rtol=1e-4)
+        for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(p1)):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(together[1][0]["norm"]["y_mean"], ya.mean(0), rtol=1e-5)  # y normalised by set a's tips
+    with pytest.raises(ValueError, match="2 sets but 1 keys"):
+        train.fit_sets(CFG, tc, toy.BOUNDS, [(ua, ya, None), (ub, yb, None)], keys[:1], 1)

@@ -2,7 +2,7 @@
 random / active / D_0-union-D_T models."""
 import json, sys, time, pathlib
 import numpy as np, jax
-from tensegrax import evaluate, train, presets
+from tensegrax import checkpoint, evaluate, train, presets
 from tensegrax.robot import SimRobot
 from tensegrax.store import load_reference
 
@@ -36,7 +36,7 @@ def rings_of(params, u):
     return [float(np.nanmean(e[ring == i])) for i in range(len(edges))]
 def load(name):
     d = R / "eval" / f"{name}_model"
-    return train.restore_tree(d, {"params": train.params_template(P.vae)}, train.latest_step(d))["params"]
+    return checkpoint.restore_tree(d, {"params": checkpoint.params_template(P.vae)}, checkpoint.latest_step(d))["params"]
 res = {}
 for name, u in (("random", d0["u"][ok0]), ("active", dT["u"])):
     t = time.time(); res[name] = rings_of(load(name), u); print(name, res[name], round(time.time() - t), flush=True)

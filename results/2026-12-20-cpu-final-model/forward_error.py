@@ -1,7 +1,7 @@
 """Forward-model error by ring, and decode + learned-forward projection ring errors."""
 import json, time, pathlib, sys
 import numpy as np, jax, jax.numpy as jnp
-from tensegrax import evaluate, train, presets, vae
+from tensegrax import checkpoint, evaluate, presets, vae
 from tensegrax.robot import SimRobot
 R = pathlib.Path("/tmp/cstate/reproduce_paper")
 P = presets.get_preset("paper")
@@ -13,7 +13,7 @@ edges, targets, ring = evaluate.ring_targets(ref, np.random.default_rng(17), P.r
 robot = SimRobot("mujoco"); bounds = tuple(np.asarray(b, float) for b in robot.bounds)
 def load(name):
     d = R / "eval" / f"{name}_model"
-    return train.restore_tree(d, {"params": train.params_template(P.vae)}, train.latest_step(d))["params"]
+    return checkpoint.restore_tree(d, {"params": checkpoint.params_template(P.vae)}, checkpoint.latest_step(d))["params"]
 cfg = P.vae
 rr = evaluate.radial(ref.y)
 def byring(v, r):
