@@ -102,16 +102,17 @@ def _program(cfg, tc, p, ds, K: int, vmap: bool = False):
     if K == 1 and not vmap:
         return jax.jit(fn), (p, o, ds, jax.random.PRNGKey(1))
     stack = lambda t: jax.tree_util.tree_map(lambda a: jax.numpy.stack([a] * K), t)
-    keys = jax.random.split(jax.random.PRNGKey(1), K)
+    keys = jax.random.split(jax.random.PRNGKey(1), K) if K > 1 else jax.random.PRNGKey(1)[None]  # K = 1: alone's key
     return jax.jit(jax.vmap(fn, in_axes=(0, 0, None, 0))), (stack(p), stack(o), ds, keys)
 
 
 def _sets_program(cfg, tc, p, data):
-    """(jitted train, its arguments): a model a dataset, all padded to the largest, vmapped (train.fit_sets')."""
+    """(jitted train, its arguments): a model a dataset, all padded to the largest, vmapped (train.fit_sets'),
+    each with the key a set trains with alone: a model's final loss is the "alone" row's, up to float rounding."""
     K, cap = len(data), max(len(u) for u, _ in data)
     stack = lambda trees: jax.tree_util.tree_map(lambda *a: jax.numpy.stack(a), *trees)
     ds = stack([train.make_dataset(u, y, capacity=cap) for u, y in data])
-    keys = jax.random.split(jax.random.PRNGKey(1), K)
+    keys = jax.numpy.stack([jax.random.PRNGKey(1)] * K)
     return (jax.jit(jax.vmap(train.make_train_fn(cfg, tc), in_axes=(0, 0, 0, 0))),
             (stack([p] * K), stack([train.init_opt_state(tc, p)] * K), ds, keys))
 

@@ -263,6 +263,20 @@ def active_units(kl_units, threshold: float = ACTIVE_KL) -> int:
 NULL_DRIFT_MM = 10.0
 
 
+@functools.cache
+def _sweep_decoder():
+    """The jitted decoding of :func:`null_space_sweeps`: the model's parameters are an argument, so every model
+    of one configuration shares its program."""
+    import jax
+
+    from . import vae
+
+    def decode(cfg, steps, params, y, z):
+        return vae.project(cfg, params, vae.inverse(cfg, params, y, z)[0], y, steps)
+
+    return jax.jit(decode, static_argnums=(0, 1))
+
+
 def null_space_sweeps(cfg, params, target, settler, bounds, units, values=np.linspace(-3, 3, 13),
                       mid_nodes=None, project_steps: int = 0) -> list[dict]:
     """For each unit of ``units``: vary z[unit] over ``values`` with the other units at 0, decode at the fixed
@@ -275,15 +289,15 @@ def null_space_sweeps(cfg, params, target, settler, bounds, units, values=np.lin
     """
     import jax.numpy as jnp
 
-    from . import vae
-
     values, units = np.asarray(values, float), [int(k) for k in units]
     V = len(values)
     z = np.zeros((len(units) * V, cfg.n_z), np.float32)
     for j, k in enumerate(units):
         z[j * V:(j + 1) * V, k] = values
-    y = jnp.asarray(np.broadcast_to(np.asarray(target, np.float32), (len(z), cfg.n_y)))
-    u = np.asarray(vae.project(cfg, params, vae.inverse(cfg, params, y, jnp.asarray(z))[0], y, project_steps), float)
+    rows = max(16, 1 << (len(z) - 1).bit_length())  # a power of two: a few shapes compiled once for every model
+    zp = jnp.asarray(np.concatenate([z, np.zeros((rows - len(z), cfg.n_z), np.float32)]))
+    y = jnp.asarray(np.broadcast_to(np.asarray(target, np.float32), (rows, cfg.n_y)))
+    u = np.asarray(_sweep_decoder()(cfg, int(project_steps), params, y, zp), float)[:len(z)]
     lo, hi = (np.asarray(b, float) for b in bounds)
     u = np.clip(u, lo, hi)
     eq = settler.settle(u)

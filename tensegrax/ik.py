@@ -90,6 +90,20 @@ def gn_step(J, e, u, lo, hi, pull, max_step, damping):
     return jnp.clip(u + d, lo, hi)
 
 
+def _bucket(n: int) -> int:
+    """The rows a batch of ``n`` is padded to for :func:`gn_step`: the next power of two, at least 8, so a refine
+    whose active samples shrink compiles a few shapes once (and the next model's refine none)."""
+    return max(8, 1 << (int(n) - 1).bit_length())
+
+
+def _gn_padded(J, e, u, box, pull, max_step, damping) -> np.ndarray:
+    """:func:`gn_step` on the first row repeated up to :func:`_bucket` rows (each row's step is its own); the
+    new pressures of the given rows [N, 40] MPa."""
+    n = len(u)
+    pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[:1], _bucket(n) - n, 0)]), jnp.float32)
+    return np.asarray(gn_step(pad(J), pad(e), pad(u), *box, pad(pull), max_step, pad(damping)), float)[:n]
+
+
 def _settle(settler, u, q0=None):
     """(tip [N, 3], converged [N], qpos [N, nq], nodes [N, 40, 3]); started at q0 where the backend takes a
     start (C MuJoCo)."""
@@ -169,9 +183,7 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
         if cfg.spread > 0:
             pull = pull + cfg.spread * _repulsion(nodes.reshape(T, K, -1, 3), mid, Jn, act, K)
         pull = np.where((err[act] < tol)[:, None], pull, 0.0)  # reaching the target comes first
-        full = np.asarray(gn_step(jnp.asarray(Jn[:, _TOP].mean(1)), jnp.asarray(y_star[act] - tip[act], jnp.float32),
-                                  jnp.asarray(u[act], jnp.float32), *box, jnp.asarray(pull, jnp.float32),
-                                  cfg.max_step, jnp.asarray(mu[act], jnp.float32)), float)
+        full = _gn_padded(Jn[:, _TOP].mean(1), y_star[act] - tip[act], u[act], box, pull, cfg.max_step, mu[act])
         finite = np.all(np.isfinite(full), axis=1)  # a singular tangent stiffness (dy/du not finite): no step
         stuck[act[~finite]] = True
         full = np.clip(full, lo, hi)

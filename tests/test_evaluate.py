@@ -236,6 +236,27 @@ def test_null_space_sweeps_of_several_units_equal_one_sweep_each():
     assert ev.null_space_unit([bad]) is None
 
 
+def test_null_space_sweeps_decode_in_one_program_for_every_model():
+    """The sweeps' decoding (evaluate._sweep_decoder) takes the model as an argument and pads its rows to a power
+    of two: a second model of the same configuration compiles nothing, and the pressures are the eager decoding's."""
+    from tensegrax import vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=3, n_z=5, hidden=(8, 8))
+    y = np.random.default_rng(1).normal(size=(64, 3))
+    box = (np.full(3, -1.0), np.full(3, 1.0))
+    models = [vae.init(cfg, jax.random.PRNGKey(k), box, y) for k in (1, 2)]
+    before = ev._sweep_decoder()._cache_size()
+    for params in models:
+        for units in ([0], [2, 1], [4, 3, 0]):  # 13, 26 and 39 postures: 16, 32 and 64 rows
+            sws = ev.null_space_sweeps(cfg, params, y[0], _LinearRobot(), box, units, project_steps=2)
+            z = np.zeros((13, cfg.n_z), np.float32)
+            z[:, units[-1]] = np.linspace(-3, 3, 13)
+            yy = jax.numpy.asarray(np.broadcast_to(y[0].astype(np.float32), (13, 3)))
+            eager = vae.project(cfg, params, vae.inverse(cfg, params, yy, jax.numpy.asarray(z))[0], yy, 2)
+            np.testing.assert_allclose(sws[-1]["u"], np.clip(np.asarray(eager, float), -1, 1), rtol=1e-5, atol=1e-6)
+        assert ev._sweep_decoder()._cache_size() == before + 3  # the second model: no new program
+
+
 def test_null_space_search_sweeps_the_most_active_units_and_names_only_an_active_one():
     from tensegrax import vae
 

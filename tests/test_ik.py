@@ -91,6 +91,25 @@ def test_gn_step_stays_in_the_box_and_lowers_the_linear_error():
     assert np.all(lin < np.linalg.norm(e, axis=1))
 
 
+def test_gn_steps_of_a_shrinking_batch_compile_a_few_shapes_once():
+    """refine's steps pad the active samples to a power of two (ik._gn_padded): each row's step is gn_step's on
+    that row alone, and batches of 1-40 rows compile four shapes (8, 16, 32 and 64 rows), not forty."""
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(40, 3, 40)) * 0.05
+    u = rng.uniform(LO, HI, size=(40, 40))
+    e, pull, mu = rng.normal(size=(40, 3)) * 0.01, rng.normal(size=(40, 40)) * 1e-3, np.full(40, 1e-4)
+    box = (jnp.asarray(LO, jnp.float32), jnp.asarray(HI, jnp.float32))
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    whole = np.asarray(ik.gn_step(f32(J), f32(e), f32(u), *box, f32(pull), 0.1, f32(mu)), float)
+    before = ik.gn_step._cache_size()
+    for n in range(1, 41):
+        got = ik._gn_padded(J[:n], e[:n], u[:n], box, pull[:n], 0.1, mu[:n])
+        assert got.shape == (n, 40)
+        np.testing.assert_allclose(got, whole[:n], rtol=1e-5, atol=1e-6)
+    assert ik.gn_step._cache_size() - before <= 4  # (fewer where other tests compiled some of them already)
+    assert [ik._bucket(n) for n in (1, 8, 9, 16, 17, 128, 129)] == [8, 8, 16, 16, 32, 128, 256]
+
+
 @pytest.mark.parametrize("bad", [dict(iterations=-1), dict(chunk=0), dict(tol_mm=float("nan")), dict(max_step=0.0),
                                  dict(spread=-1.0), dict(iterations=2.5), dict(halvings=True)])
 def test_refine_config_refuses_bad_values(bad):
