@@ -274,7 +274,7 @@ def _fit_fresh(cfg, tc, bounds, datasets: list, y_norms: list, keys, epochs: int
         kinit, kt = jax.random.split(key)
         inits.append(vae.init(cfg, kinit, bounds, yn))
         kts.append(kt)
-    if len(keys) == 1:  # one model: the plain program (on a GPU a vmap of one runs ~1.4x slower a step)
+    if len(keys) == 1:  # the plain program: on an H200 a vmap of one took 143 us a step, the plain one 98.7 (BENCHMARKS)
         lift = None if on_chunk is None else lambda done, m: on_chunk(done, jax.tree_util.tree_map(lambda a: a[None], m))
         p, _, m = _fit_chunks(cfg, tc, inits[0], init_opt_state(tc, inits[0]), datasets[0], kts[0], epochs, chunk,
                               lift, None)
