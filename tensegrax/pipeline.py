@@ -6,6 +6,9 @@
   rerun with another configuration is refused, even while D_0 is still being collected;
 * ``initial.npz``: D_0 (u, y, settled), collected through ``robot.measure`` in chunks, each chunk
   saved as it arrives (``initial.partial.npz``) so an interrupted collection resumes;
+* ``model0/`` (orbax, with ``model0.metrics.npz``): model 0, trained from scratch on D_0's settled points with
+  :func:`train.scratch_key`, kept under :func:`store.model_key`'s digest: it is the evaluation's random-data
+  model, which ``reproduce`` then reads instead of training it again;
 * ``ckpt/<t>``: orbax checkpoint of the whole active-learning state after round t (t = 0: after the
   initial training), plus the run's configuration: a round every ``checkpoint_s`` (30 s) and the last
   round of a call; a rerun with the same arguments resumes from the newest complete one, redoes the
@@ -17,7 +20,7 @@
   stay on disk (D_T and ``replaced.npz`` together);
 * ``final.npz``: the final dataset D_T (u, y).
 
-:func:`tensegrax.reproduction.reproduce` adds ``eval/``: the reference reachable set (``reference.npz``) and the two
+:func:`tensegrax.reproduction.reproduce` adds ``eval/``: the reference reachable set (``reference.npz``) and the
 models trained from scratch (``<name>_model/``, orbax, with their per-epoch metrics), each stored with
 a digest of what it was computed from (data, configuration, seed, robot), so a rerun after an
 interruption, or after more rounds (the random model and the reference set do not change), reuses
@@ -34,7 +37,7 @@ import jax
 import numpy as np
 
 from . import acquisition as acq
-from . import active, checkpoint, evaluate, train, vae
+from . import active, checkpoint, evaluate, store, train
 from .checks import check_number, is_int
 from .data import RunFolderError, measure_resumable, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
 from .presets import PRESETS, Preset, get_preset
@@ -182,6 +185,10 @@ class _Phases:
                                 "since_start_s": round(time.time() - self.t_start, 2)}) + "\n")
 
 
+#: the folder of model 0 in a run folder (``store.save_model``'s layout)
+MODEL0 = "model0"
+
+
 def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, step, log_path, phases: _Phases,
                 progress: bool) -> active.ALState:
     """The state after round 0 (model 0 trained on D_0 and checkpointed), or after round ``step`` read back."""
@@ -189,11 +196,10 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
 
     cfg, tc = P.vae, P.train
     data0 = train.make_dataset(d0["u"], d0["y"], mask=ok0, n_u=cfg.n_u, n_y=cfg.n_y)
-    kinit, ktrain, kal = jax.random.split(jax.random.PRNGKey(seed), 3)
-    params = vae.init(cfg, kinit, bounds, d0["y"], mask=ok0)
-    opt_state = train.init_opt_state(tc, params)
+    kal = jax.random.split(jax.random.PRNGKey(seed), 3)[2]
     if step is not None:  # the newest readable round (a damaged newest one is set aside with a warning)
-        target = _to_tree(active.init_state(params, opt_state, data0, kal))
+        params = checkpoint.params_template(cfg)
+        target = _to_tree(active.init_state(params, train.init_opt_state(tc, params), data0, kal))
         step, tree = checkpoint.restore_newest(ck, lambda s: checkpoint.restore_tree(ck, target, s))
         state = _from_tree(tree)
         save_text_atomic(log_path, "".join(ln + "\n" for ln in _log_lines_through(log_path, step)))
@@ -206,9 +212,12 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
             bar.update(done - bar.n)
             bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}")
 
-        params, opt_state, _ = train.fit(cfg, tc, params, opt_state, data0, ktrain, P.initial_epochs, on_chunk=tick)
+        u0, y0 = d0["u"][ok0], d0["y"][ok0]  # trained as the evaluation trains its models: model 0 is the random one
+        params, opt_state, m = train.fit_new(cfg, tc, bounds, u0, y0, train.scratch_key(seed), P.initial_epochs,
+                                             on_chunk=tick)
     jax.block_until_ready(params)
     phases.mark("initial_train_s", t_phase)
+    store.save_model(ck.parent / MODEL0, store.model_key(cfg, tc, bounds, u0, y0, P.initial_epochs, seed), params, m)
     state = active.init_state(params, opt_state, data0, kal)
     checkpoint.save_tree(ck, 0, _to_tree(state), meta)
     save_text_atomic(log_path, "")

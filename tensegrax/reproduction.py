@@ -14,9 +14,9 @@ from . import evaluate, report, train
 from . import ik as iklib
 from .checks import check_int
 from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
-from .pipeline import collect, run_active_learning
+from .pipeline import MODEL0, collect, run_active_learning
 from .presets import Preset
-from .store import digest, load_model, load_reference, save_model, save_reference
+from .store import digest, load_model, load_reference, model_key, save_model, save_reference
 
 
 def build_reference(robot, preset: Preset, az, seed: int, folder, key: str, progress: bool = True):
@@ -78,21 +78,25 @@ def _models(ev: _Eval, sets: dict, n: int) -> dict:
     """{name: the models of training seeds 0..n-1} for every set, each read back from eval/ or trained from
     scratch, y normalised as :data:`Y_NORM` says. The missing ones train in vmapped runs: on an accelerator all
     of them in one (:func:`train.fit_sets`; K models there cost little more than one), on a CPU one a set
-    (:func:`train.fit_seeds`). A model is the same either way, up to float rounding."""
+    (:func:`train.fit_seeds`). A model is the same either way, up to float rounding. The random model's seed 0 is
+    active learning's model 0 where that was trained alike (its key is the one asked for): it is read, not trained."""
     cfg, tc = ev.preset.vae, ev.preset.train
     tag = lambda name, k: name if k == 0 else f"{name}_seed{k}"  # seed 0 keeps the key and folder it always had
     got, todo = {}, []
     for name, (u, y) in sets.items():
         norm = {"y_norm": Y_NORM[name]} if name in Y_NORM else {}
-        keys = [digest(u, y, *ev.bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), **norm,
-                       epochs=ev.preset.initial_epochs, seed=ev.seed, **({"model_seed": k} if k else {}))
-                for k in range(n)]
+        keys = [model_key(cfg, tc, ev.bounds, u, y, ev.preset.initial_epochs, ev.seed, k, **norm) for k in range(n)]
         got[name] = [load_model(ev.out / "eval" / f"{tag(name, k)}_model", key, cfg) for k, key in enumerate(keys)]
         for k, hit in enumerate(got[name]):
             ev.cached[tag(name, k)] = hit is not None
         if any(hit is not None for hit in got[name]):
             ev.say(f"the {name} model, training seeds {[k for k in range(n) if got[name][k] is not None]}: read back "
                    "from eval/ (same data, configuration and seed)")
+        if name == "random" and got[name][0] is None:  # active learning's model 0, where it was trained alike
+            got[name][0] = load_model(ev.out / "active" / MODEL0, keys[0], cfg)
+            if got[name][0] is not None:
+                ev.say("the random model: active learning's model 0 (the same data, configuration and key)")
+                save_model(ev.out / "eval" / "random_model", keys[0], *got[name][0])
         todo += [(name, k, keys[k]) for k in range(n) if got[name][k] is None]
     groups = [todo] if _one_run() else [[t for t in todo if t[0] == s] for s in sets]
     for group in filter(None, groups):
@@ -115,8 +119,7 @@ def _train_group(ev: _Eval, sets: dict, group: list) -> list:
     seeds = sorted({t[1] for t in group})
     ev.say(f"training the {', '.join(names)} model{'s' if len(names) > 1 else ''} from scratch on "
            f"{' / '.join(str(len(sets[s][0])) for s in names)} points, training seeds {seeds}")
-    rng = jax.random.PRNGKey(ev.seed + 101)
-    keys = [rng if k == 0 else jax.random.fold_in(rng, k) for _, k, _ in group]
+    keys = [train.scratch_key(ev.seed, k) for _, k, _ in group]
     with tqdm(total=ev.preset.initial_epochs, unit="epoch", desc=f"train the {', '.join(names)} model",
               disable=not ev.progress) as bar:
         def tick(done, m):

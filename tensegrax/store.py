@@ -2,6 +2,7 @@
 reproduce folder's ``eval/`` under them (read back only under the key they were saved with)."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import pathlib
@@ -21,6 +22,14 @@ def digest(*arrays, **info) -> str:
         h.update(f"{a.dtype}{a.shape}".encode())
         h.update(a.tobytes())
     return h.hexdigest()[:20]
+
+
+def model_key(cfg: vae.VAEConfig, tc, bounds, u, y, epochs: int, seed: int, model_seed: int = 0, **info) -> str:
+    """The digest a model trained from scratch is kept under: its data u, y, the box ``bounds``, the
+    configurations, epochs, the run's seed and the training seed (``info``: anything else it depends on, such as
+    the tips that normalise its y). Active learning's model 0 and the evaluation's models share it."""
+    return digest(u, y, *bounds, vae=dataclasses.asdict(cfg), train=dataclasses.asdict(tc), **info, epochs=int(epochs),
+                  seed=int(seed), **({"model_seed": int(model_seed)} if model_seed else {}))
 
 
 def load_reference(path, key: str) -> evaluate.ReferenceSet | None:

@@ -255,13 +255,25 @@ def fit(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, k
     return _fit_chunks(cfg, tc, params, opt_state, data, key, epochs, chunk, on_chunk, None)
 
 
-def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int):
-    """A fresh model (initialised from ``key``, normalised by ``bounds`` and y) trained ``epochs``
-    epochs on u [N, n_u] MPa, y [N, n_y] m; returns (params, per-epoch metrics)."""
+def scratch_key(seed: int, model_seed: int = 0):
+    """The key of a model a run trains from scratch (``seed``: the run's; ``model_seed``: the training seed, 0 the
+    main one): active learning's model 0 and the evaluation's models alike, so model 0 is the random-data model."""
+    key = jax.random.PRNGKey(int(seed) + 101)
+    return key if model_seed == 0 else jax.random.fold_in(key, model_seed)
+
+
+def fit_new(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int, chunk: int = 50, on_chunk=None):
+    """A fresh model (initialised from ``key``, normalised by ``bounds`` and y) trained ``epochs`` epochs on
+    u [N, n_u] MPa, y [N, n_y] m as :func:`fit` trains; returns (params, Adam state, per-epoch metrics)."""
     kinit, kt = jax.random.split(key)
     params = vae.init(cfg, kinit, bounds, y)
     ds = make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
-    params, _, m = fit(cfg, tc, params, init_opt_state(tc, params), ds, kt, epochs)
+    return fit(cfg, tc, params, init_opt_state(tc, params), ds, kt, epochs, chunk, on_chunk)
+
+
+def fit_from_scratch(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int):
+    """:func:`fit_new`'s model and per-epoch metrics: (params, metrics)."""
+    params, _, m = fit_new(cfg, tc, bounds, u, y, key, epochs)
     return params, m
 
 

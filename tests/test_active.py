@@ -436,3 +436,39 @@ def test_rounds_are_compiled_whole_for_a_traceable_robot_only(tmp_path):
         modes[name] = s["mode"]
         assert len(np.load(tmp_path / name / "replaced.npz")["u"]) == s["adopted"] > 0
     assert modes == {"traced": "traced", "host": "host", "plain": "host"}
+
+
+def test_model_zero_is_the_evaluations_random_model(tmp_path):
+    """Model 0 trains on D_0's settled points as reproduce trains its models (train.scratch_key, fit_new) and is
+    kept under the evaluation's digest: reproduce reads it as the random model, the same parameters and metrics
+    it would train, and trains the other models only. Points that failed in D_0 are left out of model 0."""
+    from tensegrax import reproduction, store
+
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=3, max_rounds=1, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    out = tmp_path / "rep"
+    pipeline.run_active_learning(out / "active", p, ToyRobot(fail_left=True), seed=4, robot_name="toy", progress=False)
+    d0 = np.load(out / "active" / "initial.npz")
+    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
+    assert 0 < ok0.sum() < len(ok0)
+    sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": toy.sample(np.random.default_rng(5), 120)}
+    said = []
+    ev = reproduction._Eval(out=out, preset=p, seed=4, settler=None, settle_with=None, bounds=toy.BOUNDS,
+                            say=said.append, cached={}, progress=False)
+    got = reproduction._models(ev, sets, 1)
+    assert said == ["the random model: active learning's model 0 (the same data, configuration and key)",
+                    "training the active model from scratch on 120 points, training seeds [0]"]
+    assert ev.cached == {"random": False, "active": False}
+    trained = train.fit_seeds(CFG, TC, toy.BOUNDS, *sets["random"], [train.scratch_key(4)], p.initial_epochs)[0]
+    for a, b in zip(jax.tree_util.tree_leaves(got["random"][0][0]), jax.tree_util.tree_leaves(trained[0])):
+        np.testing.assert_array_equal(a, b)
+    for k in trained[1]:
+        np.testing.assert_array_equal(got["random"][0][1][k], trained[1][k])
+    key = store.model_key(CFG, TC, toy.BOUNDS, *sets["random"], p.initial_epochs, 4)
+    assert store.load_model(out / "eval" / "random_model", key, CFG) is not None  # copied into eval/
+    # another seed's run keys its models otherwise: model 0 of seed 4 is not seed 5's random model
+    said.clear()
+    ev5 = reproduction._Eval(out=out, preset=p, seed=5, settler=None, settle_with=None, bounds=toy.BOUNDS,
+                             say=said.append, cached={}, progress=False)
+    reproduction._models(ev5, {"random": sets["random"]}, 1)
+    assert said == ["training the random model from scratch on %d points, training seeds [0]" % ok0.sum()]
