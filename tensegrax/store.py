@@ -8,6 +8,8 @@ import json
 import pathlib
 import shutil
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import checkpoint, evaluate, vae
@@ -56,7 +58,10 @@ def load_model(directory, key: str, cfg: vae.VAEConfig) -> tuple[dict, dict] | N
         if str(d["key"]) != key:
             return None
         metrics = {k: d[k] for k in d.files if k != "key"}
-    return checkpoint.restore_tree(directory, {"params": checkpoint.params_template(cfg)}, step)["params"], metrics
+    params = checkpoint.restore_tree(directory, {"params": checkpoint.params_template(cfg)}, step)["params"]
+    # orbax gives arrays committed to a device, a model trained here has uncommitted ones: a jitted function takes
+    # the placement into its key, so a model read back would compile every evaluation program again
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)), params), metrics
 
 
 def save_model(directory, key: str, params, metrics: dict) -> None:

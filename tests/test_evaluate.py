@@ -477,6 +477,9 @@ def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
     store.save_model(d, k1, p, m)
     p2, m2 = store.load_model(d, k1, cfg)
     jax.tree_util.tree_map(np.testing.assert_array_equal, p, p2)
+    enc = jax.jit(lambda params: vae.encode(cfg, params, u[:4]))  # a model read back runs the trained one's programs
+    enc(p), enc(p2)
+    assert enc._cache_size() == 1
     assert m.keys() == m2.keys() and all(np.array_equal(m[k], m2[k]) for k in m)
     assert store.load_model(d, "another key", cfg) is None
     store.save_model(d, "another key", p, m)  # replaces the first
