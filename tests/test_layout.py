@@ -27,28 +27,24 @@ def _row_of(rows: dict, path: str):
 
 
 def _imports(file: pathlib.Path) -> set:
-    """The tensegrax module files ``file`` imports (at any depth of the code, lazy imports included)."""
+    """The tensegrax module files ``file`` imports (at any depth of the code, lazy imports included; ``from .x
+    import y`` names x, and y where y is a module of x)."""
     pkg = file.relative_to(ROOT).parent
-    out = set()
+    dotted = []  # (folder the name is relative to, dotted name)
     for node in ast.walk(ast.parse(file.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.level:
-            base = pkg
-            for _ in range(node.level - 1):
+        if isinstance(node, ast.ImportFrom):
+            base = pkg if node.level else pathlib.Path()
+            for _ in range(max(node.level - 1, 0)):
                 base = base.parent
-            names = [node.module] if node.module else [a.name for a in node.names]
-            for n in names:
-                target = base.joinpath(*n.split("."))
-                for cand in (target.with_suffix(".py"), target / "__init__.py"):
-                    if (ROOT / cand).exists():
-                        out.add(cand.as_posix())
-        elif isinstance(node, (ast.Import, ast.ImportFrom)):
-            mods = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module]
-            for m in mods:
-                if m and m.startswith("tensegrax."):
-                    target = pathlib.Path(*m.split("."))
-                    for cand in (target.with_suffix(".py"), target / "__init__.py"):
-                        if (ROOT / cand).exists():
-                            out.add(cand.as_posix())
+            mod = node.module or ""
+            if node.level or mod.startswith("tensegrax."):
+                dotted += [(base, mod)] * bool(mod) + [(base, f"{mod}.{a.name}".lstrip(".")) for a in node.names]
+        elif isinstance(node, ast.Import):
+            dotted += [(pathlib.Path(), a.name) for a in node.names if a.name.startswith("tensegrax.")]
+    out = set()
+    for base, name in dotted:
+        target = base.joinpath(*name.split("."))
+        out |= {c.as_posix() for c in (target.with_suffix(".py"), target / "__init__.py") if (ROOT / c).exists()}
     return out
 
 
