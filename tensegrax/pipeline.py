@@ -178,8 +178,9 @@ class _Phases:
         self.path, self.s = out / "phases.jsonl", {}
         self.call, self.t_start = time.strftime("%Y-%m-%dT%H:%M:%S"), time.time()
 
-    def mark(self, name: str, t_from: float) -> None:
-        self.s[name] = time.time() - t_from
+    def mark(self, name: str, t_from: float, s: float | None = None) -> None:
+        """Phase ``name`` took from ``t_from`` until now, or ``s`` seconds where given."""
+        self.s[name] = time.time() - t_from if s is None else s
         with self.path.open("a") as f:
             f.write(json.dumps({"call": self.call, "phase": name, "s": round(self.s[name], 2),
                                 "since_start_s": round(time.time() - self.t_start, 2)}) + "\n")
@@ -237,10 +238,15 @@ def _calibrated(out: pathlib.Path, P: Preset, state: active.ALState, phases: _Ph
     return ac
 
 
+def _host_rounds(robot, traced: bool | None) -> bool:
+    """Whether the rounds run as :class:`~tensegrax.active.HostRound` rather than one compiled ``al_step``."""
+    return traced is False or not isinstance(robot, TraceableRobot)
+
+
 def _round_runner(robot, P: Preset, ac, state, traced: bool | None):
     """(run_round(state) -> (state, metrics, timing), mode, state placed for it): one compiled ``al_step`` with
     a traceable robot's settle inside, else :class:`~tensegrax.active.HostRound`."""
-    if traced is False or not isinstance(robot, TraceableRobot):
+    if _host_rounds(robot, traced):
         host = active.HostRound(P.vae, P.train, ac, P.al)
         return (lambda s: host(s, robot)), "host", state
     step_fn = jax.jit(active.make_al_step(P.vae, P.train, ac, P.al, robot.measure_fn()))
@@ -346,6 +352,9 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     lo, hi = (np.asarray(b, float) for b in robot.bounds)
     u0 = np.random.default_rng(seed).uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
     phases = _Phases(out)
+    # round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's)
+    pre = (active.RoundPrecompile(robot, P.vae, P.train, P.al, P.n_initial)
+           if step is None and P.max_rounds > 0 and time_budget_s != 0 and _host_rounds(robot, traced) else None)
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
     phases.mark("collect_s", phases.t_start)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
@@ -355,6 +364,11 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     log_path = out / "rounds.jsonl"
     state = _model_zero(P, d0, ok0, (lo, hi), seed, ck, meta, step, log_path, phases, progress)
     ac = _calibrated(out, P, state, phases)
+    if pre is not None:
+        t_wait = time.time()
+        pre.join()
+        phases.mark("precompile_s", t_wait, pre.seconds)
+        phases.mark("precompile_wait_s", t_wait)
     run_round, mode, state = _round_runner(robot, P, ac, state, traced)
     replaced = _Replaced(out / "replaced.npz", step, P.vae.n_u, P.vae.n_y)
     state, stopped, took = _rounds(P, state, run_round, replaced, y0, _Saver(ck, meta, replaced, state), log_path,

@@ -66,6 +66,12 @@ class SimRobot:
         elif hasattr(self.settler, "measure_fn"):  # MJX: traceable, so active learning compiles the round whole
             self.measure_fn, self.replicate = self.settler.measure_fn, self.settler.replicate
 
+    def precompile(self, n: int) -> None:
+        """Compile the settle a :meth:`measure` of n points runs, where the backend compiles one (MJX; C MuJoCo
+        compiles nothing), without settling anything."""
+        if hasattr(self.settler, "precompile"):
+            self.settler.precompile(n, starts=self.warm is not None)
+
     def settle(self, u: np.ndarray, clip: bool = False) -> Equilibrium:
         if self.warm is None:
             return self.settler.settle(u, clip=clip)

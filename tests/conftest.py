@@ -62,3 +62,20 @@ def random_batch(settler):
     """1,000 uniform paper-range inputs and their equilibria."""
     u = robot.sample_uniform(np.random.default_rng(2024), 1000)
     return u, settler.settle(u)
+
+
+@pytest.fixture
+def compiles():
+    """The programs XLA compiles while the test runs: their names, in order (jax.monitoring's backend-compile
+    events, from every thread)."""
+    import jax
+
+    seen = []
+
+    def on(event, seconds, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(on)
+    yield seen
+    jax.monitoring.unregister_event_duration_listener(on)

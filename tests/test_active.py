@@ -1,4 +1,5 @@
 """Active learning (Algorithms 1-2) on the 3-link toy arm: fast, and the null space is known."""
+import dataclasses
 import json
 import os
 import signal
@@ -100,6 +101,57 @@ def test_accepted_points_are_distanced(state0):
     assert np.linalg.norm(un[:, None] - ex[None], axis=-1).min() > AC.a
     lo, hi = toy.BOUNDS
     assert np.all(np.asarray(prop.u) >= lo - 1e-6) and np.all(np.asarray(prop.u) <= hi + 1e-6)
+
+
+class PrecompilingToy(ToyRobot):
+    """The arm with a settle to compile ahead (as the MJX robot's): it records the sizes it was asked for."""
+
+    def __init__(self, fail=False, **kw):
+        super().__init__(**kw)
+        self.asked, self.fail = [], fail
+
+    def precompile(self, n):
+        self.asked.append(n)
+        if self.fail:
+            raise RuntimeError("no memory for the settle's program")
+
+
+def test_round_programs_compile_ahead_so_round_one_compiles_neither(state0, compiles):
+    """RoundPrecompile asks the robot to compile its settle of S points and compiles the round's training for
+    D_0's shape: the round's call then compiles nothing. A training it did not compile ahead still compiles
+    in the call (so the check can fail)."""
+    al = dataclasses.replace(AL, epochs_per_round=2)  # a round training no other test compiles
+    robot = PrecompilingToy()
+    pre = active.RoundPrecompile(robot, CFG, TC, al, state0.data.capacity)
+    pre.join()
+    assert robot.asked == [al.new_per_round] and pre.seconds > 0
+    compiles.clear()
+    args = (state0.params, state0.opt_state, state0.data, jax.random.PRNGKey(5))  # model 0 and D_0 as a round gets them
+    jax.block_until_ready(active.round_trainer(CFG, TC, 2)(*args))
+    assert compiles == []
+    jax.block_until_ready(active.round_trainer(CFG, TC, 1)(*args))
+    assert compiles == ["jit(train)"]
+    assert active.HostRound(CFG, TC, AC, al).train is active.round_trainer(CFG, TC, 2)  # the rounds' own function
+
+
+def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
+    """The pipeline compiles round 1's programs while D_0 is collected and model 0 trains (a fresh run with
+    rounds to run), records it in phases.jsonl, and raises what the compile raised after model 0 is kept."""
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=2, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    robot = PrecompilingToy()
+    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, time_budget_s=1e-3)  # one round
+    assert s["rounds"] == 1 and robot.asked == [AL.new_per_round] and s["precompile_s"] > 0
+    marks = [json.loads(x)["phase"] for x in (tmp_path / "a" / "phases.jsonl").read_text().splitlines()]
+    assert marks == ["collect_s", "initial_train_s", "calibrate_s", "precompile_s", "precompile_wait_s",
+                     "first_round_s"]
+    robot.asked.clear()  # a resume has no model 0 to train beside the compile: round 1 of the call compiles
+    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False)
+    assert s["rounds"] == 2 and robot.asked == [] and "precompile_s" not in s
+    bad = PrecompilingToy(fail=True)
+    with pytest.raises(RuntimeError, match="no memory"):
+        pipeline.run_active_learning(tmp_path / "b", p, bad, progress=False)
+    assert (tmp_path / "b" / "model0").exists() and checkpoint.latest_step(tmp_path / "b" / "ckpt") == 0
 
 
 @pytest.fixture(scope="module")

@@ -376,6 +376,20 @@ def test_compiles_once_per_batch_shape(mjx_settler, mjx_batch):
     assert mjx_settler._solve._cache_size() == before
 
 
+@pytest.mark.slow  # ~30 s on 2 cores: a settle compile
+def test_precompile_compiles_the_program_a_settle_runs(agree_inputs, mjx_batch, compiles):
+    """``precompile(B)`` compiles what a settle of B inputs runs, without settling: the settle then compiles
+    nothing and gives the equilibria of a settle that compiled its own program."""
+    s = MjxSettler()  # programs of its own: nothing compiled yet
+    s.precompile(3)
+    assert compiles == ["jit(<lambda>)"] and s._solve._cache_size() == 0  # the settle's program, compiled, not called
+    compiles.clear()
+    eq = s.settle(agree_inputs[:3])
+    assert "jit(<lambda>)" not in compiles  # (the inputs' float32 conversion may compile on its first use)
+    ref = mjx_batch[0]
+    assert eq.converged.all() and np.linalg.norm(eq.tip - ref.tip[:3], axis=-1).max() < 1e-3
+
+
 def test_bad_inputs_raise_before_compiling(mjx_settler):
     n = mjx_settler._solve._cache_size()
     u = np.full((3, 40), 0.3)
