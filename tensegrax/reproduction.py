@@ -200,9 +200,17 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     decoding's where the preset projects: what ``tensegrax ik`` gives and refines from). Returns (row,
     the paper decoding's IK at the report's targets (Fig. 5), the IK refined from, the sweep drawn)."""
     kl = np.asarray(m["kl_units"])
+    laps, t = {}, [time.perf_counter()]
+
+    def lap(name):  # the stages' seconds (results.json's models.<name>.seconds): where an evaluation's time goes
+        laps[name] = round(time.perf_counter() - t[0], 2)
+        t[0] = time.perf_counter()
+
     nums, ik_paper = _ik_block(ev, params, u, targets, periph, rings, projected=False)
+    lap("ik")
     ik = ik_paper  # the IK refined from: the projected decoding's below, where the preset projects
     sweep, sw = _sweep(ev, params, targets[0], kl[-1], mid_nodes, projected=False)
+    lap("sweep")
     support = evaluate.target_support(y, targets)
     row = {
         "n_train": int(len(u)),
@@ -219,13 +227,18 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         "active_units": evaluate.active_units(kl[-1]), "kl_final": kl[-1].round(4).tolist(),
         "kl_per_epoch": kl.round(4).tolist(), "final_loss": float(m["loss"][-1]), "sweep": sweep,
     }
+    lap("coverage_interference")
     if ev.preset.ik_projection > 0:
         nums_p, ik = _ik_block(ev, params, u, targets, periph, rings, projected=True)
+        lap("ik_projected")
         sweep_p, sw = _sweep(ev, params, targets[0], kl[-1], mid_nodes, projected=True)
+        lap("sweep_projected")
         row["projected"] = {"steps": ev.preset.ik_projection, **nums_p, "error_xyz_mm": ik["error_xyz_mm"].tolist(),
                             "error_mm": ik["error_mm"].tolist(),
                             "ik_interference_fraction": float(np.mean(ik["interference_fraction"])), "sweep": sweep_p}
     row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
+    lap("refined_ik")
+    row["seconds"] = laps
     return row, ik_paper, ik, sw
 
 

@@ -319,6 +319,9 @@ def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
         assert res["models"][m]["n_train"] == 300
         assert len(res["models"][m]["error_mm"]) == 16
         assert res["models"][m]["data_interference"]["sampled"] == 128  # the small preset's re-settled rows
+        laps = res["models"][m]["seconds"]  # where the evaluation's time went, stage by stage
+        assert list(laps) == ["ik", "sweep", "coverage_interference", "ik_projected", "sweep_projected", "refined_ik"]
+        assert all(v >= 0 for v in laps.values()) and sum(laps.values()) > 0
     d0, dt = np.load(out / "active" / "initial.npz"), np.load(out / "active" / "final.npz")
     # The active data reach the outer shell, the random data do not. At this size (3 rounds) the active data
     # occupy at most a voxel or two of the shell's 73 (3 cm), a count that the CPU's rounding flips: earlier
