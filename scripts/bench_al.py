@@ -9,11 +9,14 @@ of the later rounds. Prints a table and writes JSON.
 
 ``--warm-start on,off`` runs the same benchmark with the simulated robot's warm starts on and off, one after
 the other in one process (:mod:`tensegrax.sim.warm`; with MJX, warm starts make the rounds host rounds):
-round and measurement times side by side.
+round and measurement times side by side. ``--precompile on,off`` runs it with round 1's model-independent
+programs compiled while D_0 is collected and model 0 trains (the default), and with them left to round 1
+(every combination with the warm-start list).
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import pathlib
 import shutil
@@ -21,7 +24,7 @@ import tempfile
 
 import numpy as np
 
-from tensegrax import pipeline, robot
+from tensegrax import active, pipeline, robot
 from tensegrax.benchmeta import run_meta
 
 
@@ -38,18 +41,24 @@ def main():
     ap.add_argument("--out", default="runs/bench_al.json")
     ap.add_argument("--warm-start", default="default",
                     help="comma list of on / off / default (the robot's default: on for C MuJoCo, off for MJX)")
+    ap.add_argument("--precompile", default="on",
+                    help="comma list of on / off: round 1's programs compiled ahead (pipeline's precompile) or in round 1")
     a = ap.parse_args()
     over = {"max_rounds": a.rounds, **({"n_initial": a.n_initial} if a.n_initial else {})}
     preset = pipeline.get_preset(a.preset, **over)
     warms = a.warm_start.split(",")
     if not warms or any(w not in WARM for w in warms):
         raise SystemExit(f"--warm-start: comma list of {sorted(WARM)}; got {a.warm_start!r}")
-    runs = [_run(a, preset, w) for w in warms]
-    print(f"{'preset':<7} {'mode':<7} {'warm':<7} {'collect s':>9} {'train0 s':>8} {'round1 s':>8} {'round s':>8} "
-          f"{'measure s':>9} {'added/rd':>8} {'full run (proj) s':>17}")
+    pres = a.precompile.split(",")
+    if not pres or any(p not in ("on", "off") for p in pres):
+        raise SystemExit(f"--precompile: comma list of on / off; got {a.precompile!r}")
+    runs = [_run(a, preset, w, p == "on") for w, p in itertools.product(warms, pres)]
+    print(f"{'preset':<7} {'mode':<7} {'warm':<7} {'ahead':<6} {'collect s':>9} {'train0 s':>8} {'round1 s':>8} "
+          f"{'round s':>8} {'measure s':>9} {'added/rd':>8} {'full run (proj) s':>17}")
     for r in runs:
         s = r["summary"]
-        print(f"{a.preset:<7} {s['mode']:<7} {r['warm_start']:<7} {s['collect_s']:>9.1f} {s['initial_train_s']:>8.1f} "
+        print(f"{a.preset:<7} {s['mode']:<7} {r['warm_start']:<7} {'on' if r['precompile'] else 'off':<6} "
+              f"{s['collect_s']:>9.1f} {s['initial_train_s']:>8.1f} "
               f"{r['round_s'][0]:>8.2f} {r['later_round_mean_s']:>8.3f} {r['later_measure_mean_s']:>9.3f} "
               f"{np.mean(r['added']):>8.1f} {r['projected_full_run_s']:>17.1f}")
     out = pathlib.Path(a.out)
@@ -62,13 +71,15 @@ def main():
 WARM = {"default": None, "on": True, "off": False}
 
 
-def _run(a, preset, warm: str) -> dict:
+def _run(a, preset, warm: str, precompile: bool) -> dict:
     """One benchmark run in a scratch folder: its summary, per-round times and the projection."""
     scratch = pathlib.Path(tempfile.mkdtemp(prefix="bench_al_"))
     try:
-        rob = robot.SimRobot(backend=a.backend, warm_start=WARM[warm])
+        rob = robot.SimRobot(backend=a.backend, warm_start=WARM[warm])  # a settler of its own: it compiles afresh
+        active.round_trainer.cache_clear()  # and so does the rounds' training (model 0's program is the process's)
         s = pipeline.run_active_learning(scratch / "run", preset, rob, robot_name=f"sim:{a.backend}", progress=True,
-                                         traced={"auto": None, "traced": True, "host": False}[a.rounds_mode])
+                                         traced={"auto": None, "traced": True, "host": False}[a.rounds_mode],
+                                         precompile=precompile)
         rows = [json.loads(x) for x in (scratch / "run" / "rounds.jsonl").read_text().splitlines()]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -76,7 +87,7 @@ def _run(a, preset, warm: str) -> dict:
     mt = np.array([r.get("measure_s", np.nan) for r in rows])
     later = float(rt[1:].mean()) if len(rt) > 1 else float(rt[0])
     proj = s["collect_s"] + s["initial_train_s"] + float(rt[0]) + (a.full_rounds - 1) * later
-    return {"warm_start": "on" if rob.warm is not None else "off", "summary": s, "round_s": rt.tolist(),
+    return {"warm_start": "on" if rob.warm is not None else "off", "precompile": precompile, "summary": s, "round_s": rt.tolist(),
             "measure_s": mt.tolist(), "added": [r["added"] for r in rows], "later_round_mean_s": later,
             "later_measure_mean_s": float(mt[1:].mean()) if len(mt) > 1 else float(mt[0]),
             "projected_full_run_s": proj}

@@ -320,7 +320,8 @@ def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, 
 
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
                         traced: bool | None = None, progress: bool = True,
-                        time_budget_s: float | None = None, checkpoint_s: float = CHECKPOINT_S) -> dict:
+                        time_budget_s: float | None = None, checkpoint_s: float = CHECKPOINT_S,
+                        precompile: bool = True) -> dict:
     """Run (or resume) active learning into ``out``; returns a summary dict.
 
     time_budget_s: wall-clock budget of this call's rounds [s]; no round is started that would end
@@ -331,7 +332,9 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     the last round a call completes always is (its rounds ended, or an exception such as Ctrl-C stopped
     it); 0: every round. A kill (SIGKILL, a lost machine) loses at most the rounds since the last
     checkpoint, which the resume redoes exactly. Every round's line is in ``rounds.jsonl`` as it ends.
-    ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
+    precompile: a fresh run with host rounds compiles round 1's programs that do not depend on model 0 while
+    D_0 is collected and model 0 trains (:class:`~tensegrax.active.RoundPrecompile`); False leaves them to
+    round 1, as a resumed run does. ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
     this call's rounds ran, None if it ran none (a resume after the last round).
 
     robot: a :class:`~tensegrax.protocols.Robot` (``bounds``, ``measure``); if it is a
@@ -354,7 +357,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     phases = _Phases(out)
     # round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's)
     pre = (active.RoundPrecompile(robot, P.vae, P.train, P.al, P.n_initial)
-           if step is None and P.max_rounds > 0 and time_budget_s != 0 and _host_rounds(robot, traced) else None)
+           if precompile and step is None and P.max_rounds > 0 and time_budget_s != 0 and _host_rounds(robot, traced)
+           else None)
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
     phases.mark("collect_s", phases.t_start)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)

@@ -82,12 +82,28 @@ class SimRobot:
         again = warm & ~eq.converged
         if again.any():  # from the reference pose, as without warm starts
             tried = eq.iterations[again]
-            eq2, q2 = s.settle(u[again], return_qpos=True)
+            eq2, q2 = self._again(u, again, q, eq.converged)
             eq = _replace_rows(eq, eq2, again)
             eq.iterations[again] += tried  # both attempts count
             q[again] = q2
         self.warm.add(u[eq.converged], q[eq.converged], eq.tip[eq.converged])
         return eq
+
+    def _again(self, u: np.ndarray, again: np.ndarray, q: np.ndarray, converged: np.ndarray):
+        """(Equilibrium, qpos) of the rows ``again`` of u [B, 40], settled from the reference pose. A settler that
+        compiles a program per batch shape (MJX: ``padded_size``) settles the call's whole batch again, in the
+        shape and program it has just run: from the reference pose for those rows, from the equilibria found
+        for the converged ones (nothing to iterate, only the stability check), and mid-range pressures from the
+        reference pose for the others (as its padding). A retry of a few rows then compiles nothing new."""
+        s = self.settler
+        if not hasattr(s, "padded_size"):
+            return s.settle(u[again], return_qpos=True)
+        other = ~again & ~converged
+        u2 = np.where(other[:, None], s.u_mid, u)
+        q0 = np.where((again | other)[:, None], s.qpos_ref, q)
+        eq, q2 = s.settle(u2, return_qpos=True, qpos0=q0)
+        rows = {f.name: np.asarray(getattr(eq, f.name))[again] for f in dataclasses.fields(eq)}
+        return type(eq)(**rows), q2[again]
 
     def measure(self, u: np.ndarray) -> Measurement:
         eq = self.settle(u)

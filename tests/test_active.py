@@ -148,6 +148,9 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
     robot.asked.clear()  # a resume has no model 0 to train beside the compile: round 1 of the call compiles
     s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False)
     assert s["rounds"] == 2 and robot.asked == [] and "precompile_s" not in s
+    off = PrecompilingToy()  # precompile=False: round 1 compiles them, as a resumed run's does
+    s = pipeline.run_active_learning(tmp_path / "c", p, off, progress=False, precompile=False, time_budget_s=1e-3)
+    assert s["rounds"] == 1 and off.asked == [] and "precompile_s" not in s
     bad = PrecompilingToy(fail=True)
     with pytest.raises(RuntimeError, match="no memory"):
         pipeline.run_active_learning(tmp_path / "b", p, bad, progress=False)

@@ -388,6 +388,12 @@ def test_precompile_compiles_the_program_a_settle_runs(agree_inputs, mjx_batch, 
     assert "jit(<lambda>)" not in compiles  # (the inputs' float32 conversion may compile on its first use)
     ref = mjx_batch[0]
     assert eq.converged.all() and np.linalg.norm(eq.tip - ref.tip[:3], axis=-1).max() < 1e-3
+    compiles.clear()
+    s.precompile(3, starts=True)  # a warm-starting robot's program: settles from given starts
+    assert compiles == ["jit(<lambda>)"] and s._solve_from._cache_size() == 0
+    compiles.clear()
+    s.settle(agree_inputs[:3], qpos0=mjx_batch[1][:3])
+    assert "jit(<lambda>)" not in compiles
 
 
 def test_bad_inputs_raise_before_compiling(mjx_settler):

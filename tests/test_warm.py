@@ -109,6 +109,44 @@ def test_a_sample_the_warm_start_leaves_unconverged_is_settled_from_the_referenc
     assert np.all(eq.iterations > cold.iterations)  # both attempts are counted
 
 
+def test_a_settler_compiled_per_shape_retries_in_the_calls_own_shape(coordinated):
+    """A settler that compiles a program per batch shape (MJX's ``padded_size``) settles the rows a warm start
+    left unconverged again in the call's own shape and program: the whole batch from starts, those rows from
+    the reference pose, the converged ones from their equilibria, the others as mid-range padding. Their
+    equilibria are the cold settle's."""
+    warm = robot.SimRobot("mujoco", nthread=2)
+    inner, calls = warm.settler, []
+
+    class PerShape:  # C MuJoCo as an MJX-like settler whose warm-started rows 1.. come back unconverged
+        ctrl_lo, ctrl_hi, qpos_ref, u_mid = inner.ctrl_lo, inner.ctrl_hi, inner.qpos_ref, 0.5 * (inner.ctrl_lo + inner.ctrl_hi)
+
+        def padded_size(self, B):
+            return B
+
+        def settle(self, u, qpos0=None, return_qpos=False):
+            calls.append((np.array(u), np.array(qpos0)))
+            eq, q = inner.settle(u, qpos0=qpos0, return_qpos=True)
+            if len(calls) == 1:
+                eq = eq.replace(converged=eq.converged & (np.arange(len(u)) == 0))
+            return eq, q
+
+    lo, hi = robot.paper_bounds()
+    warm.settle(coordinated[:3])  # kept: the next inputs warm-start from them
+    near = np.clip(coordinated[:3] + 0.02, lo, hi)
+    u = np.concatenate([near, 0.5 * (lo + hi)[None]])  # row 3 upright: started cold, and its failure stays
+    warm.settler = PerShape()
+    eq = warm.settle(u)
+    cold = inner.settle(near)
+    assert len(calls) == 2 and all(len(c[0]) == 4 for c in calls)  # the retry in the call's shape
+    u2, q2 = calls[1]
+    np.testing.assert_array_equal(u2[:3], near)  # rows 1, 2 again; row 0 converged: from its equilibrium
+    np.testing.assert_array_equal(u2[3], PerShape.u_mid)  # not warm-started: padding in the retry
+    ref = np.broadcast_to(inner.qpos_ref, (3, len(inner.qpos_ref)))
+    assert np.array_equal(q2[1:], ref) and not np.array_equal(q2[0], inner.qpos_ref)
+    assert eq.converged[:3].all() and not eq.converged[3]
+    np.testing.assert_allclose(eq.tip[:3], cold.tip, atol=1e-6)
+
+
 def test_warm_starts_are_refused_for_a_settler_without_starts(monkeypatch):
     from tensegrax import sim
 

@@ -363,17 +363,19 @@ class MjxSettler(MjxPhysics):
 
     def precompile(self, B: int, starts: bool = False) -> None:
         """Compile, without running anything, the program a :meth:`settle` of B inputs runs (its first part where
-        B is above the largest of ``batch_sizes``); with ``starts`` also the program of a settle from given
-        starts. A later call of that shape starts at once: active learning compiles its rounds' settle while D_0
-        is collected and model 0 trains (:func:`tensegrax.pipeline.run_active_learning`)."""
+        B is above the largest of ``batch_sizes``), or with ``starts`` the program of such a settle from given
+        starts (``qpos0``: a warm-starting robot's only one). A later call of that shape starts at once: active
+        learning compiles its rounds' settle while D_0 is collected and model 0 trains
+        (:func:`tensegrax.pipeline.run_active_learning`)."""
         cap = self.batch_sizes[-1] if self.batch_sizes is not None else B
         n = self.padded_size(min(int(B), cap))
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32, sharding=self._in_sharding)
         u, q = spec(n, self.model.nu), spec(n, self.model.nq)
         stream = self.streams(n)
-        (self._stream if stream else self._solve).lower(u).compile()
         if starts:
             (self._stream_from if stream else self._solve_from).lower(u, q).compile()
+        else:
+            (self._stream if stream else self._solve).lower(u).compile()
 
     def settle(self, u, clip: bool = False, return_qpos: bool = False, qpos0=None):
         """Settle pressures u: [B, 40] MPa. Returns :class:`Equilibrium` (numpy); with ``return_qpos``
