@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import threading
 import time
 from typing import Callable
 
@@ -37,6 +36,7 @@ from flax import struct
 
 from . import acquisition as acq
 from . import train, vae
+from .background import Background
 from .checks import check_int
 
 
@@ -196,39 +196,25 @@ def round_trainer(cfg: vae.VAEConfig, tc: train.TrainConfig, epochs: int):
     return jax.jit(train.make_train_fn(cfg, tc, epochs=epochs))
 
 
-class RoundPrecompile:
-    """The host rounds' programs that do not depend on model 0, compiled in a thread while D_0 is collected and
-    model 0 trains: the robot's settle of S points (``robot.precompile(S)``, where the robot has one; MJX
-    compiles it in ~25 s on a GPU, C MuJoCo compiles nothing) and the round's training on a dataset of
-    ``capacity`` rows (:func:`round_trainer`). Compiling runs on the host while the accelerator trains. The
-    proposal depends on model 0's calibration (eq. 9's weights are constants of its program) and compiles in
-    round 1. :meth:`join` waits and raises what the thread raised; ``seconds`` is how long it took."""
+def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int) -> Background:
+    """The host rounds' programs that do not depend on model 0, compiled in a background thread (joined with
+    ``.join()``) while D_0 is collected and model 0 trains: the robot's settle of S points
+    (``robot.precompile(S)``, where the robot has one; MJX compiles it in ~25 s on a GPU, C MuJoCo compiles
+    nothing) and the round's training on a dataset of ``capacity`` rows (:func:`round_trainer`). Compiling runs
+    on the host while the accelerator works. The proposal depends on model 0's calibration (eq. 9's weights are
+    constants of its program) and compiles in round 1."""
 
-    def __init__(self, robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int):
-        self.seconds, self._error = None, None
-        self._thread = threading.Thread(target=self._run, args=(robot, cfg, tc, al, int(capacity)),
-                                        name="tensegrax-precompile", daemon=True)
-        self._thread.start()
+    def compile_round():
+        if hasattr(robot, "precompile"):
+            robot.precompile(al.new_per_round)
+        lo, hi = (np.asarray(b, np.float32) for b in robot.bounds)
+        y = np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)])  # any spread: only shapes matter
+        params = vae.init(cfg, jax.random.PRNGKey(0), (lo, hi), y)
+        data = train.make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y)))
+        round_trainer(cfg, tc, al.epochs_per_round).lower(
+            params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()
 
-    def _run(self, robot, cfg, tc, al, capacity):
-        t0 = time.perf_counter()
-        try:
-            if hasattr(robot, "precompile"):
-                robot.precompile(al.new_per_round)
-            lo, hi = (np.asarray(b, np.float32) for b in robot.bounds)
-            y = np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)])  # any spread: only shapes matter
-            params = vae.init(cfg, jax.random.PRNGKey(0), (lo, hi), y)
-            data = train.make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y)))
-            round_trainer(cfg, tc, al.epochs_per_round).lower(
-                params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()
-        except BaseException as e:  # noqa: BLE001 - handed to join(), in the main thread
-            self._error = e
-        self.seconds = time.perf_counter() - t0
-
-    def join(self) -> None:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
+    return Background("precompile-round", compile_round)
 
 
 class HostRound:

@@ -10,13 +10,14 @@ the K postures stay as different as the model made them. ``posture`` > 0 adds a 
 decoded pressures inside the Jacobian's null space (the tip does not feel it to first order).
 
 Each iteration takes the Jacobians in fixed chunks (one compile), settles every unfinished sample once
-(on the C backend started at its first-order predicted equilibrium, q + dx/du du) and accepts a step only
+(started at its first-order predicted equilibrium, q + dx/du du) and accepts a step only
 where the tip error falls, halving it elsewhere; the Levenberg-Marquardt damping adapts a sample. Pressures never leave the box: channels on a bound whose step points out are
 held, and the result is projected.
 """
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -104,10 +105,16 @@ def _gn_padded(J, e, u, box, pull, max_step, damping) -> np.ndarray:
     return np.asarray(gn_step(pad(J), pad(e), pad(u), *box, pad(pull), max_step, pad(damping)), float)[:n]
 
 
+def takes_starts(settler) -> bool:
+    """Whether ``settler.settle`` starts from given poses (``qpos0``: C MuJoCo and MJX)."""
+    return "qpos0" in inspect.signature(settler.settle).parameters
+
+
 def _settle(settler, u, q0=None):
-    """(tip [N, 3], converged [N], qpos [N, nq], nodes [N, 40, 3]); started at q0 where the backend takes a
-    start (C MuJoCo)."""
-    if q0 is not None and getattr(settler, "warm_starts", False):
+    """(tip [N, 3], converged [N], qpos [N, nq], nodes [N, 40, 3]); started at q0 where the settler takes starts.
+    From the first-order predicted pose of a refinement step the MJX settle of 16 targets x 8 postures took
+    1.2 Newton iterations a sample against 25.3 from the reference pose (2-core CPU, BENCHMARKS)."""
+    if q0 is not None and takes_starts(settler):
         eq, q = settler.settle(u, return_qpos=True, qpos0=q0)
     else:
         eq, q = settler.settle(u, return_qpos=True)

@@ -12,6 +12,7 @@ import numpy as np
 
 from . import evaluate, report, train
 from . import ik as iklib
+from .background import Background
 from .checks import check_int
 from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
 from .pipeline import MODEL0, collect, run_active_learning
@@ -347,7 +348,13 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     warm = robot if getattr(robot, "warm", None) is not None else settler
     ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, settle_with=warm, say=say, cached={}, progress=progress,
                bounds=tuple(np.asarray(b, float) for b in robot.bounds))
+    # the refined IK's settle from predicted poses compiles while the models train (the settler's, where it compiles)
+    pre = (Background("precompile-eval", settler.precompile, iklib.REPORT_POSTURES * 16, True)  # 16: the report's targets
+           if hasattr(settler, "precompile") else None)
     seeds = _models(ev, sets, model_seeds)  # same seeds and epochs: only the data differ
+    if pre is not None:
+        pre.join()
+        timing["precompile_eval_s"] = round(pre.seconds, 1)
     models = {name: s[0] for name, s in seeds.items()}
 
     mid = settler.settle(0.5 * (ev.bounds[0] + ev.bounds[1])[None])

@@ -117,12 +117,12 @@ class PrecompilingToy(ToyRobot):
 
 
 def test_round_programs_compile_ahead_so_round_one_compiles_neither(state0, compiles):
-    """RoundPrecompile asks the robot to compile its settle of S points and compiles the round's training for
+    """precompile_round asks the robot to compile its settle of S points and compiles the round's training for
     D_0's shape: the round's call then compiles nothing. A training it did not compile ahead still compiles
     in the call (so the check can fail)."""
     al = dataclasses.replace(AL, epochs_per_round=2)  # a round training no other test compiles
     robot = PrecompilingToy()
-    pre = active.RoundPrecompile(robot, CFG, TC, al, state0.data.capacity)
+    pre = active.precompile_round(robot, CFG, TC, al, state0.data.capacity)
     pre.join()
     assert robot.asked == [al.new_per_round] and pre.seconds > 0
     compiles.clear()

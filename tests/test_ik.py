@@ -263,3 +263,55 @@ def test_the_cli_offers_the_models_ik_loads():
 
     assert cli_ik.MODELS == ik.MODELS
     assert cli_ik.PROJECT_STEPS == ik.PROJECT_STEPS
+
+
+def test_refinement_settles_start_at_the_predicted_pose_on_every_backend_that_takes_starts():
+    """Both backends take starts, so refinement settles a trial from its first-order predicted pose on MJX too
+    (from the reference pose there a bend took 25 Newton iterations, from the prediction 1-3); a settler
+    without ``qpos0`` settles from its own start."""
+    from tensegrax.sim.mjx import MjxSettler
+
+    assert ik.takes_starts(MujocoSettler) and ik.takes_starts(MjxSettler)
+    seen = []
+
+    class Starts:
+        def settle(self, u, return_qpos=False, qpos0=None):
+            seen.append(qpos0)
+            raise StopIteration
+
+    class NoStarts:
+        def settle(self, u, return_qpos=False):
+            seen.append("none")
+            raise StopIteration
+
+    q0 = np.zeros((1, 3))
+    for s in (Starts(), NoStarts()):
+        with pytest.raises(StopIteration):
+            ik._settle(s, np.zeros((1, 40)), q0)
+    assert seen[0] is q0 and seen[1] == "none"
+
+
+@pytest.mark.slow  # ~60 s on 2 cores: two MJX settle programs and the implicit Jacobians
+def test_refinement_on_mjx_reaches_a_bend_settling_from_predicted_poses(coordinated):
+    """Refinement on the MJX settle (one batch shape: two programs) reaches a one-sided bend's tip from
+    perturbed pressures within 1 mm, its trial settles started at the predicted poses and done in a few
+    Newton iterations (from the reference pose the same bends take 64-122)."""
+    from tensegrax.sim.mjx import MjxSettler
+
+    s = MjxSettler(batch_sizes=(4,))
+    lo, hi = robot.paper_bounds()
+    eq = s.settle(coordinated[:1])
+    assert eq.converged.all()
+    u0 = np.clip(coordinated[:1, None] + np.array([0.03, -0.03])[None, :, None], lo, hi)  # [1, 2, 40]
+    its, inner = [], s.settle
+
+    def spy(u, clip=False, return_qpos=False, qpos0=None):
+        out = inner(u, clip=clip, return_qpos=return_qpos, qpos0=qpos0)
+        if qpos0 is not None:
+            its.append(out[0].iterations)
+        return out
+
+    s.settle = spy
+    res = ik.refine(ImplicitEquilibrium(s), eq.tip, u0, (lo, hi))
+    assert np.all(res["error_mm"] < 1.0), res["error_mm"]
+    assert its and np.mean(np.concatenate(its)) < 10, its

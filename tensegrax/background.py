@@ -1,0 +1,29 @@
+"""Work in a background thread while the main thread goes on: compiling on the host while the accelerator
+trains or settles (round 1's programs beside D_0 and model 0, the evaluation's beside the final models)."""
+from __future__ import annotations
+
+import threading
+import time
+
+
+class Background:
+    """``f(*args)`` run in a daemon thread, started at once. :meth:`join` waits for it and raises what it
+    raised, in the caller's thread; ``seconds`` is how long it ran (None until it has ended)."""
+
+    def __init__(self, name: str, f, *args):
+        self.seconds, self._error = None, None
+        self._thread = threading.Thread(target=self._run, args=(f, args), name=f"tensegrax-{name}", daemon=True)
+        self._thread.start()
+
+    def _run(self, f, args):
+        t0 = time.perf_counter()
+        try:
+            f(*args)
+        except BaseException as e:  # noqa: BLE001 - handed to join(), in the caller's thread
+            self._error = e
+        self.seconds = time.perf_counter() - t0
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
