@@ -31,6 +31,8 @@ def main():
     ap.add_argument("--project", default=f"0,{ik.PROJECT_STEPS}", help="comma list: steps of each decoded posture "
                     "onto the learned forward model (0: the paper's decoding), one feedforward row each; the "
                     "refined row starts from the last")
+    ap.add_argument("--starts", default="on", help="comma list of on / off, one refined row each: trials settled "
+                    "from their predicted poses (RefineConfig.predicted_starts) or from the reference pose")
     ap.add_argument("--out", default="results/bench/bench_ik.json")
     a = ap.parse_args()
     s = make_settler(a.backend)
@@ -45,20 +47,25 @@ def main():
     targets = eq.tip[eq.converged]
     rows = []
     steps = [int(k) for k in a.project.split(",")]
-    for refine, project in [(False, k) for k in steps] + [(True, steps[-1])]:  # each row timed on a second call
-        rc = ik.RefineConfig() if refine else None
+    starts = a.starts.split(",")
+    if not starts or any(x not in ("on", "off") for x in starts):
+        raise SystemExit(f"--starts: comma list of on / off; got {a.starts!r}")
+    for refine, project, start in [(False, k, None) for k in steps] + [(True, steps[-1], x) for x in starts]:
+        rc = ik.RefineConfig(predicted_starts=start == "on") if refine else None  # each row timed on a second call
         ie = ik.ImplicitEquilibrium(s)  # one instance: the timed call reuses the warm-up's compiles
         ik.solve(a.model, targets[:a.warmup], a.postures, rc, implicit=ie, project=project)
         t0 = time.perf_counter()
         res = ik.solve(a.model, targets, a.postures, rc, implicit=ie, project=project)
         dt = time.perf_counter() - t0
         e = res["error_mm"]
-        rows.append({"refine": refine, "project": project, "targets": int(len(targets)), "postures": a.postures, "seconds": round(dt, 2),
+        rows.append({"refine": refine, "project": project, "predicted_starts": start, "targets": int(len(targets)), "postures": a.postures, "seconds": round(dt, 2),
                      "best_error_mm_median": float(np.nanmedian(e[:, 0])), "best_error_mm_max": float(np.nanmax(e[:, 0])),
                      "targets_within_1mm": float(np.mean(e[:, 0] < 1.0)), "postures_within_1mm": float(np.mean(e < 1.0))})
-    print(f"{'refine':>7} {'project':>7} {'targets':>7} {'K':>3} {'s':>7} {'best med mm':>11} {'best max mm':>11} {'tgt<1mm':>8} {'post<1mm':>8}")
+    print(f"{'refine':>7} {'project':>7} {'starts':>6} {'targets':>7} {'K':>3} {'s':>7} {'best med mm':>11} {'best max mm':>11} "
+          f"{'tgt<1mm':>8} {'post<1mm':>8}")
     for r in rows:
-        print(f"{str(r['refine']):>7} {r['project']:>7} {r['targets']:>7} {r['postures']:>3} {r['seconds']:>7.2f} {r['best_error_mm_median']:>11.3f} "
+        print(f"{str(r['refine']):>7} {r['project']:>7} {r['predicted_starts'] or '-':>6} {r['targets']:>7} {r['postures']:>3} "
+              f"{r['seconds']:>7.2f} {r['best_error_mm_median']:>11.3f} "
               f"{r['best_error_mm_max']:>11.3f} {r['targets_within_1mm']:>8.3f} {r['postures_within_1mm']:>8.3f}")
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -42,7 +42,9 @@ class RefineConfig:
     mid-body nodes of a target's K postures apart (their repulsion, mapped to pressures by the node
     Jacobian dnodes/du); both act only on samples already within tol_mm of their target and are accepted
     only while the tip stays within 10 x tol_mm of it, and either one makes every iteration run (0, 0: least-norm steps only,
-    a sample stops at tol_mm); chunk: samples per Jacobian call (one compiled shape)."""
+    a sample stops at tol_mm); chunk: samples per Jacobian call (one compiled shape); predicted_starts: a trial
+    settles from its first-order predicted equilibrium where the settler takes starts (False: from the
+    settler's own start, the reference pose)."""
 
     iterations: int = 60  # where struts touch, a target may need more than 30 (1 of 50 in test_ik at 30)
     tol_mm: float = 0.05
@@ -52,6 +54,7 @@ class RefineConfig:
     posture: float = 0.0
     spread: float = 0.0
     chunk: int = 64
+    predicted_starts: bool = True
 
     def __post_init__(self):
         for k, least in (("iterations", 0), ("halvings", 0), ("chunk", 1)):
@@ -202,7 +205,7 @@ def refine(ie: ImplicitEquilibrium, targets, u0, bounds, cfg: RefineConfig = Ref
             trial = u[pending] + frac * (full[sel] - u[pending])
             # started at the first-order equilibrium (30 % fewer Newton iterations than at the last one)
             q_pred = ie.predict(q[pending], np.einsum("nkc,nc->nk", dxdu[sel], trial - u[pending]))
-            t_tip, t_ok, t_q, t_nodes = _settle(settler, trial, q_pred)
+            t_tip, t_ok, t_q, t_nodes = _settle(settler, trial, q_pred if cfg.predicted_starts else None)
             t_err = np.where(t_ok, np.linalg.norm(t_tip - y_star[pending], axis=1), np.inf)
             # the error falls, or a sample on its target (posture terms) stays within 10 x the tolerance
             good = t_err < np.maximum(err[pending], np.where(err[pending] < tol, 10 * tol, 0.0))
