@@ -41,8 +41,9 @@ def main():
     ap.add_argument("--out", default="runs/bench_al.json")
     ap.add_argument("--warm-start", default="default",
                     help="comma list of on / off / default (the robot's default: on for C MuJoCo, off for MJX)")
-    ap.add_argument("--precompile", default="on",
-                    help="comma list of on / off: round 1's programs compiled ahead (pipeline's precompile) or in round 1")
+    ap.add_argument("--precompile", default="default",
+                    help="comma list of on / off / default: round 1's programs compiled ahead (run_active_learning's "
+                         "precompile) or in round 1; default: ahead on an accelerator only")
     a = ap.parse_args()
     over = {"max_rounds": a.rounds, **({"n_initial": a.n_initial} if a.n_initial else {})}
     preset = pipeline.get_preset(a.preset, **over)
@@ -50,14 +51,14 @@ def main():
     if not warms or any(w not in WARM for w in warms):
         raise SystemExit(f"--warm-start: comma list of {sorted(WARM)}; got {a.warm_start!r}")
     pres = a.precompile.split(",")
-    if not pres or any(p not in ("on", "off") for p in pres):
-        raise SystemExit(f"--precompile: comma list of on / off; got {a.precompile!r}")
-    runs = [_run(a, preset, w, p == "on") for w, p in itertools.product(warms, pres)]
+    if not pres or any(p not in WARM for p in pres):
+        raise SystemExit(f"--precompile: comma list of {sorted(WARM)}; got {a.precompile!r}")
+    runs = [_run(a, preset, w, p) for w, p in itertools.product(warms, pres)]
     print(f"{'preset':<7} {'mode':<7} {'warm':<7} {'ahead':<6} {'collect s':>9} {'train0 s':>8} {'round1 s':>8} "
           f"{'round s':>8} {'measure s':>9} {'added/rd':>8} {'full run (proj) s':>17}")
     for r in runs:
         s = r["summary"]
-        print(f"{a.preset:<7} {s['mode']:<7} {r['warm_start']:<7} {'on' if r['precompile'] else 'off':<6} "
+        print(f"{a.preset:<7} {s['mode']:<7} {r['warm_start']:<7} {r['precompile']:<6} "
               f"{s['collect_s']:>9.1f} {s['initial_train_s']:>8.1f} "
               f"{r['round_s'][0]:>8.2f} {r['later_round_mean_s']:>8.3f} {r['later_measure_mean_s']:>9.3f} "
               f"{np.mean(r['added']):>8.1f} {r['projected_full_run_s']:>17.1f}")
@@ -68,10 +69,10 @@ def main():
     out.write_text(json.dumps(res, indent=2))
 
 
-WARM = {"default": None, "on": True, "off": False}
+WARM = {"default": None, "on": True, "off": False}  # (and --precompile's)
 
 
-def _run(a, preset, warm: str, precompile: bool) -> dict:
+def _run(a, preset, warm: str, precompile: str) -> dict:
     """One benchmark run in a scratch folder: its summary, per-round times and the projection."""
     scratch = pathlib.Path(tempfile.mkdtemp(prefix="bench_al_"))
     try:
@@ -79,7 +80,7 @@ def _run(a, preset, warm: str, precompile: bool) -> dict:
         active.round_trainer.cache_clear()  # and so does the rounds' training (model 0's program is the process's)
         s = pipeline.run_active_learning(scratch / "run", preset, rob, robot_name=f"sim:{a.backend}", progress=True,
                                          traced={"auto": None, "traced": True, "host": False}[a.rounds_mode],
-                                         precompile=precompile)
+                                         precompile=WARM[precompile])
         rows = [json.loads(x) for x in (scratch / "run" / "rounds.jsonl").read_text().splitlines()]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)

@@ -104,7 +104,7 @@ for job in ${JOBS:-train settle}; do
     conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx --rounds-mode "${AL_MODE:-auto}" \
-              --warm-start "${AL_WARM:-default}" --precompile "${AL_AHEAD:-on}" --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
+              --warm-start "${AL_WARM:-default}" --precompile "${AL_AHEAD:-default}" --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
     # warm: MJX and C MuJoCo (the machine's threads) from the reference pose and from kept equilibria, on the
     # inputs of an active-learning run (after reproduce or alrun: its final.npz)
     warm) timeout ${WARM_TIMEOUT:-300} python3 scripts/bench_warm.py --run "${WARM_RUN:-$REPRO/active}" --backend mujoco,mjx \

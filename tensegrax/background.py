@@ -5,6 +5,16 @@ from __future__ import annotations
 import threading
 import time
 
+import jax
+
+
+def host_idle() -> bool:
+    """Whether the default device leaves the host idle while it computes (an accelerator), so that compiling
+    ahead in a thread hides the compiles. On a CPU the thread takes the cores the work itself uses: measured
+    on the 2-core box, round 1's programs compiled ahead saved ~1 s of a minute, and the evaluation's cost 7 s in
+    one pair of runs (BENCHMARKS, "Compiling ahead")."""
+    return jax.default_backend() != "cpu"
+
 
 class Background:
     """``f(*args)`` run in a daemon thread, started at once. :meth:`join` waits for it and raises what it

@@ -38,6 +38,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, checkpoint, evaluate, store, train
+from .background import host_idle
 from .checks import check_number, is_int
 from .data import RunFolderError, measure_resumable, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
 from .presets import PRESETS, Preset, get_preset
@@ -321,7 +322,7 @@ def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, 
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
                         traced: bool | None = None, progress: bool = True,
                         time_budget_s: float | None = None, checkpoint_s: float = CHECKPOINT_S,
-                        precompile: bool = True) -> dict:
+                        precompile: bool | None = None) -> dict:
     """Run (or resume) active learning into ``out``; returns a summary dict.
 
     time_budget_s: wall-clock budget of this call's rounds [s]; no round is started that would end
@@ -334,7 +335,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     checkpoint, which the resume redoes exactly. Every round's line is in ``rounds.jsonl`` as it ends.
     precompile: a fresh run with host rounds compiles round 1's programs that do not depend on model 0 while
     D_0 is collected and model 0 trains (:func:`~tensegrax.active.precompile_round`); False leaves them to
-    round 1, as a resumed run does. ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
+    round 1, as a resumed run does; None (default): on an accelerator only (:func:`background.host_idle`). ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
     this call's rounds ran, None if it ran none (a resume after the last round).
 
     robot: a :class:`~tensegrax.protocols.Robot` (``bounds``, ``measure``); if it is a
@@ -357,7 +358,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     phases = _Phases(out)
     # round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's)
     pre = (active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial)
-           if precompile and step is None and P.max_rounds > 0 and time_budget_s != 0 and _host_rounds(robot, traced)
+           if (host_idle() if precompile is None else precompile) and step is None and P.max_rounds > 0 and time_budget_s != 0 and _host_rounds(robot, traced)
            else None)
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
     phases.mark("collect_s", phases.t_start)

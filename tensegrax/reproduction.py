@@ -12,7 +12,7 @@ import numpy as np
 
 from . import evaluate, report, train
 from . import ik as iklib
-from .background import Background
+from .background import Background, host_idle
 from .checks import check_int
 from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
 from .pipeline import MODEL0, collect, run_active_learning
@@ -42,6 +42,15 @@ def build_reference(robot, preset: Preset, az, seed: int, folder, key: str, prog
     return ref
 
 
+def _refine_programs(settler, implicit) -> None:
+    """Compile what refinement runs, without running it: the tip Jacobians in :class:`iklib.RefineConfig`'s
+    chunks and, where the settler compiles, its settle of the report's postures from predicted poses (16
+    targets x :data:`iklib.REPORT_POSTURES`), a program the rounds do not compile."""
+    implicit.precompile(iklib.RefineConfig().chunk)
+    if hasattr(settler, "precompile"):
+        settler.precompile(iklib.REPORT_POSTURES * 16, starts=True)
+
+
 def _ik_errors(ik: dict, periph: np.ndarray) -> dict:
     """The report's IK numbers [mm] from :func:`evaluate.feedforward_ik`'s result; periph: [K] bool."""
     e = ik["error_xyz_mm"]
@@ -68,6 +77,7 @@ class _Eval:
     say: object
     cached: dict
     progress: bool = True
+    ahead: Background | None = None
 
 
 #: models whose tips are normalised by another set's tips than their own: the all-measured model's by D_0's
@@ -237,6 +247,8 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         row["projected"] = {"steps": ev.preset.ik_projection, **nums_p, "error_xyz_mm": ik["error_xyz_mm"].tolist(),
                             "error_mm": ik["error_mm"].tolist(),
                             "ik_interference_fraction": float(np.mean(ik["interference_fraction"])), "sweep": sweep_p}
+    if ev.ahead is not None:  # refinement's programs, compiled while the models trained and the evaluation began
+        ev.ahead.join()
     row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
     lap("refined_ik")
     row["seconds"] = laps
@@ -310,7 +322,8 @@ def _figures(ev: _Eval, res: dict, sets, models, ref, iks, starts, sweeps, targe
 
 def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
               time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None,
-              model_seeds: int = 1, eval_robot=None, eval_robot_name: str | None = None) -> dict:
+              model_seeds: int = 1, eval_robot=None, eval_robot_name: str | None = None,
+              precompile: bool | None = None) -> dict:
     """Section V end to end: active learning, then the random-data model (D0) and the active model (DT)
     trained from scratch alike, both evaluated (coverage, feedforward and refined IK, null space); figures,
     ``results.json`` and ``report.md`` in ``out``. ``robot`` must simulate (``robot.settler``);
@@ -319,7 +332,9 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     seeds 0..N-1 on the same data) and reports the IK errors and active units over them: the figures
     and the main table are training seed 0's. ``eval_robot`` (named ``eval_robot_name``), where given, is
     the simulator the evaluation settles on instead of ``robot`` (a GPU run evaluated with C MuJoCo on a
-    CPU): the models are the same, the reference set is its own."""
+    CPU): the models are the same, the reference set is its own. ``precompile``: programs compiled in a thread
+    while the device trains (round 1's, :func:`run_active_learning`; refinement's while the models train);
+    None (default): on an accelerator only (:func:`background.host_idle`)."""
     from . import assets
     from . import geometry as geo
     from .benchmeta import run_meta
@@ -337,7 +352,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
             print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
 
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
-                                 time_budget_s=time_budget_s, traced=traced)
+                                 time_budget_s=time_budget_s, traced=traced, precompile=precompile)
     d0 = dict(np.load(out / "active" / "initial.npz"))
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     dT = dict(np.load(out / "active" / "final.npz"))
@@ -348,13 +363,10 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     warm = robot if getattr(robot, "warm", None) is not None else settler
     ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, settle_with=warm, say=say, cached={}, progress=progress,
                bounds=tuple(np.asarray(b, float) for b in robot.bounds))
-    # the refined IK's settle from predicted poses compiles while the models train (the settler's, where it compiles)
-    pre = (Background("precompile-eval", settler.precompile, iklib.REPORT_POSTURES * 16, True)  # 16: the report's targets
-           if hasattr(settler, "precompile") else None)
+    implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
+    if host_idle() if precompile is None else precompile:  # joined where refinement begins
+        ev.ahead = Background("precompile-eval", _refine_programs, settler, implicit)
     seeds = _models(ev, sets, model_seeds)  # same seeds and epochs: only the data differ
-    if pre is not None:
-        pre.join()
-        timing["precompile_eval_s"] = round(pre.seconds, 1)
     models = {name: s[0] for name, s in seeds.items()}
 
     mid = settler.settle(0.5 * (ev.bounds[0] + ev.bounds[1])[None])
@@ -372,7 +384,6 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),
            "ring_targets": rings[1].tolist(), "ring_of_target": rings[2].tolist(), "models": {}, "cached": ev.cached}
-    implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
     iks, starts, sweeps = {}, {}, {}
     for name, (params, m) in models.items():
         say(f"evaluating the {name} model (feedforward and refined IK)")
@@ -381,6 +392,8 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
             row["over_seeds"] = _over_seeds(ev, sets, name, row, periph, targets, seeds[name], rings, mid_nodes)
         res["models"][name] = row
+    if ev.ahead is not None:  # in a thread, beside the trainings and the evaluation
+        timing["precompile_eval_s"] = round(ev.ahead.seconds, 1)
     say("figures")
     res["figures"] = _figures(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
     say("done")

@@ -140,20 +140,23 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
     p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=2, adopt_total=10 ** 9,
                         vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
     robot = PrecompilingToy()
-    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, time_budget_s=1e-3)  # one round
+    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, time_budget_s=1e-3,  # one round
+                                     precompile=True)  # (by default on an accelerator only)
     assert s["rounds"] == 1 and robot.asked == [AL.new_per_round] and s["precompile_s"] > 0
     marks = [json.loads(x)["phase"] for x in (tmp_path / "a" / "phases.jsonl").read_text().splitlines()]
     assert marks == ["collect_s", "initial_train_s", "calibrate_s", "precompile_s", "precompile_wait_s",
                      "first_round_s"]
     robot.asked.clear()  # a resume has no model 0 to train beside the compile: round 1 of the call compiles
-    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False)
+    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, precompile=True)
     assert s["rounds"] == 2 and robot.asked == [] and "precompile_s" not in s
     off = PrecompilingToy()  # precompile=False: round 1 compiles them, as a resumed run's does
     s = pipeline.run_active_learning(tmp_path / "c", p, off, progress=False, precompile=False, time_budget_s=1e-3)
     assert s["rounds"] == 1 and off.asked == [] and "precompile_s" not in s
+    assert pipeline.run_active_learning(tmp_path / "d", p, PrecompilingToy(), progress=False,  # CPU: the default is off
+                                        time_budget_s=1e-3).get("precompile_s") is None
     bad = PrecompilingToy(fail=True)
     with pytest.raises(RuntimeError, match="no memory"):
-        pipeline.run_active_learning(tmp_path / "b", p, bad, progress=False)
+        pipeline.run_active_learning(tmp_path / "b", p, bad, progress=False, precompile=True)
     assert (tmp_path / "b" / "model0").exists() and checkpoint.latest_step(tmp_path / "b" / "ckpt") == 0
 
 

@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from tensegrax import cli, evaluate as ev, geometry as geo, reproduction, robot, store
+from tensegrax import cli, evaluate as ev, geometry as geo, pipeline, reproduction, robot, store
 
 
 def _grid(n=10, voxel=ev.VOXEL):
@@ -304,6 +304,8 @@ def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
     # this test's 22 min on a 2-core CPU, and nothing below depends on their number
     small = dataclasses.replace(presets.PRESETS["small"], ik_samples=4, ring_targets=4)
     monkeypatch.setitem(presets.PRESETS, "small", small)
+    for module in (pipeline, reproduction):  # compile ahead as on an accelerator: round 1's and refinement's programs
+        monkeypatch.setattr(module, "host_idle", lambda: True)
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--preset", "small", "--rounds", "3", "--n-initial", "300", "--backend", "mujoco",
                      "--model-seeds", "2", "--eval-backend", "mujoco", "--quiet", "--out", str(out)]) == 0
@@ -320,6 +322,7 @@ def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
         assert len(res["models"][m]["error_mm"]) == 16
         assert res["models"][m]["data_interference"]["sampled"] == 128  # the small preset's re-settled rows
         laps = res["models"][m]["seconds"]  # where the evaluation's time went, stage by stage
+        assert res["timing"]["precompile_eval_s"] > 0 and res["active_learning"]["precompile_s"] > 0
         assert list(laps) == ["ik", "sweep", "coverage_interference", "ik_projected", "sweep_projected", "refined_ik"]
         assert all(v >= 0 for v in laps.values()) and sum(laps.values()) > 0
     d0, dt = np.load(out / "active" / "initial.npz"), np.load(out / "active" / "final.npz")

@@ -103,3 +103,18 @@ def test_tip_jacobian_compiles_once():
     n = ie._jac._cache_size()
     ie.tip_jacobian(q[3:], u[3:])
     assert ie._jac._cache_size() == n == 1
+
+
+def test_precompile_compiles_the_jacobians_a_call_runs(compiles):
+    """``precompile(B)`` compiles the batched Jacobians of B samples without running them (the reproduction
+    does it in a thread while its models train): the call then compiles nothing."""
+    s = _settler()
+    ie = ImplicitEquilibrium(s)
+    compiles.clear()  # what building it compiled
+    ie.precompile(3)
+    assert "jit(_jacobians_one)" in compiles and ie._jac._cache_size() == 0
+    compiles.clear()
+    u = robot.sample_uniform(np.random.default_rng(3), 3)
+    eq, q = s.settle(u, return_qpos=True)
+    dn, dx = ie.jacobians(q, u)
+    assert "jit(_jacobians_one)" not in compiles and dn.shape == (3, 40, 3, 40) and np.all(np.isfinite(dx))

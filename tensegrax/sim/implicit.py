@@ -121,6 +121,13 @@ class ImplicitEquilibrium:
         """Task point y [..., 3] m of qpos [..., nq] (differentiable)."""
         return self.nodes(qpos)[..., _TOP, :].mean(-2)
 
+    def precompile(self, B: int) -> None:
+        """Compile, without running anything, :meth:`jacobians` of B samples (the reproduction does it while its
+        models train: on the H200 of 2026-12-23 tracing and compiling it took 10.5 s of the first evaluation)."""
+        with jax.enable_x64(True):  # the caller's thread only (jax's config contexts are thread-local)
+            self._jac.lower(jax.ShapeDtypeStruct((int(B), self.nq), jnp.float32),
+                            jax.ShapeDtypeStruct((int(B), self.settler.model.nu), jnp.float32)).compile()
+
     def jacobians(self, qpos, u) -> tuple[np.ndarray, np.ndarray]:
         """(dnodes/du [B, 40, 3, 40] m/MPa, dx/du [B, nk, 40] in the settle's tangent space) at equilibria
         qpos [B, nq] under u [B, 40] MPa: one compiled, batched call."""
