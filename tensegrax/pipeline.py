@@ -335,7 +335,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     checkpoint, which the resume redoes exactly. Every round's line is in ``rounds.jsonl`` as it ends.
     precompile: a fresh run with host rounds compiles round 1's programs that do not depend on model 0 while
     D_0 is collected and model 0 trains (:func:`~tensegrax.active.precompile_round`); False leaves them to
-    round 1, as a resumed run does; None (default): on an accelerator only (:func:`background.host_idle`). ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
+    round 1, as a resumed run does; None (default): on an accelerator only (:func:`background.host_idle`).
+    ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
     this call's rounds ran, None if it ran none (a resume after the last round).
 
     robot: a :class:`~tensegrax.protocols.Robot` (``bounds``, ``measure``); if it is a
@@ -357,9 +358,9 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     u0 = np.random.default_rng(seed).uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
     phases = _Phases(out)
     # round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's)
-    pre = (active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial)
-           if (host_idle() if precompile is None else precompile) and step is None and P.max_rounds > 0 and time_budget_s != 0 and _host_rounds(robot, traced)
-           else None)
+    ahead = (host_idle() if precompile is None else precompile) and _host_rounds(robot, traced)
+    fresh = step is None and P.max_rounds > 0 and time_budget_s != 0
+    pre = active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial) if ahead and fresh else None
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
     phases.mark("collect_s", phases.t_start)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)

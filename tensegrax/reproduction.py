@@ -42,6 +42,16 @@ def build_reference(robot, preset: Preset, az, seed: int, folder, key: str, prog
     return ref
 
 
+def _sets(active: pathlib.Path) -> tuple[dict, int]:
+    """({name: (u, y)} of the random (D_0's settled points), active (D_T) and all-measured sets of an active-learning
+    folder; the count of measured points missing from the last, as :func:`data.measured` gives it)."""
+    d0 = dict(np.load(active / "initial.npz"))
+    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
+    dT = dict(np.load(active / "final.npz"))
+    u_all, y_all, missing = measured(active)
+    return {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"]), "all": (u_all, y_all)}, missing
+
+
 def _refine_programs(settler, implicit) -> None:
     """Compile what refinement runs, without running it: the tip Jacobians in :class:`iklib.RefineConfig`'s
     chunks and, where the settler compiles, its settle of the report's postures from predicted poses (16
@@ -353,11 +363,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
 
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
                                  time_budget_s=time_budget_s, traced=traced, precompile=precompile)
-    d0 = dict(np.load(out / "active" / "initial.npz"))
-    ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
-    dT = dict(np.load(out / "active" / "final.npz"))
-    u_all, y_all, missing = measured(out / "active")
-    sets = {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"]), "all": (u_all, y_all)}
+    sets, missing = _sets(out / "active")
     robot, robot_name, run_robot = (eval_robot or robot), (eval_robot_name or robot_name), robot_name
     settler = robot.settler
     warm = robot if getattr(robot, "warm", None) is not None else settler

@@ -362,11 +362,8 @@ class MjxSettler(MjxPhysics):
         return -(-max(int(2 ** np.ceil(np.log2(max(B, 1)))), n) // n) * n
 
     def precompile(self, B: int, starts: bool = False) -> None:
-        """Compile, without running anything, the program a :meth:`settle` of B inputs runs (its first part where
-        B is above the largest of ``batch_sizes``), or with ``starts`` the program of such a settle from given
-        starts (``qpos0``: a warm-starting robot's only one). A later call of that shape starts at once: active
-        learning compiles its rounds' settle while D_0 is collected and model 0 trains
-        (:func:`tensegrax.pipeline.run_active_learning`)."""
+        """Compile, without running, the program a :meth:`settle` of B inputs runs (its first part above the largest
+        of ``batch_sizes``), with ``starts`` the one from given starts (``qpos0``), so that call starts at once."""
         cap = self.batch_sizes[-1] if self.batch_sizes is not None else B
         n = self.padded_size(min(int(B), cap))
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32, sharding=self._in_sharding)
