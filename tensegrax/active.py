@@ -222,7 +222,9 @@ class HostRound:
 
     Compiled pieces: ``propose`` (model t-1), ``train`` (model t on D_t), ``update``. ``propose`` is
     dispatched first and ``train`` second; only the proposal is waited for before measuring, so the
-    training runs on the device while the robot moves. ``__call__`` returns (state, metrics, timing).
+    training runs on the device while the robot moves. ``__call__`` returns (state, metrics, timing); timing
+    also holds the settle's Newton iterations (mean and max over the points) where the robot is a simulator
+    that reports them (``Measurement.info["equilibrium"]``).
     """
 
     def __init__(self, cfg: vae.VAEConfig, tc: train.TrainConfig, ac: acq.AcqConfig, al: ALConfig):
@@ -244,9 +246,14 @@ class HostRound:
         t1 = time.perf_counter()
         y = np.full((u.shape[0], self.cfg.n_y), np.nan)
         ok = np.zeros(u.shape[0], bool)
+        settle = {}
         if sel.any():
             m = robot.measure(u_cmd[sel])
             y[sel], ok[sel] = m.y, np.asarray(m.settled, bool)
+            eq = (m.info or {}).get("equilibrium")  # a simulator's: how long its settle's slowest sample took
+            if eq is not None:
+                settle = {"settle_iterations_mean": float(np.mean(eq.iterations)),
+                          "settle_iterations_max": int(np.max(eq.iterations))}
         t2 = time.perf_counter()
         data, removed, n_add = self.update(state.data, prop, jnp.asarray(y, jnp.float32), jnp.asarray(ok))
         new = ALState(params=params_t, opt_state=opt_t, data=data, key=key, t=state.t + 1,
@@ -254,5 +261,5 @@ class HostRound:
         metrics = self.metrics(prop, removed, n_add, tm, state.data)
         jax.block_until_ready((new, metrics))
         t3 = time.perf_counter()
-        timing = {"propose_s": t1 - t0, "measure_s": t2 - t1, "finish_s": t3 - t2, "round_s": t3 - t0}
+        timing = {"propose_s": t1 - t0, "measure_s": t2 - t1, "finish_s": t3 - t2, "round_s": t3 - t0, **settle}
         return new, metrics, timing

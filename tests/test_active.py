@@ -177,6 +177,26 @@ def test_host_round_equals_compiled_round(state0, traced_rounds, host):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
 
+def test_a_simulators_settle_iterations_reach_the_round_log(state0, host):
+    """A robot whose measurement reports its equilibria (the simulator's ``info["equilibrium"]``) has the settle's
+    Newton iterations in the round's timing, so rounds.jsonl says how long its slowest sample took."""
+    class Counted(ToyRobot):
+        def measure(self, u):
+            m = super().measure(u)
+            its = np.arange(len(u)) + 3
+            return Measurement(y=m.y, settled=m.settled, info={"equilibrium": Equilibrium(iterations=its)})
+
+    class Equilibrium:  # what the round reads of an Equilibrium
+        def __init__(self, iterations):
+            self.iterations = iterations
+
+    _, m, timing = host(state0, Counted())
+    n = int(m["accepted"])
+    assert timing["settle_iterations_max"] == n + 2 and timing["settle_iterations_mean"] == pytest.approx(2 + (n + 1) / 2)
+    _, _, plain = host(state0, ToyRobot())
+    assert "settle_iterations_max" not in plain  # a robot that reports none (hardware)
+
+
 def test_points_that_do_not_settle_are_never_added(state0, host):
     s, m, _ = host(state0, ToyRobot(fail_left=True))
     y = np.asarray(s.data.y)
