@@ -35,7 +35,7 @@ import numpy as np
 from flax import struct
 
 from . import acquisition as acq
-from . import train, vae
+from . import checkpoint, train, vae
 from .background import Background
 from .checks import check_int
 
@@ -207,9 +207,7 @@ def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALCon
     def compile_round():
         if hasattr(robot, "precompile"):
             robot.precompile(al.new_per_round)
-        lo, hi = (np.asarray(b, np.float32) for b in robot.bounds)
-        y = np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)])  # any spread: only shapes matter
-        params = vae.init(cfg, jax.random.PRNGKey(0), (lo, hi), y)
+        params = checkpoint.params_template(cfg)  # only shapes matter
         data = train.make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y)))
         round_trainer(cfg, tc, al.epochs_per_round).lower(
             params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()

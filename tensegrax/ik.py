@@ -17,7 +17,6 @@ held, and the result is projected.
 from __future__ import annotations
 
 import dataclasses
-import inspect
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +24,7 @@ import numpy as np
 
 from .checks import check_int, check_number
 from .data import measured, read_run_json
-from .sim.common import TOP_NODES
+from .sim.common import TOP_NODES, takes_starts
 from .sim.implicit import ImplicitEquilibrium
 
 _TOP = np.array(TOP_NODES)
@@ -106,11 +105,6 @@ def _gn_padded(J, e, u, box, pull, max_step, damping) -> np.ndarray:
     n = len(u)
     pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[:1], _bucket(n) - n, 0)]), jnp.float32)
     return np.asarray(gn_step(pad(J), pad(e), pad(u), *box, pad(pull), max_step, pad(damping)), float)[:n]
-
-
-def takes_starts(settler) -> bool:
-    """Whether ``settler.settle`` starts from given poses (``qpos0``: C MuJoCo and MJX)."""
-    return "qpos0" in inspect.signature(settler.settle).parameters
 
 
 def _settle(settler, u, q0=None):

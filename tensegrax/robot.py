@@ -7,13 +7,12 @@ pairs ``8k + 2i`` / ``8k + 2i + 1`` are the two cylinders leaving bottom node ``
 from __future__ import annotations
 
 import dataclasses
-import inspect
 
 import numpy as np
 
 from . import geometry as geo
 from .protocols import Measurement, Robot, TraceableRobot
-from .sim.common import Equilibrium, validate_pressures
+from .sim.common import Equilibrium, takes_starts, validate_pressures
 from .sim.warm import WarmStarts
 
 __all__ = ["Measurement", "Robot", "TraceableRobot", "SimRobot", "paper_bounds", "sample_uniform"]
@@ -59,7 +58,7 @@ class SimRobot:
 
         self.settler = make_settler(backend, **kw)
         self.bounds = paper_bounds()
-        if warm_start and "qpos0" not in inspect.signature(self.settler.settle).parameters:
+        if warm_start and not takes_starts(self.settler):
             raise ValueError(f"warm_start needs a settler that takes starts; {backend!r} does not")
         if warm_start or (warm_start is None and getattr(self.settler, "warm_starts", False)):
             self.warm = WarmStarts(*self.bounds, self.settler.model.nq, warm_capacity)

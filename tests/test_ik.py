@@ -269,9 +269,10 @@ def test_refinement_settles_start_at_the_predicted_pose_on_every_backend_that_ta
     """Both backends take starts, so refinement settles a trial from its first-order predicted pose on MJX too
     (from the reference pose there a bend took 25 Newton iterations, from the prediction 1-3); a settler
     without ``qpos0`` settles from its own start."""
+    from tensegrax.sim.common import takes_starts
     from tensegrax.sim.mjx import MjxSettler
 
-    assert ik.takes_starts(MujocoSettler) and ik.takes_starts(MjxSettler)
+    assert takes_starts(MujocoSettler) and takes_starts(MjxSettler)
     seen = []
 
     class Starts:

@@ -1,6 +1,8 @@
 """What every settle backend returns, and the input checks they share."""
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 from flax import struct
 
@@ -99,6 +101,11 @@ def actuator_bounds(p: geo.TowerParams | None = None) -> tuple[np.ndarray, np.nd
 
 #: How far outside [lo, hi] a pressure may lie and still count as the bound [MPa] (1 Pa; float32 rounding).
 RANGE_TOL = 1e-6
+
+
+def takes_starts(settler) -> bool:
+    """Whether ``settler.settle`` starts from given poses (``qpos0``: C MuJoCo and MJX)."""
+    return "qpos0" in inspect.signature(settler.settle).parameters
 
 
 def validate_starts(qpos0, B: int, nq: int) -> np.ndarray:
