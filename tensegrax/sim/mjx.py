@@ -364,15 +364,20 @@ class MjxSettler(MjxPhysics):
     def precompile(self, B: int, starts: bool = False) -> None:
         """Compile, without running, the program a :meth:`settle` of B inputs runs (its first part above the largest
         of ``batch_sizes``), with ``starts`` the one from given starts (``qpos0``), so that call starts at once."""
-        cap = self.batch_sizes[-1] if self.batch_sizes is not None else B
-        n = self.padded_size(min(int(B), cap))
+        n = self.padded_size(min(int(B), self._cap(int(B))))
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32, sharding=self._in_sharding)
-        u, q = spec(n, self.model.nu), spec(n, self.model.nq)
-        stream = self.streams(n)
-        if starts:
-            (self._stream_from if stream else self._solve_from).lower(u, q).compile()
-        else:
-            (self._stream if stream else self._solve).lower(u).compile()
+        args = (spec(n, self.model.nu),) + ((spec(n, self.model.nq),) if starts else ())
+        self._program(n, starts).lower(*args).compile()
+
+    def _cap(self, B: int) -> int:
+        """The most inputs one compiled call settles (a call of B above it goes in parts)."""
+        return self.batch_sizes[-1] if self.batch_sizes is not None else B
+
+    def _program(self, padded: int, starts: bool):
+        """The jitted settle a call of ``padded`` inputs runs: streamed or one batch, from given starts or not."""
+        if self.streams(padded):
+            return self._stream_from if starts else self._stream
+        return self._solve_from if starts else self._solve
 
     def settle(self, u, clip: bool = False, return_qpos: bool = False, qpos0=None):
         """Settle pressures u: [B, 40] MPa. Returns :class:`Equilibrium` (numpy); with ``return_qpos``
@@ -387,7 +392,7 @@ class MjxSettler(MjxPhysics):
         """
         u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
         q0 = None if qpos0 is None else validate_starts(qpos0, len(u), self.model.nq)
-        cap = self.batch_sizes[-1] if self.batch_sizes is not None else u.shape[0]
+        cap = self._cap(u.shape[0])
         parts = [self._settle_part(u[i:i + cap], None if q0 is None else q0[i:i + cap])
                  for i in range(0, u.shape[0], cap)]
         self.last_jacobians = sum(p[2] for p in parts)  # re-linearisations per device in the last call
@@ -408,11 +413,10 @@ class MjxSettler(MjxPhysics):
         if pad:
             u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
         put = lambda a: jax.device_put(jnp.asarray(a, jnp.float32), self._in_sharding)
-        stream = self.streams(u.shape[0])
         if q0 is None:
-            eq, q, nj = (self._stream if stream else self._solve)(put(u))
+            eq, q, nj = self._program(u.shape[0], False)(put(u))
         else:
             q0 = np.concatenate([q0, np.broadcast_to(self.qpos_ref, (pad, q0.shape[1]))])
-            eq, q, nj = (self._stream_from if stream else self._solve_from)(put(u), put(q0))
+            eq, q, nj = self._program(u.shape[0], True)(put(u), put(q0))
         eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
         return eq, np.asarray(q)[:B], np.asarray(nj)
