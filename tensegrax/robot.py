@@ -43,7 +43,8 @@ class SimRobot:
       backend: "mujoco" (C MuJoCo, CPU threads), "mjx" (JAX, sharded over devices) or "auto".
       warm_start: keep the equilibria this robot has settled and start a new settle from the nearest one's
         pose where that one is near and its tip off the axis (:mod:`tensegrax.sim.warm`); a sample the warm start
-        leaves unconverged is settled again from the reference pose. None (default): on for C MuJoCo; off for MJX,
+        leaves unconverged is settled again from the reference pose (MJX races the two starts in one settle
+        instead, ``MjxOptions.race_starts``). None (default): on for C MuJoCo; off for MJX,
         whose settle takes starts too but compiles a program of its own for them (``True`` turns it on).
         The equilibria are the same within the settle's tolerance, not the same bits, so a run's numbers
         depend slightly on what this robot settled before (a resumed run starts with none kept).
@@ -79,7 +80,7 @@ class SimRobot:
         q0, warm = self.warm.starts(u, s.qpos_ref)
         eq, q = s.settle(u, qpos0=q0, return_qpos=True)
         again = warm & ~eq.converged
-        if again.any():  # from the reference pose, as without warm starts
+        if again.any() and not _races(s, len(u)):  # from the reference pose, as without warm starts
             tried = eq.iterations[again]
             eq2, q2 = self._again(u, again, q, eq.converged)
             eq = _replace_rows(eq, eq2, again)
@@ -108,6 +109,12 @@ class SimRobot:
         eq = self.settle(u)
         y = np.where(eq.converged[:, None], eq.tip, np.nan)
         return Measurement(y=y, settled=np.asarray(eq.converged), info={"equilibrium": eq})
+
+
+def _races(settler, n: int) -> bool:
+    """Whether the settler's settle of n inputs from starts has already raced each start against the reference
+    pose (MJX's ``race_starts``, :mod:`tensegrax.sim.mjx_passes`), so a start it left unconverged needs no second settle."""
+    return bool(getattr(settler, "races", lambda n: False)(n))
 
 
 def _replace_rows(eq: Equilibrium, other: Equilibrium, rows: np.ndarray) -> Equilibrium:

@@ -396,6 +396,42 @@ def test_precompile_compiles_the_program_a_settle_runs(agree_inputs, mjx_batch, 
     assert "jit(<lambda>)" not in compiles
 
 
+def _flipped(s, B: int) -> np.ndarray:
+    """B starts [B, nq] with every ball joint turned half a turn about x and every slide at its upper limit: no
+    settle from there converges (the cylinders' pulls are ~1e5 N off balance, and the step cap is 0.05 rad)."""
+    m, q = s.model, np.array(s.qpos_ref)
+    for j in range(m.njnt):
+        a = m.jnt_qposadr[j]
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+            q[a:a + 4] = [0.0, 1.0, 0.0, 0.0]
+        else:
+            q[a] = m.jnt_range[j, 1] if m.jnt_limited[j] else q[a] + 0.1
+    return np.broadcast_to(q, (B, m.nq)).copy()
+
+
+@pytest.mark.slow  # ~50 s on 2 cores: two settle-from-starts programs
+def test_starts_settle_the_same_equilibria_and_one_that_cannot_is_raced_by_the_reference_pose(
+        mjx_settler, mjx_batch, agree_inputs):
+    """From given starts (MjxOptions.race_starts, the default): a sample started at its own equilibrium settles
+    at once, one started at the reference pose as without starts, and one whose start does not settle (alone,
+    race_starts=False, it does not) is answered by its twin from the reference pose in the same call and loop.
+    All within 1 mm of the settle without starts."""
+    eq0, q_eq = mjx_batch[0], mjx_batch[1]
+    u = agree_inputs[:8]
+    q0 = np.concatenate([q_eq[:2], np.broadcast_to(mjx_settler.qpos_ref, (2, q_eq.shape[1])), _flipped(mjx_settler, 4)])
+    assert mjx_settler.race_starts and mjx_settler.races(8)
+    eq = mjx_settler.settle(u, qpos0=q0)
+    assert eq.converged.all() and eq0.converged[:8].all()
+    np.testing.assert_allclose(eq.tip, eq0.tip[:8], atol=1e-3)
+    assert np.all(eq.iterations[:2] <= 2)  # its own equilibrium: the stability check, at most a step
+    assert np.all(eq.iterations[4:] < mjx_settler.max_iter)  # the reference pose's copy answered
+    alone = MjxSettler(race_starts=False)
+    assert not alone.races(8)
+    eq1 = alone.settle(u, qpos0=q0)
+    assert not eq1.converged[4:].any() and eq1.converged[:4].all()
+    np.testing.assert_allclose(eq1.tip[:4], eq0.tip[:4], atol=1e-3)
+
+
 def test_bad_inputs_raise_before_compiling(mjx_settler):
     n = mjx_settler._solve._cache_size()
     u = np.full((3, 40), 0.3)
@@ -520,10 +556,11 @@ def test_bad_chunk_raises_at_construction(name, chunk):
         MjxSettler(**{name: chunk})
 
 
-@pytest.mark.parametrize("tail", [1, 0, "yes", 1.0])
-def test_bad_tail_chunks_raises_at_construction(tail):
-    with pytest.raises(ValueError, match="tail_chunks"):
-        MjxSettler(tail_chunks=tail)
+@pytest.mark.parametrize("name", ["tail_chunks", "race_starts"])
+@pytest.mark.parametrize("flag", [1, 0, "yes", 1.0])
+def test_bad_flags_raise_at_construction(name, flag):
+    with pytest.raises(ValueError, match=name):
+        MjxSettler(**{name: flag})
 
 
 def test_chunks_follow_the_stiffness_and_the_platform():

@@ -109,6 +109,31 @@ def test_a_sample_the_warm_start_leaves_unconverged_is_settled_from_the_referenc
     assert np.all(eq.iterations > cold.iterations)  # both attempts are counted
 
 
+def test_a_settler_that_races_its_starts_settles_once(coordinated):
+    """A settler whose settle from starts has raced each start against the reference pose (MJX's
+    ``race_starts``) is not asked again for a start it left unconverged: the reference pose had its turn."""
+    warm = robot.SimRobot("mujoco", nthread=2)
+    inner, calls = warm.settler, []
+
+    class Races:  # C MuJoCo as a racing settler whose warm-started rows come back unconverged
+        ctrl_lo, ctrl_hi, qpos_ref = inner.ctrl_lo, inner.ctrl_hi, inner.qpos_ref
+
+        def races(self, n):
+            return True
+
+        def settle(self, u, qpos0=None, return_qpos=False):
+            calls.append(qpos0)
+            eq, q = inner.settle(u, qpos0=qpos0, return_qpos=True)
+            return eq.replace(converged=np.zeros(len(u), bool)), q
+
+    lo, hi = robot.paper_bounds()
+    warm.settle(coordinated[:2])
+    warm.settler = Races()
+    eq = warm.settle(np.clip(coordinated[:2] + 0.02, lo, hi))
+    assert len(calls) == 1 and not np.array_equal(calls[0][0], inner.qpos_ref)  # warm-started, not retried
+    assert not eq.converged.any()
+
+
 def test_a_settler_compiled_per_shape_retries_in_the_calls_own_shape(coordinated):
     """A settler that compiles a program per batch shape (MJX's ``padded_size``) settles the rows a warm start
     left unconverged again in the call's own shape and program: the whole batch from starts, those rows from
@@ -165,7 +190,7 @@ def _near(bends, seed=0):
     return np.clip(bends + np.random.default_rng(seed).normal(0.0, 0.02, bends.shape), lo, hi)
 
 
-@pytest.mark.slow  # three MJX programs of 8 rows (~30 s of compiles on 2 cores)
+@pytest.mark.slow  # four MJX programs of 8 and 16 rows (~40 s of compiles on 2 cores)
 def test_mjx_settles_from_given_starts_to_the_same_equilibria_in_fewer_iterations(coordinated, settler):
     """Measured: 4-7 iterations warm against 64-122 cold; tips within 0.05 mm of C MuJoCo's warm, 0.17 mm
     cold (a float32 settle to 3e-2 N leaves the softest sway that much)."""
@@ -181,10 +206,13 @@ def test_mjx_settles_from_given_starts_to_the_same_equilibria_in_fewer_iteration
     for eq in (cold, warm):
         np.testing.assert_allclose(eq.tip, ec.tip, atol=5e-4)
     assert warm.iterations.sum() < 0.25 * cold.iterations.sum(), (warm.iterations, cold.iterations)
-    # rows whose start is the reference pose begin as without starts
+    # rows whose start is the reference pose begin as without starts; raced (race_starts, the default), a call
+    # from starts runs twice the rows, and XLA's float32 round-off depends on the width (0.2 mm in the tips
+    # measured), so it equals a settle of the doubled batch without starts
     ref = s.settle(near, qpos0=s.qpos_ref)
-    np.testing.assert_array_equal(ref.iterations, cold.iterations)
-    np.testing.assert_allclose(ref.tip, cold.tip, atol=1e-6)
+    cold2 = s.settle(np.concatenate([near, near]))
+    np.testing.assert_array_equal(ref.iterations, cold2.iterations[:8])
+    np.testing.assert_allclose(ref.tip, cold2.tip[:8], atol=1e-6)
     with pytest.raises(ValueError, match="qpos0 must be"):
         s.settle(near, qpos0=q_bends[:3])
     assert s._solve_from._cache_size() == 1

@@ -28,7 +28,8 @@ needs ~10.
   chunk, not for the batch. ``relin_frac`` < 1 caps the askers served per iteration (Jacobian slots); the
   rest keep stepping with their old stiffness until a slot is free.
 * Starts: the reference pose, or per sample a given pose (``settle(qpos0=...)``, a warm start from a nearby
-  equilibrium, :mod:`tensegrax.sim.warm`), which begins with MJX's residual there and a Jacobian slot.
+  equilibrium, :mod:`tensegrax.sim.warm`), which begins with MJX's residual there and a Jacobian slot; by
+  default each such sample races a twin from the reference pose in the same loop (:mod:`tensegrax.sim.mjx_passes`).
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
   iteration budget is spent; converged samples are frozen (masks, fixed shapes). Opt-in (``pool=P``): a
   work queue of P slots per device that take the next inputs as samples finish, so a large batch does not
@@ -58,8 +59,9 @@ from .. import assets
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
 from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
 from .mjx_physics import MjxPhysics
+from .mjx_passes import race, verify
 from .mjx_stream import work_queue
-from .newton import (Const, MjxOptions, after, broyden_inverse_update, factorise, is_pd_elimination, no_factor,
+from .newton import (Const, MjxOptions, after, broyden_inverse_update, factorise, is_pd_elimination,
                      solve_factor)
 
 try:  # jax >= 0.7
@@ -192,6 +194,10 @@ class MjxSettler(MjxPhysics):
         """[B] converged samples of solver state c whose stability is not known yet."""
         return (c["rmax"] < self.tol) & ~c["chk"]
 
+    def _settled(self, c):
+        """[B] samples of solver state c that are done: converged with a positive-definite stiffness."""
+        return (c["rmax"] < self.tol) & c["chk"] & c["stable"]
+
     def _stalled(self, c):
         """[B] samples of solver state c that have stalled: their step along the Newton direction of the
         stiffness at q was halved ``max_halvings`` times in a row without lowering the residual."""
@@ -259,16 +265,18 @@ class MjxSettler(MjxPhysics):
                            clearance=strut_clearance(nodes, self.strut_radius, xp=jnp),
                            contact_force=jax.vmap(self.contact_force)(q))
 
-    def _loop(self, u: jax.Array, c, resid):
+    def _loop(self, u: jax.Array, c, resid, idle=None):
         """Iterate solver state c of pressures u [B] on ``resid`` until every sample has converged (and its
-        stability is known) or spent ``max_iter``; returns (state, iterations with a re-linearisation)."""
+        stability is known) or spent ``max_iter``; returns (state, iterations with a re-linearisation).
+        ``idle(c)`` [B]: samples that neither step nor take a stability check this iteration."""
         B = u.shape[0]
         n_slots = self._n_slots(B)
         k_max = self.max_iter + -(-B // n_slots) + 1  # a guard only: the checks after the last step
 
         def masks(s):  # (stepping, waiting for the stability check)
             c = s["c"]
-            return self._stepping(c) & (s["k"] < self.max_iter), self._unchecked(c)
+            free = True if idle is None else ~idle(c)
+            return self._stepping(c) & (s["k"] < self.max_iter) & free, self._unchecked(c) & free
 
         def cond(s):
             active, check = masks(s)
@@ -282,32 +290,14 @@ class MjxSettler(MjxPhysics):
         s = jax.lax.while_loop(cond, body, dict(c=c, nj=jnp.int32(0), k=jnp.int32(0)))
         return s["c"], s["nj"]
 
-    def _verify(self, u: jax.Array, out, Kf, F: int):
-        """MJX's residual at results ``out`` (q, rmax, it, stable of pressures u [N]) of steps on the closed
-        form: the F worst samples at or above ``tol`` iterate on MJX's residual from where they are (with
-        their stiffness factorisations Kf [N] of :meth:`_factor`, else a fresh Jacobian); returns (out with
-        MJX's max |r|, iterations with a re-linearisation)."""
-        N = u.shape[0]
-        r = jax.vmap(self.residual)(out["q"], u)
-        rmax = jnp.max(jnp.abs(r), axis=-1)
-        bad = rmax >= self.tol
-        idx = jnp.arange(N) if F >= N else jax.lax.top_k(jnp.where(bad, rmax, -1.0), F)[1]
-        b = bad[idx]
-        nk = r.shape[-1]
-        c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
-                 Kf=no_factor(len(idx), nk, r.dtype, self.factor) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
-                 stale=b if Kf is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
-                 chk=~b | (not self.check_stability), stable=out["stable"][idx])
-        c, nj = self._loop(u[idx], c, self.residual)
-        put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))
-        return dict(q=put(out["q"], c["q"]), rmax=put(rmax, c["rmax"]), it=put(out["it"], c["it"]),
-                    stable=put(out["stable"], c["stable"])), nj
-
     def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
-        c, nj = self._loop(u, self._start(const, u, q0), self._step_residual)
+        if q0 is not None and self.race_starts:
+            c, nj = race(self, const, u, q0, self._step_residual)
+        else:
+            c, nj = self._loop(u, self._start(const, u, q0), self._step_residual)
         out = {k: c[k] for k in ("q", "rmax", "it", "stable")}
         if self.step_residual == "closed_form":  # MJX's residual decides, for every sample of the batch
-            out, nj2 = self._verify(u, out, c["Kf"], u.shape[0])
+            out, nj2 = verify(self, u, out, c["Kf"], u.shape[0])
             nj = nj + nj2
         return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], nj[None]
 
@@ -322,7 +312,7 @@ class MjxSettler(MjxPhysics):
         with jax.default_matmul_precision("highest"):
             out, nj = work_queue(self, const, U, pool, Q0, self._step_residual)
             if self.step_residual == "closed_form":  # MJX decides; the worst quarter may iterate on
-                out, nj2 = self._verify(U, out, None, -(-U.shape[0] // 4))
+                out, nj2 = verify(self, U, out, None, -(-U.shape[0] // 4))
                 nj = nj + nj2
             return self._result(out["q"], out["rmax"], out["it"], out["stable"]), out["q"], nj[None]
 
@@ -353,6 +343,11 @@ class MjxSettler(MjxPhysics):
     def streams(self, padded_batch: int) -> bool:
         """Whether a call with this padded batch goes through the work queue (more than ``pool`` per device)."""
         return self.pool is not None and padded_batch // len(self.devices) > self.pool
+
+    def races(self, B: int) -> bool:
+        """Whether a settle of B inputs from starts races them against the reference pose (``race_starts``;
+        a streamed call does not)."""
+        return bool(self.race_starts) and not self.streams(self.padded_size(min(int(B), self._cap(int(B)))))
 
     def padded_size(self, B: int) -> int:
         """The batch a call of B inputs is padded to (B at most the largest of ``batch_sizes``)."""

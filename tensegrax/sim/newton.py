@@ -128,6 +128,11 @@ class MjxOptions:
       is ~3 % slower (the factorisation 0.42 against 0.94 us a sample, but the two triangular solves of
       every step cost more than that saves; BENCHMARKS). The two converge as often, but their float32 round-off
       differs, so a straggler near a contact's kink may settle with one and not the other.
+    race_starts: a settle from given starts (``settle(qpos0=...)``, one batch, not a streamed call) runs every
+      sample that starts away from the reference pose twice in one loop, from its start and from the
+      reference pose, and the first copy to settle answers (:mod:`tensegrax.sim.mjx_passes`), so a start that
+      does not settle costs no second settle and a batch of starts is never slower in loop iterations than
+      the same batch from the reference pose. False: the start only. None (default): True.
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
@@ -152,6 +157,7 @@ class MjxOptions:
     batch_sizes: tuple[int, ...] | None = None
     stiffness: str = "assembled"
     step_residual: str = "mjx"
+    race_starts: bool | None = None
 
     def __post_init__(self):
         for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
@@ -166,8 +172,9 @@ class MjxOptions:
         if self.factor == "lu" and (self.broyden or self.linalg == "jax"):
             raise ValueError("factor='lu' needs the LAPACK path without Broyden updates (linalg 'auto' or "
                              "'lapack', broyden False); use factor='inverse' or None")
-        if self.tail_chunks is not None and not isinstance(self.tail_chunks, bool):
-            raise ValueError(f"tail_chunks must be True, False or None; got {self.tail_chunks!r}")
+        for name in ("tail_chunks", "race_starts"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True, False or None; got {getattr(self, name)!r}")
         check_number("max_step", self.max_step, above=0)
         if self.tol is not None:
             check_number("tol", self.tol, above=0)
@@ -198,6 +205,7 @@ class MjxOptions:
             jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
             factor=self.factor or "inverse",
             tail_chunks=not on_cpu if self.tail_chunks is None else self.tail_chunks,
+            race_starts=True if self.race_starts is None else self.race_starts,
             pool=None if self.pool is None else int(self.pool))
 
 @struct.dataclass

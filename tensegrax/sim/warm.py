@@ -9,7 +9,8 @@ vector (``scripts/bench_warm.py``); near the axis the reference pose is as good 
 depend on the path to it, so the settle finds the same equilibrium from either start wherever it is unique
 (measured: tips within 2.5e-5 mm on 200 inputs, half of them active learning's, BENCHMARKS.md "Warm starts");
 :class:`~tensegrax.robot.SimRobot` settles again from the reference pose any sample a warm start left
-unconverged, so the warm start never loses a point the cold start settles.
+unconverged (or the MJX settle has raced the two starts, :mod:`tensegrax.sim.mjx_passes`), so the warm start
+never loses a point the cold start settles.
 """
 from __future__ import annotations
 

@@ -1,0 +1,61 @@
+"""The MJX settle's passes around its one loop (:meth:`~tensegrax.sim.mjx.MjxSettler._loop`).
+
+* :func:`race` (``MjxOptions.race_starts``): a settle from given starts runs every sample that starts away
+  from the reference pose (a warm start from a neighbour's equilibrium, a refinement step's predicted pose)
+  twice in one loop, from its start and from the reference pose; the first of the two copies to settle
+  (converged with a positive-definite stiffness) answers, and its twin stops there. A start near the answer
+  settles in a few iterations, but now and then one does not settle at all (it runs to the iteration budget
+  or stalls), and a batch's loop lasts as long as its slowest sample: a second settle of those samples from
+  the reference pose, after the loop, doubled that time. Raced, a sample is done after min(start, reference)
+  iterations, so a batch of starts never runs more loop iterations than from the reference pose (up to
+  float32 round-off, which differs with the batch's shape). On an accelerator, where a settle of a few
+  hundred samples is latency-bound, the twins' rows cost little; residuals and Jacobians are gathered for
+  the rows that step or ask (:mod:`tensegrax.sim.mjx_chunks`), so on a CPU a twin costs the iterations it runs.
+* :func:`verify` (``step_residual="closed_form"``): MJX's residual at the results of steps on the closed
+  form, and MJX-residual iterations for the samples it does not accept.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .newton import Const, no_factor
+
+
+def race(solver, const: Const, u: jax.Array, q0: jax.Array, resid):
+    """The race of :meth:`MjxSettler.solve_batch` from starts q0 [B, nq] under u [B, 40] MPa (``solver``: the
+    settler), stepping on ``resid``: the solver state of the answering copy of each sample [B] and the loop's
+    iterations with a re-linearisation. A row whose start is the reference pose runs once (its twin idles).
+    A sample's ``it`` is its answer's: the iterations the loop ran until it was settled (or gave up)."""
+    B = u.shape[0]
+    warm = jnp.any(q0 != const.qpos_ref, axis=-1)
+    twin = jnp.concatenate([jnp.arange(B, 2 * B), jnp.arange(B)])
+    runs = jnp.concatenate([jnp.ones(B, bool), warm])
+    c = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), solver._start(const, u, q0), solver._start(const, u))
+    c, nj = solver._loop(jnp.concatenate([u, u]), c, resid, idle=lambda c: ~runs | solver._settled(c)[twin])
+    first = solver._settled(c)[:B] | ~warm  # the start answers where it settled (also when both did)
+    pick = lambda a: jnp.where(first.reshape((-1,) + (1,) * (a.ndim - 1)), a[:B], a[B:])
+    return jax.tree.map(pick, c), nj
+
+
+def verify(solver, u: jax.Array, out, Kf, F: int):
+    """MJX's residual at results ``out`` (q, rmax, it, stable of pressures u [N]) of steps on the closed
+    form: the F worst samples at or above ``tol`` iterate on MJX's residual from where they are (with
+    their stiffness factorisations Kf [N] of :meth:`MjxSettler._factor`, else a fresh Jacobian); returns (out with
+    MJX's max |r|, iterations with a re-linearisation)."""
+    N = u.shape[0]
+    r = jax.vmap(solver.residual)(out["q"], u)
+    rmax = jnp.max(jnp.abs(r), axis=-1)
+    bad = rmax >= solver.tol
+    idx = jnp.arange(N) if F >= N else jax.lax.top_k(jnp.where(bad, rmax, -1.0), F)[1]
+    b = bad[idx]
+    nk = r.shape[-1]
+    c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
+             Kf=no_factor(len(idx), nk, r.dtype, solver.factor) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
+             stale=b if Kf is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
+             chk=~b | (not solver.check_stability), stable=out["stable"][idx])
+    c, nj = solver._loop(u[idx], c, solver.residual)
+    put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))
+    return dict(q=put(out["q"], c["q"]), rmax=put(rmax, c["rmax"]), it=put(out["it"], c["it"]),
+                stable=put(out["stable"], c["stable"])), nj
+
