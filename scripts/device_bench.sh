@@ -4,6 +4,7 @@
 #   JOBS="train train_flags settle conv al compile scale alrun reproduce ik grad" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
 # compile: the traced round's compile time vs its parts' (scripts/bench_compile.py).
 # AL_WARM (al): on,off runs bench_al with the robot's warm starts on and off (MJX: host rounds); warm: bench_warm.py.
+# AL_RACE (al): on,off runs it with settles from starts raced against the reference pose and without (MjxOptions.race_starts).
 # AL_AHEAD (al): on,off runs it with round 1's programs compiled while D_0 and model 0 run, and in round 1.
 # train_flags: bench_train under TRAIN_XLA_FLAGS (default: CUDA-graph command buffers incl. while loops).
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
@@ -104,7 +105,7 @@ for job in ${JOBS:-train settle}; do
     conv) timeout ${CONV_TIMEOUT:-200} python3 scripts/check_convergence.py --n "${CONV_N:-4096}" --pool "${CONV_POOL:-0}" --relin-frac "${CONV_RELIN:-0.375}" ${CONV_BROYDEN:+--broyden} \
               --out "$OUT/convergence_gpu.json" 2>&1 | quiet ;;
     al) timeout ${AL_TIMEOUT:-500} python3 scripts/bench_al.py --preset paper --rounds "${AL_ROUNDS:-6}" --backend mjx --rounds-mode "${AL_MODE:-auto}" \
-              --warm-start "${AL_WARM:-default}" --precompile "${AL_AHEAD:-default}" --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
+              --warm-start "${AL_WARM:-default}" --precompile "${AL_AHEAD:-default}" --race "${AL_RACE:-default}" --out "$OUT/bench_al_gpu.json" 2>&1 | quiet | tail -n 20 ;;
     # warm: MJX and C MuJoCo (the machine's threads) from the reference pose and from kept equilibria, on the
     # inputs of an active-learning run (after reproduce or alrun: its final.npz)
     warm) timeout ${WARM_TIMEOUT:-300} python3 scripts/bench_warm.py --run "${WARM_RUN:-$REPRO/active}" --backend mujoco,mjx \
