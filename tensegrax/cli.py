@@ -152,11 +152,17 @@ def _robot(a, backend: str | None = None):
     from . import robot
     from .sim import resolve_backend
 
+    warm = {"auto": None, "on": True, "off": False}[a.warm_starts]
     if a.robot == "sim":
+        if warm and _traced(a):  # before anything is built or measured
+            raise SystemExit("--warm-starts on keeps the equilibria on the host, so its rounds are host rounds: "
+                             "pass --rounds-mode host or auto, or --warm-starts off for traced rounds")
         backend = resolve_backend(backend or a.backend)
-        rob = robot.SimRobot(backend=backend, xml=assets.sim_xml(a.strut_contact))
+        rob = robot.SimRobot(backend=backend, xml=assets.sim_xml(a.strut_contact), warm_start=warm)
         return rob, f"sim:{backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
+        if warm is not None:
+            raise SystemExit("--warm-starts is the simulated robot's; the hardware measures every point itself")
         try:
             from .hw.robot import HardwareRobot
         except ImportError as e:
@@ -189,6 +195,9 @@ def _add_experiment_args(p, out: str):
     p.add_argument("--rounds-mode", default="auto", choices=["auto", "traced", "host"],
                    help="traced: the MJX settle inside the compiled round; host: compiled propose / host "
                         "measure / compiled update (any robot); auto: traced where the robot allows it")
+    p.add_argument("--warm-starts", default="auto", choices=["auto", "on", "off"],
+                   help="simulated robot: start each settle from the nearest equilibrium it has settled (auto: on "
+                        "with C MuJoCo, off with MJX; on: MJX races each start against the reference pose, host rounds)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=out)
     p.add_argument("--quiet", action="store_true")

@@ -56,7 +56,7 @@ def test_collect_has_strut_contact_unless_told_otherwise(tmp_path):
     assert a["model_hash"] != b["model_hash"]
     import argparse
 
-    rob, name = cli._robot(argparse.Namespace(robot="sim", backend="mjx", strut_contact=True))  # MJX takes the contact model too (built, not compiled, here)
+    rob, name = cli._robot(argparse.Namespace(robot="sim", backend="mjx", strut_contact=True, warm_starts="auto"))  # MJX takes the contact model too (built, not compiled, here)
     assert name == "sim:mjx+strut-contact" and rob.settler.contact and len(rob.settler.contact_pairs) == 30
 
 
@@ -68,8 +68,21 @@ def test_auto_backend_is_named_by_what_it_resolved_to():
 
     from tensegrax.sim import mujoco_c
 
-    rob, name = cli._robot(argparse.Namespace(robot="sim", backend="auto", strut_contact=False))
+    rob, name = cli._robot(argparse.Namespace(robot="sim", backend="auto", strut_contact=False, warm_starts="auto"))
     assert name == "sim:mujoco" and isinstance(rob.settler, mujoco_c.MujocoSettler)
+
+
+@pytest.mark.parametrize("flag, backend, warm", [("auto", "mujoco", True), ("off", "mujoco", False),
+                                                 ("auto", "mjx", False), ("on", "mjx", True)])
+def test_warm_starts_follow_the_flag_and_the_backend(flag, backend, warm):
+    """--warm-starts: auto keeps the backend's default (C MuJoCo warm, MJX not: traced rounds), on / off set it;
+    the MJX robot is then built, not compiled."""
+    import argparse
+
+    a = argparse.Namespace(robot="sim", backend=backend, strut_contact=False, warm_starts=flag, rounds_mode="auto")
+    rob, _ = cli._robot(a)
+    assert (rob.warm is not None) is warm
+    assert hasattr(rob, "measure_fn") is (backend == "mjx" and not warm)  # traceable only without the host store
 
 
 def test_atomic_writes_leave_the_old_file_when_a_write_fails(tmp_path, monkeypatch):

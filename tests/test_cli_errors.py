@@ -146,6 +146,21 @@ def test_active_learn_refuses_a_d0_smaller_than_a_round_and_a_negative_seed(tmp_
     assert not out.exists()
 
 
+@pytest.mark.parametrize("cmd", ["active-learn", "reproduce"])
+def test_warm_starts_on_with_traced_rounds_are_refused_before_anything_is_built(tmp_path, cmd):
+    out = tmp_path / "run"
+    _refused(_cli(cmd, "--preset", "small", "--warm-starts", "on", "--rounds-mode", "traced", "--out", str(out)),
+             "--warm-starts on keeps the equilibria on the host, so its rounds are host rounds")
+    assert not out.exists()
+
+
+def test_warm_starts_are_refused_for_the_hardware(tmp_path):
+    out = tmp_path / "run"
+    _refused(_cli("active-learn", "--robot", "hardware", "--arm", "--warm-starts", "off", "--out", str(out)),
+             "--warm-starts is the simulated robot's")
+    assert not out.exists()
+
+
 @pytest.mark.slow
 def test_a_rerun_with_other_settings_names_the_fields_that_differ(tmp_path):
     out = tmp_path / "al"
