@@ -130,7 +130,11 @@ def reference_set(settler, bounds, az, rng, n_random: int = 2000, n_azimuth: int
 
 
 # ------------------------------------------------------------------------------ feedforward IK (Fig. 5)
-def ik_targets(ref: ReferenceSet, n_centre: int = 8, n_periphery: int = 8, centre_frac: float = 0.3,
+#: the report's IK targets near the axis and near the rim (the paper's 16)
+N_CENTRE = N_PERIPHERY = 8
+
+
+def ik_targets(ref: ReferenceSet, n_centre: int = N_CENTRE, n_periphery: int = N_PERIPHERY, centre_frac: float = 0.3,
                periphery_frac: float = 0.85):
     """Targets like the paper's 16: ``n_centre`` near the axis and ``n_periphery`` near the rim, one per
     azimuth sector, each a reachable tip of the reference set (the one whose radial distance is nearest

@@ -54,11 +54,11 @@ def _sets(active: pathlib.Path) -> tuple[dict, int]:
 
 def _refine_programs(settler, implicit) -> None:
     """Compile what refinement runs, without running it: the tip Jacobians in :class:`iklib.RefineConfig`'s
-    chunks and, where the settler compiles, its settle of the report's postures from predicted poses (16
+    chunks and, where the settler compiles, its settle of the report's postures from predicted poses (its
     targets x :data:`iklib.REPORT_POSTURES`), a program the rounds do not compile."""
     implicit.precompile(iklib.RefineConfig().chunk)
     if hasattr(settler, "precompile"):
-        settler.precompile(iklib.REPORT_POSTURES * 16, starts=True)
+        settler.precompile(iklib.REPORT_POSTURES * (evaluate.N_CENTRE + evaluate.N_PERIPHERY), starts=True)
 
 
 def _ik_errors(ik: dict, periph: np.ndarray) -> dict:

@@ -91,7 +91,6 @@ def test_reference_set_reaches_beyond_random_samples(small_ref):
 def test_reference_in_chunks_resumes_after_a_kill_and_equals_one_settle(small_ref, settler, tmp_path):
     """reproduce's reference set (reproduction.build_reference) is measured in resumable chunks: a kill after
     two chunks keeps them, the rerun measures only the rest, and the result is evaluate.reference_set's."""
-    from tensegrax import pipeline
 
     class Counting(robot.SimRobot):  # the simulated robot, counting its calls; raises on call ``fail_at``
         def __init__(self, fail_at=None):
@@ -288,7 +287,6 @@ def test_null_space_unit_moves_the_mid_body_most_with_the_tip_kept():
 
 def _saved_params(directory):
     """The params of a model reproduce saved in eval/, under the key stored beside it."""
-    from tensegrax import pipeline
 
     key = str(np.load(directory.parent / (directory.name + ".metrics.npz"))["key"])
     return store.load_model(directory, key, pipeline.get_preset("small").vae)[0]
