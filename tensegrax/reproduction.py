@@ -10,11 +10,11 @@ import time
 import jax
 import numpy as np
 
-from . import evaluate, report, train
+from . import evaluate, figures, report, train
 from . import ik as iklib
 from .background import Background, host_idle
 from .checks import check_int
-from .data import measured, read_jsonl, save_json_atomic, save_text_atomic
+from .data import measured, save_json_atomic, save_text_atomic
 from .pipeline import MODEL0, collect, run_active_learning
 from .presets import Preset
 from .store import digest, load_model, load_reference, model_key, save_model, save_reference
@@ -299,37 +299,6 @@ def _over_seeds(ev: _Eval, sets, name, row, periph, targets, seeds: list, rings,
     return out
 
 
-def _figures(ev: _Eval, res: dict, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml: str) -> dict:
-    """Figs. 4-7, the refined postures at one periphery target and the rounds; results.json's "figures"."""
-    from . import plots
-
-    out = ev.out
-    plots.tip_clouds(sets["random"][1], sets["active"][1], ref.y, out / "fig4_tip_clouds.png")
-    plots.ik_errors(iks["random"], iks["active"], out / "fig5_ik_errors.png")
-    plots.ring_errors(res, out / "fig5b_ik_by_ring.png")
-    plots.kl_curves(models["random"][1]["kl_units"], models["active"][1]["kl_units"], out / "fig7_kl.png",
-                    threshold=evaluate.ACTIVE_KL)
-    sw = sweeps["active"]
-    pick = np.linspace(0, len(sw["values"]) - 1, 5).round().astype(int)
-    eqq = ev.settler.settle(sw["u"][pick], return_qpos=True)
-    renderer = plots.postures(xml, eqq[1], np.asarray(eqq[0].nodes),
-                              [f"z{sw['unit']} = {v:+.1f}" for v in sw["values"][pick]], out / "fig6_null_space.png")
-    # the paper's Fig. 6 claim made exact: several refined postures at one periphery target
-    i = int(np.flatnonzero(periph)[0])
-    sp = iklib.spread_postures(implicit, targets[i], starts["active"]["u"][i], ev.bounds)
-    res["refined_postures"] = {"target": targets[i].tolist(), "n": int(len(sp["u"])), "spread_mm": sp["spread_mm"],
-                               "error_mm": sp["error_mm"].round(4).tolist(), "u": sp["u"].round(5).tolist()}
-    plots.posture_overlay(sp["nodes"], targets[i], sp["error_mm"], out / "fig6b_refined_postures.png", sp["spread_mm"])
-    figs = {"fig4": "fig4_tip_clouds.png", "fig5": "fig5_ik_errors.png", "fig6": "fig6_null_space.png",
-            "fig7": "fig7_kl.png", "fig6_renderer": renderer, "fig6b": "fig6b_refined_postures.png",
-            "fig5b": "fig5b_ik_by_ring.png"}
-    rows = read_jsonl(out / "active" / "rounds.jsonl")
-    if rows:  # none when the preset ran no rounds
-        plots.rounds(rows, out / "fig_rounds.png")
-        figs["rounds"] = "fig_rounds.png"
-    return figs
-
-
 def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim", progress: bool = True,
               time_budget_s: float | None = None, traced: bool | None = None, command: str | None = None,
               model_seeds: int = 1, eval_robot=None, eval_robot_name: str | None = None,
@@ -401,7 +370,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     if ev.ahead is not None:  # in a thread, beside the trainings and the evaluation
         timing["precompile_eval_s"] = round(ev.ahead.seconds, 1)
     say("figures")
-    res["figures"] = _figures(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
+    res["figures"] = figures.draw(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
     say("done")
     res["timing"] = timing
     res["seconds"] = round(time.time() - t0, 1)
