@@ -33,9 +33,13 @@ def main():
                     "refined row starts from the last")
     ap.add_argument("--starts", default="on", help="comma list of on / off, one refined row each: trials settled "
                     "from their predicted poses (RefineConfig.predicted_starts) or from the reference pose")
+    ap.add_argument("--race", default="default", choices=["default", "on", "off"],
+                    help="MJX: MjxOptions.race_starts (a settle from starts raced against the reference pose)")
     ap.add_argument("--out", default="results/bench/bench_ik.json")
     a = ap.parse_args()
-    s = make_settler(a.backend)
+    if a.race != "default" and a.backend != "mjx":
+        raise SystemExit("--race is an MJX option: pass --backend mjx")
+    s = make_settler(a.backend, **({} if a.race == "default" else {"race_starts": a.race == "on"}))
     lo, hi = robot.paper_bounds()
     rng = np.random.default_rng(0)
     mid = s.settle(0.5 * (lo + hi)[None])
@@ -69,7 +73,7 @@ def main():
               f"{r['best_error_mm_max']:>11.3f} {r['targets_within_1mm']:>8.3f} {r['postures_within_1mm']:>8.3f}")
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"bench": "ik", "model": a.model, "backend": a.backend, "rows": rows, "meta": run_meta()}, indent=1))
+    out.write_text(json.dumps({"bench": "ik", "model": a.model, "backend": a.backend, "race": a.race, "rows": rows, "meta": run_meta()}, indent=1))
 
 
 if __name__ == "__main__":
