@@ -168,27 +168,31 @@ class MjxSettler(MjxPhysics):
         return const.r0 + jnp.clip(u, const.ctrl_lo, const.ctrl_hi) @ const.Rc
 
     def _start(self, const: Const, u: jax.Array, q0: jax.Array | None = None):
-        """Solver state of a batch u [B, 40] MPa at the reference pose, or at starts q0 [B, nq]: a sample
-        whose start is not the reference pose (a warm start) begins with MJX's residual there and asks
-        for a Jacobian in its first iteration (it queues for a slot like any stale sample). Pressures are
-        clamped as MuJoCo clamps ctrl, so the residual and the first stiffness see the same uc."""
+        """Solver state of a batch u [B, 40] MPa at the reference pose, or at starts q0 [B, nq]
+        (:meth:`_start_at`). Pressures are clamped as MuJoCo clamps ctrl, so the residual and the first
+        stiffness see the same uc."""
         B = u.shape[0]
-        q = jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape)
         uc = jnp.clip(u, const.ctrl_lo, const.ctrl_hi)
         r = self.start_residual(const, uc)
-        Kf = self._factor(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc))
         stale = jnp.full(B, self.jacobian_mode == "newton")
-        if q0 is not None:
-            warm = jnp.any(q0 != const.qpos_ref, axis=-1)
-            q = jnp.where(warm[:, None], q0, q)
-            r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), r)
-            stale = stale | warm
         # Kf: the kept stiffness factorisation (_factor); fresh: Kf is the stiffness at q (the reference
         # pose's is exact); chk: the stability at q is known (from the start when no check is asked for);
         # stable: its verdict
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=~stale, scale=jnp.ones(B),
-                    it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
-                    chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
+        c = dict(q=jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape), r=r, rmax=jnp.max(jnp.abs(r), axis=-1),
+                 Kf=self._factor(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc)), stale=stale, fresh=~stale,
+                 scale=jnp.ones(B), it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
+                 chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
+        return c if q0 is None else self._start_at(c, const, u, q0)
+
+    def _start_at(self, c, const: Const, u: jax.Array, q0: jax.Array):
+        """Solver state c at the reference pose (:meth:`_start`) moved to starts q0 [B, nq]: a sample whose
+        start is not the reference pose (a warm start) begins with MJX's residual there and asks for a
+        Jacobian in its first iteration (it queues for a slot like any stale sample)."""
+        warm = jnp.any(q0 != const.qpos_ref, axis=-1)
+        q = jnp.where(warm[:, None], q0, c["q"])
+        r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), c["r"])
+        stale = c["stale"] | warm
+        return {**c, "q": q, "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1), "stale": stale, "fresh": ~stale}
 
     def _unchecked(self, c):
         """[B] converged samples of solver state c whose stability is not known yet."""

@@ -31,7 +31,8 @@ def race(solver, const: Const, u: jax.Array, q0: jax.Array, resid):
     warm = jnp.any(q0 != const.qpos_ref, axis=-1)
     twin = jnp.concatenate([jnp.arange(B, 2 * B), jnp.arange(B)])
     runs = jnp.concatenate([jnp.ones(B, bool), warm])
-    c = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), solver._start(const, u, q0), solver._start(const, u))
+    cold = solver._start(const, u)  # the reference pose's stiffness, factorised once for both copies
+    c = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), solver._start_at(cold, const, u, q0), cold)
     c, nj = solver._loop(jnp.concatenate([u, u]), c, resid, idle=lambda c: ~runs | solver._settled(c)[twin])
     first = solver._settled(c)[:B] | ~warm  # the start answers where it settled (also when both did)
     pick = lambda a: jnp.where(first.reshape((-1,) + (1,) * (a.ndim - 1)), a[:B], a[B:])
