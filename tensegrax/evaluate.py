@@ -17,10 +17,22 @@ VOXEL = 0.03  # m; default voxel edge for coverage
 SUPPORT_RADIUS = 0.05  # m; default neighbourhood of an IK target for target_support
 
 
+#: bits of a voxel index per axis in a packed voxel key (indices within +-2^20: tips within ~31 km at 3 cm)
+_KEY_BITS = 21
+
+
 def _keys(y: np.ndarray, voxel: float) -> np.ndarray:
+    """The voxels of edge ``voxel`` [m] holding finite tips of y [N, d <= 3] m: sorted unique int64 keys, the d
+    indices packed ``_KEY_BITS`` bits each (one 1-D ``np.unique``, ~5x faster than unique rows on 40,000 tips)."""
     y = np.asarray(y, float)
+    if y.ndim != 2 or not 1 <= y.shape[1] <= 3:
+        raise ValueError(f"tips must be [N, 1..3] coordinates; got shape {y.shape}")
     y = y[np.all(np.isfinite(y), axis=1)]
-    return np.unique(np.floor(y / voxel).astype(np.int64), axis=0)
+    half = 1 << (_KEY_BITS - 1)
+    k = np.floor(y / voxel).astype(np.int64) + half
+    if k.size and (k.min() < 0 or k.max() >= 2 * half):
+        raise ValueError(f"tips must lie within {half * voxel:.3g} m of the origin for {voxel} m voxels")
+    return np.unique(sum(k[:, i] << (_KEY_BITS * i) for i in range(k.shape[1])))
 
 
 def occupied_voxels(y, voxel: float = VOXEL) -> int:
@@ -57,8 +69,7 @@ def coverage(y, ref_y, voxel: float = VOXEL, ref_mask=None) -> float:
     yk = _keys(y, voxel)
     if len(yk) == 0:
         return 0.0
-    both = np.intersect1d(rk.view([("", np.int64)] * 3), yk.view([("", np.int64)] * 3))
-    return float(len(both) / len(rk))
+    return float(len(np.intersect1d(rk, yk, assume_unique=True)) / len(rk))
 
 
 def target_support(y, targets, radius: float = SUPPORT_RADIUS) -> np.ndarray:

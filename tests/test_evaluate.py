@@ -26,6 +26,18 @@ def test_coverage_of_half_the_reference_set_is_one_half():
         ev.coverage(half, ref[:0])
 
 
+def test_voxel_keys_count_each_voxel_once_on_both_sides_of_every_axis():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(5000, 3)) * 0.5  # tips on both sides of the origin on every axis
+    rows = np.unique(np.floor(y / ev.VOXEL).astype(np.int64), axis=0)  # the voxels, counted as rows
+    assert ev.occupied_voxels(y) == len(rows)
+    # voxels that differ in one index only are told apart, also across an axis' sign
+    pair = np.array([[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, -0.5]]) * ev.VOXEL
+    assert ev.occupied_voxels(pair) == 4 and ev.coverage(pair[:2], pair) == 0.5
+    with pytest.raises(ValueError, match="within"):
+        ev.occupied_voxels([[1e5, 0.0, 0.0]])  # beyond the packed keys' range
+
+
 def test_target_support_counts_tips_within_the_radius():
     rng = np.random.default_rng(1)
     targets = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 0.9], [0.0, -0.5, 0.9]])
