@@ -196,9 +196,10 @@ def round_trainer(cfg: vae.VAEConfig, tc: train.TrainConfig, epochs: int):
     return jax.jit(train.make_train_fn(cfg, tc, epochs=epochs))
 
 
-def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int) -> Background:
+def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int,
+                     start: bool = True) -> Background:
     """The host rounds' programs that do not depend on model 0, compiled in a background thread (joined with
-    ``.join()``) while D_0 is collected and model 0 trains: the robot's settle of S points
+    ``.join()``; with ``start=False`` started by its ``.start()``) while D_0 is collected and model 0 trains: the robot's settle of S points
     (``robot.precompile(S)``, where the robot has one; MJX compiles it in ~25 s on a GPU, C MuJoCo compiles
     nothing) and the round's training on a dataset of ``capacity`` rows (:func:`round_trainer`). Compiling runs
     on the host while the accelerator works. The proposal depends on model 0's calibration (eq. 9's weights are
@@ -212,7 +213,7 @@ def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALCon
         round_trainer(cfg, tc, al.epochs_per_round).lower(
             params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()
 
-    return Background("precompile-round", compile_round)
+    return Background("precompile-round", compile_round, start=start)
 
 
 class HostRound:

@@ -17,13 +17,21 @@ def host_idle() -> bool:
 
 
 class Background:
-    """``f(*args)`` run in a daemon thread, started at once. :meth:`join` waits for it and raises what it
-    raised, in the caller's thread; ``seconds`` is how long it ran (None until it has ended)."""
+    """``f(*args)`` run in a daemon thread, started at once or, with ``start=False``, by :meth:`start`. :meth:`join`
+    waits for it (starting it first if nothing has) and raises what it raised, in the caller's thread; ``seconds``
+    is how long it ran (None until it has ended)."""
 
-    def __init__(self, name: str, f, *args):
-        self.seconds, self._error = None, None
+    def __init__(self, name: str, f, *args, start: bool = True):
+        self.seconds, self._error, self._started = None, None, False
         self._thread = threading.Thread(target=self._run, args=(f, args), name=f"tensegrax-{name}", daemon=True)
-        self._thread.start()
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start the thread; a second call does nothing."""
+        if not self._started:
+            self._started = True
+            self._thread.start()
 
     def _run(self, f, args):
         t0 = time.perf_counter()
@@ -34,6 +42,7 @@ class Background:
         self.seconds = time.perf_counter() - t0
 
     def join(self) -> None:
+        self.start()
         self._thread.join()
         if self._error is not None:
             raise self._error

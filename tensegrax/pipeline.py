@@ -48,8 +48,11 @@ __all__ = ["PRESETS", "Preset", "get_preset", "collect", "config_diff", "round_l
 
 
 # ------------------------------------------------------------------------------ initial data
-def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0") -> dict:
+def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0",
+            first=None) -> dict:
     """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
+    ``first()``, where given, is called once: after the first chunk this call measures, or at once if it
+    measures none.
 
     Every chunk goes to ``<path>.partial.npz`` as it arrives (:func:`data.measure_resumable`); a rerun with
     the same u picks up where it stopped; the finished set goes to ``path`` atomically.
@@ -59,14 +62,22 @@ def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, 
         d = dict(np.load(path))
         if not np.array_equal(d["u"], u):
             raise ValueError(f"{path} holds other inputs than this run's; use a fresh output folder")
+        if first is not None:
+            first()
         return d
+    called = [first is None]
 
     def measure(uc):
         m = robot.measure(uc)
+        if not called[0]:
+            called[0] = True
+            first()
         return {"y": np.asarray(m.y, float), "settled": np.asarray(m.settled, bool)}
 
     partial = path.with_suffix(".partial.npz")
     d = {"u": u, **measure_resumable(measure, u, partial, chunk, progress=progress, desc=desc)}
+    if not called[0]:  # a resume with every chunk measured already
+        first()
     save_npz_atomic(path, **d)
     partial.unlink()
     return d
@@ -86,14 +97,20 @@ def _from_tree(t: dict) -> active.ALState:
                           t=t["t"], adopted=t["adopted"])
 
 
-def round_log(state: active.ALState, metrics: dict, timing: dict, y0: np.ndarray) -> dict:
-    """One line of ``rounds.jsonl``: metrics (scalars), coverage of D_t vs D_0, timing."""
+def tip_stats(y: np.ndarray) -> dict:
+    """Coverage statistics of tips y [N, 3] m: occupied voxels and the 90th percentile of the radius."""
+    return {"voxels": evaluate.occupied_voxels(y), "radius_p90": float(np.percentile(evaluate.radial(y), 90))}
+
+
+def round_log(state: active.ALState, metrics: dict, timing: dict, initial: dict) -> dict:
+    """One line of ``rounds.jsonl``: metrics (scalars), coverage of D_t vs D_0 (``initial``: :func:`tip_stats`
+    of D_0's tips, computed once a run), timing."""
     y = np.asarray(state.data.y)[np.asarray(state.data.mask)]
     m = {k: (np.asarray(v).round(5).tolist()) for k, v in jax.device_get(metrics).items()}
-    r, r0 = evaluate.radial(y), evaluate.radial(y0)
+    now = tip_stats(y)
     return {"round": int(state.t), "adopted": int(state.adopted), **m,
-            "voxels": evaluate.occupied_voxels(y), "voxels_initial": evaluate.occupied_voxels(y0),
-            "radius_p90": float(np.percentile(r, 90)), "radius_p90_initial": float(np.percentile(r0, 90)),
+            "voxels": now["voxels"], "voxels_initial": initial["voxels"],
+            "radius_p90": now["radius_p90"], "radius_p90_initial": initial["radius_p90"],
             **{k: round(v, 4) for k, v in timing.items()}}
 
 
@@ -277,12 +294,13 @@ class _Saver:
 
 
 def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, log_path, time_budget_s,
-            checkpoint_s: float, progress: bool, phases: _Phases):
+            checkpoint_s: float, progress: bool, phases: _Phases, beside_rounds=None):
     """Rounds until a limit (:func:`run_active_learning`): each logged as it ends, checkpointed every
-    ``checkpoint_s`` and at the end. Returns (state, the stop reason, this call's round times [s])."""
+    ``checkpoint_s`` and at the end; ``beside_rounds()`` called after the first. Returns (state, the stop
+    reason, this call's round times [s])."""
     from tqdm import tqdm
 
-    t_rounds, took = time.perf_counter(), []
+    t_rounds, took, initial = time.perf_counter(), [], tip_stats(y0)
 
     def stop_reason(s):
         if int(s.t) >= P.max_rounds:
@@ -305,7 +323,9 @@ def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, 
                 rep = jax.device_get(m.pop("replaced"))
                 if len(took) == 1:  # this call's first round compiles its programs
                     phases.mark("first_round_s", time.time() - took[0])
-                row = round_log(new, m, timing, y0)
+                    if beside_rounds is not None:
+                        beside_rounds()
+                row = round_log(new, m, timing, initial)
                 lf.write(json.dumps(row) + "\n")  # log first: a kill before the checkpoint redoes this round
                 lf.flush()
                 replaced.add(int(new.t), rep)
@@ -322,7 +342,7 @@ def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, 
 def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim",
                         traced: bool | None = None, progress: bool = True,
                         time_budget_s: float | None = None, checkpoint_s: float = CHECKPOINT_S,
-                        precompile: bool | None = None) -> dict:
+                        precompile: bool | None = None, beside_rounds=None) -> dict:
     """Run (or resume) active learning into ``out``; returns a summary dict.
 
     time_budget_s: wall-clock budget of this call's rounds [s]; no round is started that would end
@@ -336,6 +356,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     precompile: a fresh run with host rounds compiles round 1's programs that do not depend on model 0 while
     D_0 is collected and model 0 trains (:func:`~tensegrax.active.precompile_round`); False leaves them to
     round 1, as a resumed run does; None (default): on an accelerator only (:func:`background.host_idle`).
+    beside_rounds: called once, after this call's first round, where work may start beside the later rounds
+    (the reproduction's compiles of what follows them); not called when the call runs no round.
     ``rounds`` counts all rounds so far, ``rounds_run`` this call's; ``mode`` ("traced" or "host") is how
     this call's rounds ran, None if it ran none (a resume after the last round).
 
@@ -357,11 +379,13 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     lo, hi = (np.asarray(b, float) for b in robot.bounds)
     u0 = np.random.default_rng(seed).uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
     phases = _Phases(out)
-    # round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's)
+    # Round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's),
+    # starting once D_0's first chunk is in: its settle program is traced in this thread meanwhile, and two
+    # threads tracing at once share one interpreter lock (on an H200, 13.5 and 17.2 s side by side).
     ahead = (host_idle() if precompile is None else precompile) and _host_rounds(robot, traced)
     fresh = step is None and P.max_rounds > 0 and time_budget_s != 0
-    pre = active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial) if ahead and fresh else None
-    d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress)
+    pre = active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial, start=False) if ahead and fresh else None
+    d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress, first=None if pre is None else pre.start)
     phases.mark("collect_s", phases.t_start)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     if ok0.sum() < 2:
@@ -378,7 +402,7 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     run_round, mode, state = _round_runner(robot, P, ac, state, traced)
     replaced = _Replaced(out / "replaced.npz", step, P.vae.n_u, P.vae.n_y)
     state, stopped, took = _rounds(P, state, run_round, replaced, y0, _Saver(ck, meta, replaced, state), log_path,
-                                   time_budget_s, checkpoint_s, progress, phases)
+                                   time_budget_s, checkpoint_s, progress, phases, beside_rounds)
     u, y, mask = (np.asarray(a) for a in (state.data.u, state.data.y, state.data.mask))
     save_npz_atomic(out / "final.npz", u=u[mask], y=y[mask])
     return {"out": str(out), "rounds": int(state.t), "adopted": int(state.adopted),

@@ -108,10 +108,15 @@ class PrecompilingToy(ToyRobot):
 
     def __init__(self, fail=False, **kw):
         super().__init__(**kw)
-        self.asked, self.fail = [], fail
+        self.asked, self.fail, self.measured, self.measured_then = [], fail, 0, []
+
+    def measure(self, u):
+        self.measured += 1
+        return super().measure(u)
 
     def precompile(self, n):
         self.asked.append(n)
+        self.measured_then.append(self.measured)
         if self.fail:
             raise RuntimeError("no memory for the settle's program")
 
@@ -143,12 +148,17 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
     s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, time_budget_s=1e-3,  # one round
                                      precompile=True)  # (by default on an accelerator only)
     assert s["rounds"] == 1 and robot.asked == [AL.new_per_round] and s["precompile_s"] > 0
+    assert robot.measured_then[0] >= 1  # not before D_0's first chunk (2 chunks of 100), whose settle traces first
     marks = [json.loads(x)["phase"] for x in (tmp_path / "a" / "phases.jsonl").read_text().splitlines()]
     assert marks == ["collect_s", "initial_train_s", "calibrate_s", "precompile_s", "precompile_wait_s",
                      "first_round_s"]
     robot.asked.clear()  # a resume has no model 0 to train beside the compile: round 1 of the call compiles
-    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, precompile=True)
-    assert s["rounds"] == 2 and robot.asked == [] and "precompile_s" not in s
+    beside = []  # called after the call's first round, as its state stood then
+    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, precompile=True,
+                                     beside_rounds=lambda: beside.append(len(robot.asked)))
+    assert s["rounds"] == 2 and robot.asked == [] and "precompile_s" not in s and beside == [0]
+    s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, beside_rounds=lambda: beside.append(1))
+    assert s["rounds_run"] == 0 and beside == [0]  # no round ran: not called
     off = PrecompilingToy()  # precompile=False: round 1 compiles them, as a resumed run's does
     s = pipeline.run_active_learning(tmp_path / "c", p, off, progress=False, precompile=False, time_budget_s=1e-3)
     assert s["rounds"] == 1 and off.asked == [] and "precompile_s" not in s
@@ -158,6 +168,17 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
     with pytest.raises(RuntimeError, match="no memory"):
         pipeline.run_active_learning(tmp_path / "b", p, bad, progress=False, precompile=True)
     assert (tmp_path / "b" / "model0").exists() and checkpoint.latest_step(tmp_path / "b" / "ckpt") == 0
+
+
+def test_collect_calls_first_once_after_its_first_chunk_or_at_once_when_it_has_its_data(tmp_path):
+    robot, seen = PrecompilingToy(), []
+    u = np.random.default_rng(0).uniform(*toy.BOUNDS, size=(30, len(toy.BOUNDS[0])))
+    d = pipeline.collect(robot, u, tmp_path / "d0.npz", chunk=10, progress=False,
+                         first=lambda: seen.append(robot.measured))
+    assert seen == [1] and robot.measured == 3 and len(d["y"]) == 30
+    again = pipeline.collect(robot, u, tmp_path / "d0.npz", chunk=10, progress=False,
+                             first=lambda: seen.append(robot.measured))
+    assert seen == [1, 3] and robot.measured == 3 and np.array_equal(again["y"], d["y"])  # read back, measured nothing
 
 
 @pytest.fixture(scope="module")
