@@ -82,6 +82,10 @@ class MjxPhysics:
         self.site_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"n{i:02d}") for i in range(geo.N_NODES)])
         self.cyl_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, f"cyl{i:02d}") for i in range(geo.N_CYL)])
         self._d0 = mjx.make_data(self.mx)
+        # The per-sample functions each settle program vmaps, jitted: traced once a process for their one-sample
+        # shapes, not again for every chunk shape, batch size and program that vmaps them.
+        self.residual = jax.jit(self.residual)
+        self.jacobian = jax.jit(self.jacobian, static_argnames="stiffness")
 
     @functools.cached_property
     def assembled(self) -> AssembledStiffness:
