@@ -88,6 +88,44 @@ class _Eval:
     cached: dict
     progress: bool = True
     ahead: Background | None = None
+    trainings: "_Ahead | None" = None
+
+
+class _Ahead:
+    """What follows active learning, compiled in threads beside its later rounds (started after this call's first
+    round, or after active learning where no round ran): refinement's programs (:func:`_refine_programs`; joined
+    where refinement begins) and, on an accelerator, the one vmapped training of the active and all-measured
+    models from scratch (:func:`train.precompile_sets`), at a capacity known before the rounds end
+    (:func:`trainings_capacity`)."""
+
+    def __init__(self, preset: Preset, model_seeds: int, settler, implicit):
+        # random seeds 1.. (seed 0 is model 0), active and all-measured seeds 0..
+        self.capacity, self.models = trainings_capacity(preset), 3 * model_seeds - 1
+        self.train = (Background("precompile-train", train.precompile_sets, preset.vae, preset.train, self.models,
+                                 self.capacity, preset.initial_epochs, start=False) if _one_run() else None)
+        self.eval = Background("precompile-eval", _refine_programs, settler, implicit, start=False)
+
+    def start(self) -> None:
+        for b in (self.train, self.eval):
+            if b is not None:
+                b.start()
+
+    def capacity_for(self, n_models: int, rows: int) -> int | None:
+        """The capacity the one training of ``n_models`` sets of at most ``rows`` rows pads to: the compiled one
+        where it fits and pads at most 1 % (an epoch's extra steps), else None (the largest set's, compiled
+        then). Waits for that compile first, so one program is never compiled twice."""
+        if self.train is None or n_models != self.models or not self.capacity - self.capacity // 100 <= rows <= self.capacity:
+            return None
+        self.train.join()
+        return self.capacity
+
+
+def trainings_capacity(preset: Preset) -> int:
+    """The most rows the all-measured set of a run of ``preset`` can hold: D_0 and every point the rounds adopt
+    (they stop at ``adopt_total``, so the last round ends below ``adopt_total + new_per_round``, or at
+    ``max_rounds``)."""
+    S = preset.al.new_per_round
+    return preset.n_initial + min(preset.adopt_total + S - 1, preset.max_rounds * S)
 
 
 #: models whose tips are normalised by another set's tips than their own: the all-measured model's by D_0's
@@ -154,7 +192,8 @@ def _train_group(ev: _Eval, sets: dict, group: list) -> list:
             return train.fit_seeds(cfg, tc, ev.bounds, u, y, keys, E, on_chunk=tick,
                                    y_norm=None if other is None else sets[other][1])
         data = [(*sets[name], sets[Y_NORM[name]][1] if name in Y_NORM else None) for name, _, _ in group]
-        return train.fit_sets(cfg, tc, ev.bounds, data, keys, E, on_chunk=tick)
+        cap = None if ev.trainings is None else ev.trainings.capacity_for(len(data), max(len(d[0]) for d in data))
+        return train.fit_sets(cfg, tc, ev.bounds, data, keys, E, on_chunk=tick, capacity=cap)
 
 
 def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) -> evaluate.ReferenceSet:
@@ -257,7 +296,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         row["projected"] = {"steps": ev.preset.ik_projection, **nums_p, "error_xyz_mm": ik["error_xyz_mm"].tolist(),
                             "error_mm": ik["error_mm"].tolist(),
                             "ik_interference_fraction": float(np.mean(ik["interference_fraction"])), "sweep": sweep_p}
-    if ev.ahead is not None:  # refinement's programs, compiled while the models trained and the evaluation began
+    if ev.ahead is not None:  # refinement's programs, compiled beside the rounds and the trainings
         ev.ahead.join()
     row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
     lap("refined_ik")
@@ -330,17 +369,20 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         if progress:
             print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
 
+    run_robot, settler = robot_name, (eval_robot or robot).settler
+    implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
+    ahead = _Ahead(preset, model_seeds, settler, implicit) if (host_idle() if precompile is None else precompile) else None
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
-                                 time_budget_s=time_budget_s, traced=traced, precompile=precompile)
+                                 time_budget_s=time_budget_s, traced=traced, precompile=precompile,
+                                 beside_rounds=None if ahead is None else ahead.start)
+    if ahead is not None:
+        ahead.start()  # (a call that ran no round)
     sets, missing = _sets(out / "active")
-    robot, robot_name, run_robot = (eval_robot or robot), (eval_robot_name or robot_name), robot_name
-    settler = robot.settler
+    robot, robot_name = (eval_robot or robot), (eval_robot_name or robot_name)
     warm = robot if getattr(robot, "warm", None) is not None else settler
     ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, settle_with=warm, say=say, cached={}, progress=progress,
-               bounds=tuple(np.asarray(b, float) for b in robot.bounds))
-    implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
-    if host_idle() if precompile is None else precompile:  # joined where refinement begins
-        ev.ahead = Background("precompile-eval", _refine_programs, settler, implicit)
+               bounds=tuple(np.asarray(b, float) for b in robot.bounds),
+               ahead=None if ahead is None else ahead.eval, trainings=ahead)
     seeds = _models(ev, sets, model_seeds)  # same seeds and epochs: only the data differ
     models = {name: s[0] for name, s in seeds.items()}
 
@@ -367,8 +409,10 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
             row["over_seeds"] = _over_seeds(ev, sets, name, row, periph, targets, seeds[name], rings, mid_nodes)
         res["models"][name] = row
-    if ev.ahead is not None:  # in a thread, beside the trainings and the evaluation
-        timing["precompile_eval_s"] = round(ev.ahead.seconds, 1)
+    if ahead is not None:  # in threads, beside the rounds, the trainings and the evaluation
+        for name, b in (("precompile_eval_s", ahead.eval), ("precompile_train_s", ahead.train)):
+            if b is not None and b.seconds is not None:
+                timing[name] = round(b.seconds, 1)
     say("figures")
     res["figures"] = figures.draw(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
     say("done")

@@ -11,6 +11,7 @@ fixed-size buffer).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -221,8 +222,32 @@ def make_train_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int | None = None
 _AXES = {None: None, "seeds": (0, 0, None, 0), "sets": (0, 0, 0, 0)}
 
 
+@functools.lru_cache(maxsize=None)
+def _chunk_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int, stack: str | None):
+    """The jitted training of ``epochs`` epochs that :func:`_fit_chunks` calls, one a (config, epochs, stack)."""
+    fn = make_train_fn(cfg, tc, epochs=epochs)
+    axes = _AXES[stack]
+    return jax.jit(jax.vmap(fn, in_axes=axes) if axes else fn)
+
+
+def precompile_sets(cfg: vae.VAEConfig, tc: TrainConfig, n_models: int, capacity: int, epochs: int,
+                    chunk: int = 50) -> None:
+    """Compile, without training, the programs :func:`fit_sets` runs for ``n_models`` sets padded to ``capacity``
+    rows (its ``capacity``) over ``epochs`` epochs in chunks of ``chunk``: shapes only, so it can run in a thread
+    before the data exist (the reproduction's models, beside the rounds)."""
+    check_int("n_models", n_models, least=2)
+    check_int("capacity", capacity)
+    params = vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
+                      np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))  # only shapes matter
+    one = (params, init_opt_state(tc, params),
+           make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y))), jax.random.PRNGKey(0))
+    stacked = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((n_models,) + a.shape, a.dtype), one)
+    for e in sorted({min(chunk, epochs - d) for d in range(0, epochs, chunk)}):
+        _chunk_fn(cfg, tc, e, "sets").lower(*stacked).compile()
+
+
 def _fit_chunks(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, key, epochs: int,
-                chunk: int, on_chunk, stack: str | None, _cache: dict = {}):  # noqa: B006 - compiled-function cache
+                chunk: int, on_chunk, stack: str | None):
     """:func:`fit`'s loop, for one model (``stack`` None) or a stack of models with a key each, vmapped over their
     leading axis as :data:`_AXES` says (metrics [K, epochs, ...]). Compiled per (config, chunk, stack)."""
     axes = _AXES[stack]
@@ -230,12 +255,8 @@ def _fit_chunks(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Da
     done, parts = 0, []
     while done < epochs:
         e = min(chunk, epochs - done)
-        ck = (cfg, tc, e, stack)
-        if ck not in _cache:
-            fn = make_train_fn(cfg, tc, epochs=e)
-            _cache[ck] = jax.jit(jax.vmap(fn, in_axes=axes) if axes else fn)
         key, k = jnp.swapaxes(split(key), 0, 1) if axes else split(key)
-        params, opt_state, m = _cache[ck](params, opt_state, data, k)
+        params, opt_state, m = _chunk_fn(cfg, tc, e, stack)(params, opt_state, data, k)
         parts.append(jax.tree_util.tree_map(np.asarray, m))
         done += e
         if on_chunk is not None:
@@ -314,17 +335,22 @@ def fit_seeds(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, keys, epochs: i
 
 
 def fit_sets(cfg: vae.VAEConfig, tc: TrainConfig, bounds, sets: list, keys, epochs: int, chunk: int = 50,
-             on_chunk=None) -> list:
+             on_chunk=None, capacity: int | None = None) -> list:
     """K fresh models, model k trained on ``sets[k]`` = (u, y, y_norm or None) with ``keys[k]``, together in one
     vmapped run: each dataset padded to the largest's rows. Model k is the one :func:`fit_seeds` gives for its
     set and key alone, up to the float rounding of batched products: an epoch shuffles the padding behind the
     valid rows, its minibatches of padding only leave the model alone, and a row's random draws do not depend
     on the capacity (jax's partitionable threefry, on by default; a test holds both). Each model still takes
     the steps of the largest set, so on a GPU, where K models cost little more than one, this pays; on a CPU
-    training them one by one does. Returns [(params, per-epoch metrics)] in the sets' order."""
+    training them one by one does. ``capacity``: the rows each set is padded to (default the largest set's; an
+    epoch takes ceil(capacity / batch) steps), e.g. one :func:`precompile_sets` compiled for.
+    Returns [(params, per-epoch metrics)] in the sets' order."""
     if len(sets) != len(keys):
         raise ValueError(f"fit_sets: {len(sets)} sets but {len(keys)} keys")
     cap = max(len(s[0]) for s in sets)
+    if capacity is not None:
+        check_int("capacity", capacity, least=cap)
+        cap = int(capacity)
     ds = [make_dataset(u, y, capacity=cap, n_u=cfg.n_u, n_y=cfg.n_y) for u, y, _ in sets]
     return _fit_fresh(cfg, tc, bounds, ds, [y if yn is None else yn for _, y, yn in sets], keys, epochs, chunk,
                       on_chunk)

@@ -304,6 +304,26 @@ def _saved_params(directory):
     return store.load_model(directory, key, pipeline.get_preset("small").vae)[0]
 
 
+def test_the_trainings_compile_beside_the_rounds_at_a_capacity_known_before_they_end(monkeypatch, compiles):
+    """On an accelerator the reproduction compiles its one vmapped training of the models from scratch while the
+    rounds run (reproduction._Ahead), padded to the most rows the all-measured set can hold. The training takes
+    that capacity only for the models it was compiled for and where it pads at most 1 %, and waits for the
+    compile first (tests/test_vae.py: a training at a precompiled capacity compiles nothing)."""
+    from tensegrax import presets
+
+    monkeypatch.setattr(reproduction, "_one_run", lambda: True)
+    P = dataclasses.replace(presets.PRESETS["small"], n_initial=300, max_rounds=3, initial_epochs=2)
+    cap = reproduction.trainings_capacity(P)
+    assert cap == 300 + 3 * P.al.new_per_round  # the rounds, not the adoption target, bound it here
+    assert reproduction.trainings_capacity(dataclasses.replace(P, adopt_total=50)) == 300 + 50 + 47  # the target
+    ahead = reproduction._Ahead(P, 2, settler=None, implicit=None)  # refinement's compile is not started here
+    assert ahead.models == 5  # random seed 1, active and all-measured seeds 0 and 1
+    assert ahead.capacity_for(4, cap) is None and ahead.capacity_for(5, cap - cap // 100 - 1) is None
+    assert ahead.capacity_for(5, cap + 1) is None and ahead.train.seconds is None  # nothing has waited for it
+    compiles.clear()
+    assert ahead.capacity_for(5, cap - 2) == cap and ahead.train.seconds > 0 and "jit(train)" in compiles
+
+
 @pytest.mark.slow
 def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
     """The README's main job, smaller (300 points, 3 rounds), with two training seeds per model: coverage

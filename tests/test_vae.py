@@ -384,3 +384,28 @@ def test_vmapped_sets_train_the_models_of_their_data():
     np.testing.assert_allclose(together[1][0]["norm"]["y_mean"], ya.mean(0), rtol=1e-5)  # y normalised by set a's tips
     with pytest.raises(ValueError, match="2 sets but 1 keys"):
         train.fit_sets(CFG, tc, toy.BOUNDS, [(ua, ya, None), (ub, yb, None)], keys[:1], 1)
+
+
+def test_sets_padded_to_a_precompiled_capacity_train_the_same_models_and_compile_nothing(compiles):
+    """train.precompile_sets compiles, from shapes alone, what fit_sets runs at its ``capacity``: the training then
+    compiles no program of its own. Padding to the capacity (3 padding-only minibatches an epoch here) leaves the
+    models as the largest set's capacity gives them (a row's draws do not depend on the capacity); a capacity
+    below the largest set is refused in one line."""
+    tc = train.TrainConfig(epochs=3, batch_size=32)
+    (ua, ya), (ub, yb) = toy.sample(np.random.default_rng(5), 70), toy.sample(np.random.default_rng(6), 150)
+    keys = [jax.random.PRNGKey(7), jax.random.fold_in(jax.random.PRNGKey(7), 1)]
+    sets = [(ua, ya, None), (ub, yb, ya)]
+    tight = train.fit_sets(CFG, tc, toy.BOUNDS, sets, keys, tc.epochs, chunk=2)
+    train.precompile_sets(CFG, tc, 2, 250, tc.epochs, chunk=2)
+    compiles.clear()
+    padded = train.fit_sets(CFG, tc, toy.BOUNDS, sets, keys, tc.epochs, chunk=2, capacity=250)
+    assert "jit(train)" not in compiles
+    for (p, m), (p1, m1) in zip(padded, tight):
+        np.testing.assert_allclose(m["loss"], m1["loss"], rtol=1e-4)
+        for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(p1)):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    compiles.clear()
+    train.fit_sets(CFG, tc, toy.BOUNDS, sets, keys, 1, chunk=2, capacity=260)  # another capacity: its own compile
+    assert compiles.count("jit(train)") == 1
+    with pytest.raises(ValueError, match="capacity must be an integer >= 150"):
+        train.fit_sets(CFG, tc, toy.BOUNDS, sets, keys, 1, capacity=149)
