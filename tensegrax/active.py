@@ -196,24 +196,52 @@ def round_trainer(cfg: vae.VAEConfig, tc: train.TrainConfig, epochs: int):
     return jax.jit(train.make_train_fn(cfg, tc, epochs=epochs))
 
 
+def _compile_round_training(cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int) -> None:
+    params = checkpoint.params_template(cfg)  # only shapes matter
+    data = train.make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y)))
+    round_trainer(cfg, tc, al.epochs_per_round).lower(
+        params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()
+
+
+class RoundPrograms:
+    """The host rounds' programs that do not depend on model 0, each compiled in a background thread of its own:
+    ``settle``, the robot's settle of S points (``robot.precompile(S)``; None for a robot without one: C MuJoCo
+    compiles nothing, MJX takes ~25 s on a GPU), and ``training``, the round's training on a dataset of
+    ``capacity`` rows (:func:`round_trainer`). The pipeline starts them apart (``.settle.start()`` once D_0's
+    first chunk is in, ``.training.start()`` once model 0's first chunk is), so that neither traces while the
+    main thread traces: two threads tracing at once share one interpreter lock. :meth:`join` waits for both
+    (starting what has not started); ``seconds``: how long they ran, together. The proposal depends on model 0's
+    calibration (eq. 9's weights are constants of its program) and compiles in round 1."""
+
+    def __init__(self, robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int):
+        self.settle = (Background("precompile-settle", robot.precompile, al.new_per_round, start=False)
+                       if hasattr(robot, "precompile") else None)
+        self.training = Background("precompile-training", _compile_round_training, cfg, tc, al, capacity, start=False)
+
+    def _parts(self) -> list:
+        return [b for b in (self.settle, self.training) if b is not None]
+
+    def start(self) -> None:
+        for b in self._parts():
+            b.start()
+
+    def join(self) -> None:
+        for b in self._parts():
+            b.join()
+
+    @property
+    def seconds(self) -> float | None:
+        s = [b.seconds for b in self._parts()]
+        return None if None in s else sum(s)
+
+
 def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int,
-                     start: bool = True) -> Background:
-    """The host rounds' programs that do not depend on model 0, compiled in a background thread (joined with
-    ``.join()``; with ``start=False`` started by its ``.start()``) while D_0 is collected and model 0 trains: the robot's settle of S points
-    (``robot.precompile(S)``, where the robot has one; MJX compiles it in ~25 s on a GPU, C MuJoCo compiles
-    nothing) and the round's training on a dataset of ``capacity`` rows (:func:`round_trainer`). Compiling runs
-    on the host while the accelerator works. The proposal depends on model 0's calibration (eq. 9's weights are
-    constants of its program) and compiles in round 1."""
-
-    def compile_round():
-        if hasattr(robot, "precompile"):
-            robot.precompile(al.new_per_round)
-        params = checkpoint.params_template(cfg)  # only shapes matter
-        data = train.make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y)))
-        round_trainer(cfg, tc, al.epochs_per_round).lower(
-            params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()
-
-    return Background("precompile-round", compile_round, start=start)
+                     start: bool = True) -> RoundPrograms:
+    """:class:`RoundPrograms` of a round, both started at once (``start``) or left to the caller."""
+    pre = RoundPrograms(robot, cfg, tc, al, capacity)
+    if start:
+        pre.start()
+    return pre
 
 
 class HostRound:

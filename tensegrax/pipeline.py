@@ -209,8 +209,9 @@ MODEL0 = "model0"
 
 
 def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, step, log_path, phases: _Phases,
-                progress: bool) -> active.ALState:
-    """The state after round 0 (model 0 trained on D_0 and checkpointed), or after round ``step`` read back."""
+                progress: bool, first_chunk=None) -> active.ALState:
+    """The state after round 0 (model 0 trained on D_0 and checkpointed), or after round ``step`` read back;
+    ``first_chunk()`` called once model 0's first chunk of epochs has trained."""
     from tqdm import tqdm
 
     cfg, tc = P.vae, P.train
@@ -228,6 +229,8 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
     t_phase = time.time()
     with tqdm(total=P.initial_epochs, unit="epoch", desc="train model 0", disable=not progress) as bar:
         def tick(done, m):
+            if bar.n == 0 and first_chunk is not None:
+                first_chunk()
             bar.update(done - bar.n)
             bar.set_postfix(loss=f"{float(m['loss'][-1]):.3f}")
 
@@ -379,20 +382,23 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     lo, hi = (np.asarray(b, float) for b in robot.bounds)
     u0 = np.random.default_rng(seed).uniform(lo, hi, size=(P.n_initial, lo.shape[0]))
     phases = _Phases(out)
-    # Round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's),
-    # starting once D_0's first chunk is in: its settle program is traced in this thread meanwhile, and two
-    # threads tracing at once share one interpreter lock (on an H200, 13.5 and 17.2 s side by side).
+    # Round 1's model-independent programs compile while D_0 is collected and model 0 trains (a fresh run's):
+    # the settle once D_0's first chunk is in, the training once model 0's is, so that neither traces while
+    # this thread traces (two threads tracing share one interpreter lock: on an H200, D_0's settle and the
+    # round's traced side by side in 13.5 and 17.2 s; on an H100 D_0's took 8.4 s alone).
     ahead = (host_idle() if precompile is None else precompile) and _host_rounds(robot, traced)
     fresh = step is None and P.max_rounds > 0 and time_budget_s != 0
     pre = active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial, start=False) if ahead and fresh else None
-    d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress, first=None if pre is None else pre.start)
+    d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress,
+                 first=None if pre is None or pre.settle is None else pre.settle.start)
     phases.mark("collect_s", phases.t_start)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     if ok0.sum() < 2:
         raise RuntimeError(f"only {int(ok0.sum())} of {len(ok0)} initial points settled; cannot train")
     y0 = d0["y"][ok0]
     log_path = out / "rounds.jsonl"
-    state = _model_zero(P, d0, ok0, (lo, hi), seed, ck, meta, step, log_path, phases, progress)
+    state = _model_zero(P, d0, ok0, (lo, hi), seed, ck, meta, step, log_path, phases, progress,
+                        first_chunk=None if pre is None else pre.training.start)
     ac = _calibrated(out, P, state, phases)
     if pre is not None:
         t_wait = time.time()
