@@ -303,7 +303,8 @@ def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, 
     reason, this call's round times [s])."""
     from tqdm import tqdm
 
-    t_rounds, took, initial = time.perf_counter(), [], tip_stats(y0)
+    initial = tip_stats(y0)  # before the rounds' clock starts: the time budget is the rounds'
+    t_rounds, took = time.perf_counter(), []
 
     def stop_reason(s):
         if int(s.t) >= P.max_rounds:
