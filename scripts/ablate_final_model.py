@@ -5,7 +5,7 @@ Variants (``--variants``, comma list): the data (``DT``: Algorithm 1's online se
 adopted point; ``D0``: the random data), then options joined by ``+``: ``wide`` (hidden widths doubled),
 ``long`` (twice the epochs), ``ynormD0`` (y normalised by D_0's tips, not the training set's), ``cap``
 (widths x4), ``g<gamma>`` (the KL weight of eq. 7, e.g. ``g0.9``; the preset's is 1). ``all+ynormD0`` is the
-all-measured model ``tensegrax reproduce`` trains (``reproduction.Y_NORM``). Each variant trains
+all-measured model ``tensegrax reproduce`` trains (``scratch.Y_NORM``). Each variant trains
 ``--seeds`` models in one vmapped run with reproduce's keys and is evaluated like the report: error of the
 mean reached tip at the report's 16 targets (centre, periphery z) and by ring, z* from the encoder-mean
 normal, ``--samples`` a target, settled by ``--backend``, for the paper's decoding and projected onto the

@@ -1,4 +1,5 @@
-"""Datasets of measured equilibria: an open ``.npz`` format, written atomically.
+"""Datasets of measured equilibria: an open ``.npz`` format, written atomically, and collected through a robot
+in resumable chunks (:func:`collect`: D_0, the reference set, ``tensegrax collect``).
 
 File layout (numpy ``.npz``, readable with ``numpy.load`` from any language with an npz reader):
 
@@ -231,3 +232,38 @@ def measure_resumable(fn, u: np.ndarray, partial, chunk: int = 64, meta: dict | 
             save_npz_atomic(partial, u=u[:done], meta=np.array(tag), **{k: np.concatenate(v) for k, v in parts.items()})
             bar.update(sl.stop - sl.start)
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0",
+            first=None) -> dict:
+    """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
+    ``first()``, where given, is called once: after the first chunk this call measures, or at once if it
+    measures none.
+
+    Every chunk goes to ``<path>.partial.npz`` as it arrives (:func:`data.measure_resumable`); a rerun with
+    the same u picks up where it stopped; the finished set goes to ``path`` atomically.
+    """
+    path = pathlib.Path(path)
+    if path.exists():
+        d = dict(np.load(path))
+        if not np.array_equal(d["u"], u):
+            raise ValueError(f"{path} holds other inputs than this run's; use a fresh output folder")
+        if first is not None:
+            first()
+        return d
+    called = [first is None]
+
+    def measure(uc):
+        m = robot.measure(uc)
+        if not called[0]:
+            called[0] = True
+            first()
+        return {"y": np.asarray(m.y, float), "settled": np.asarray(m.settled, bool)}
+
+    partial = path.with_suffix(".partial.npz")
+    d = {"u": u, **measure_resumable(measure, u, partial, chunk, progress=progress, desc=desc)}
+    if not called[0]:  # a resume with every chunk measured already
+        first()
+    save_npz_atomic(path, **d)
+    partial.unlink()
+    return d

@@ -40,47 +40,11 @@ from . import acquisition as acq
 from . import active, checkpoint, evaluate, store, train
 from .background import host_idle
 from .checks import check_number, is_int
-from .data import RunFolderError, measure_resumable, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
+from .data import RunFolderError, collect, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
 from .presets import PRESETS, Preset, get_preset
 from .protocols import TraceableRobot
 
 __all__ = ["PRESETS", "Preset", "get_preset", "collect", "config_diff", "round_log", "run_active_learning"]
-
-
-# ------------------------------------------------------------------------------ initial data
-def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0",
-            first=None) -> dict:
-    """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
-    ``first()``, where given, is called once: after the first chunk this call measures, or at once if it
-    measures none.
-
-    Every chunk goes to ``<path>.partial.npz`` as it arrives (:func:`data.measure_resumable`); a rerun with
-    the same u picks up where it stopped; the finished set goes to ``path`` atomically.
-    """
-    path = pathlib.Path(path)
-    if path.exists():
-        d = dict(np.load(path))
-        if not np.array_equal(d["u"], u):
-            raise ValueError(f"{path} holds other inputs than this run's; use a fresh output folder")
-        if first is not None:
-            first()
-        return d
-    called = [first is None]
-
-    def measure(uc):
-        m = robot.measure(uc)
-        if not called[0]:
-            called[0] = True
-            first()
-        return {"y": np.asarray(m.y, float), "settled": np.asarray(m.settled, bool)}
-
-    partial = path.with_suffix(".partial.npz")
-    d = {"u": u, **measure_resumable(measure, u, partial, chunk, progress=progress, desc=desc)}
-    if not called[0]:  # a resume with every chunk measured already
-        first()
-    save_npz_atomic(path, **d)
-    partial.unlink()
-    return d
 
 
 # ------------------------------------------------------------------------------ state <-> checkpoint

@@ -10,14 +10,14 @@ import time
 import jax
 import numpy as np
 
-from . import evaluate, figures, report, train
+from . import evaluate, figures, report, scratch
 from . import ik as iklib
 from .background import Background, host_idle
 from .checks import check_int
-from .data import measured, save_json_atomic, save_text_atomic
-from .pipeline import MODEL0, collect, run_active_learning
+from .data import collect, measured, save_json_atomic, save_text_atomic
+from .pipeline import run_active_learning
 from .presets import Preset
-from .store import digest, load_model, load_reference, model_key, save_model, save_reference
+from .store import digest, load_reference, save_reference
 
 
 def build_reference(robot, preset: Preset, az, seed: int, folder, key: str, progress: bool = True):
@@ -88,112 +88,7 @@ class _Eval:
     cached: dict
     progress: bool = True
     ahead: Background | None = None
-    trainings: "_Ahead | None" = None
-
-
-class _Ahead:
-    """What follows active learning, compiled in threads beside its later rounds (started after this call's first
-    round, or after active learning where no round ran): refinement's programs (:func:`_refine_programs`; joined
-    where refinement begins) and, on an accelerator, the one vmapped training of the active and all-measured
-    models from scratch (:func:`train.precompile_sets`), at a capacity known before the rounds end
-    (:func:`trainings_capacity`)."""
-
-    def __init__(self, preset: Preset, model_seeds: int, settler, implicit):
-        # random seeds 1.. (seed 0 is model 0), active and all-measured seeds 0..
-        self.capacity, self.models = trainings_capacity(preset), 3 * model_seeds - 1
-        self.train = (Background("precompile-train", train.precompile_sets, preset.vae, preset.train, self.models,
-                                 self.capacity, preset.initial_epochs, start=False) if _one_run() else None)
-        self.eval = Background("precompile-eval", _refine_programs, settler, implicit, start=False)
-
-    def start(self) -> None:
-        for b in (self.train, self.eval):
-            if b is not None:
-                b.start()
-
-    def capacity_for(self, n_models: int, rows: int) -> int | None:
-        """The capacity the one training of ``n_models`` sets of at most ``rows`` rows pads to: the compiled one
-        where it fits and pads at most 1 % (an epoch's extra steps), else None (the largest set's, compiled
-        then). Waits for that compile first, so one program is never compiled twice."""
-        if self.train is None or n_models != self.models or not self.capacity - self.capacity // 100 <= rows <= self.capacity:
-            return None
-        self.train.join()
-        return self.capacity
-
-
-def trainings_capacity(preset: Preset) -> int:
-    """The most rows the all-measured set of a run of ``preset`` can hold: D_0 and every point the rounds adopt
-    (they stop at ``adopt_total``, so the last round ends below ``adopt_total + new_per_round``, or at
-    ``max_rounds``)."""
-    S = preset.al.new_per_round
-    return preset.n_initial + min(preset.adopt_total + S - 1, preset.max_rounds * S)
-
-
-#: models whose tips are normalised by another set's tips than their own: the all-measured model's by D_0's
-#: (the random data), which keeps the resolution near the axis where D_0 is dense (docs/learning.md, "The final model")
-Y_NORM = {"all": "random"}
-
-
-def _models(ev: _Eval, sets: dict, n: int) -> dict:
-    """{name: the models of training seeds 0..n-1} for every set, each read back from eval/ or trained from
-    scratch, y normalised as :data:`Y_NORM` says. The missing ones train in vmapped runs: on an accelerator all
-    of them in one (:func:`train.fit_sets`; K models there cost little more than one), on a CPU one a set
-    (:func:`train.fit_seeds`). A model is the same either way, up to float rounding. The random model's seed 0 is
-    active learning's model 0 where that was trained alike (its key is the one asked for): it is read, not trained."""
-    cfg, tc = ev.preset.vae, ev.preset.train
-    tag = lambda name, k: name if k == 0 else f"{name}_seed{k}"  # seed 0 keeps the key and folder it always had
-    got, todo = {}, []
-    for name, (u, y) in sets.items():
-        norm = {"y_norm": Y_NORM[name]} if name in Y_NORM else {}
-        keys = [model_key(cfg, tc, ev.bounds, u, y, ev.preset.initial_epochs, ev.seed, k, **norm) for k in range(n)]
-        got[name] = [load_model(ev.out / "eval" / f"{tag(name, k)}_model", key, cfg) for k, key in enumerate(keys)]
-        for k, hit in enumerate(got[name]):
-            ev.cached[tag(name, k)] = hit is not None
-        if any(hit is not None for hit in got[name]):
-            ev.say(f"the {name} model, training seeds {[k for k in range(n) if got[name][k] is not None]}: read back "
-                   "from eval/ (same data, configuration and seed)")
-        if name == "random" and got[name][0] is None:  # active learning's model 0, where it was trained alike
-            got[name][0] = load_model(ev.out / "active" / MODEL0, keys[0], cfg)
-            if got[name][0] is not None:
-                ev.say("the random model: active learning's model 0 (the same data, configuration and key)")
-                save_model(ev.out / "eval" / "random_model", keys[0], *got[name][0])
-        todo += [(name, k, keys[k]) for k in range(n) if got[name][k] is None]
-    groups = [todo] if _one_run() else [[t for t in todo if t[0] == s] for s in sets]
-    for group in filter(None, groups):
-        for (name, k, key), hit in zip(group, _train_group(ev, sets, group)):
-            save_model(ev.out / "eval" / f"{tag(name, k)}_model", key, *hit)
-            got[name][k] = hit
-    return got
-
-
-def _one_run() -> bool:
-    """Whether every missing model trains in one vmapped run (on an accelerator) rather than one run a set."""
-    return jax.default_backend() != "cpu"
-
-
-def _train_group(ev: _Eval, sets: dict, group: list) -> list:
-    """The models of ``group`` [(set name, training seed, digest)] trained from scratch in one vmapped run."""
-    from tqdm import tqdm
-
-    names = list(dict.fromkeys(t[0] for t in group))
-    seeds = sorted({t[1] for t in group})
-    ev.say(f"training the {', '.join(names)} model{'s' if len(names) > 1 else ''} from scratch on "
-           f"{' / '.join(str(len(sets[s][0])) for s in names)} points, training seeds {seeds}")
-    keys = [train.scratch_key(ev.seed, k) for _, k, _ in group]
-    with tqdm(total=ev.preset.initial_epochs, unit="epoch", desc=f"train the {', '.join(names)} model",
-              disable=not ev.progress) as bar:
-        def tick(done, m):
-            bar.update(done - bar.n)
-            bar.set_postfix(loss=f"{float(m['loss'][:, -1].mean()):.3f}")
-
-        cfg, tc, E = ev.preset.vae, ev.preset.train, ev.preset.initial_epochs
-        if len(names) == 1:
-            u, y = sets[names[0]]
-            other = Y_NORM.get(names[0])
-            return train.fit_seeds(cfg, tc, ev.bounds, u, y, keys, E, on_chunk=tick,
-                                   y_norm=None if other is None else sets[other][1])
-        data = [(*sets[name], sets[Y_NORM[name]][1] if name in Y_NORM else None) for name, _, _ in group]
-        cap = None if ev.trainings is None else ev.trainings.capacity_for(len(data), max(len(d[0]) for d in data))
-        return train.fit_sets(cfg, tc, ev.bounds, data, keys, E, on_chunk=tick, capacity=cap)
+    trainings: scratch.TrainingsAhead | None = None
 
 
 def _reference(ev: _Eval, robot, robot_name: str, az, xml: str, progress: bool) -> evaluate.ReferenceSet:
@@ -371,19 +266,29 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
 
     run_robot, settler = robot_name, (eval_robot or robot).settler
     implicit = iklib.ImplicitEquilibrium(settler)  # the refined-IK column and figure
-    ahead = _Ahead(preset, model_seeds, settler, implicit) if (host_idle() if precompile is None else precompile) else None
+    # On an accelerator, what follows active learning compiles in threads beside its rounds (from the end of
+    # this call's first round, or after active learning where it ran none): refinement's programs, and the one
+    # vmapped training of the models from scratch at a capacity known before the rounds end.
+    ahead = host_idle() if precompile is None else precompile
+    refine = Background("precompile-eval", _refine_programs, settler, implicit, start=False) if ahead else None
+    trainings = scratch.TrainingsAhead(preset, model_seeds) if ahead and scratch.one_run() else None
+
+    def beside():
+        for b in (refine, trainings):
+            if b is not None:
+                b.start()
+
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
                                  time_budget_s=time_budget_s, traced=traced, precompile=precompile,
-                                 beside_rounds=None if ahead is None else ahead.start)
-    if ahead is not None:
-        ahead.start()  # (a call that ran no round)
+                                 beside_rounds=beside)
+    beside()  # (a call that ran no round; a second start does nothing)
     sets, missing = _sets(out / "active")
     robot, robot_name = (eval_robot or robot), (eval_robot_name or robot_name)
     warm = robot if getattr(robot, "warm", None) is not None else settler
     ev = _Eval(out=out, preset=preset, seed=seed, settler=settler, settle_with=warm, say=say, cached={}, progress=progress,
                bounds=tuple(np.asarray(b, float) for b in robot.bounds),
-               ahead=None if ahead is None else ahead.eval, trainings=ahead)
-    seeds = _models(ev, sets, model_seeds)  # same seeds and epochs: only the data differ
+               ahead=refine, trainings=trainings)
+    seeds = scratch.models(ev, sets, model_seeds)  # same seeds and epochs: only the data differ
     models = {name: s[0] for name, s in seeds.items()}
 
     mid = settler.settle(0.5 * (ev.bounds[0] + ev.bounds[1])[None])
@@ -396,7 +301,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     mid_nodes = np.nonzero((z_ref > 0.35 * z_ref.max()) & (z_ref < 0.65 * z_ref.max()))[0]
     res = {"preset": preset.name, "seed": seed, "robot": run_robot, "eval_robot": robot_name, "command": command,
            "active_learning": al_sum,
-           "model_seeds": model_seeds, "all_measured_missing": missing, "y_norm": Y_NORM,
+           "model_seeds": model_seeds, "all_measured_missing": missing, "y_norm": scratch.Y_NORM,
            "strut_contact": bool(settler.contact),
            "reference": {"n": int(len(ref.y)), "shell": int(ref.shell.sum()), "voxel_m": evaluate.VOXEL},
            "targets": targets.tolist(), "periphery": periph.tolist(), "rings": rings[0].round(4).tolist(),
@@ -409,10 +314,9 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
         if model_seeds > 1:  # the same data, IK targets and z* draws; only the training seed differs
             row["over_seeds"] = _over_seeds(ev, sets, name, row, periph, targets, seeds[name], rings, mid_nodes)
         res["models"][name] = row
-    if ahead is not None:  # in threads, beside the rounds, the trainings and the evaluation
-        for name, b in (("precompile_eval_s", ahead.eval), ("precompile_train_s", ahead.train)):
-            if b is not None and b.seconds is not None:
-                timing[name] = round(b.seconds, 1)
+    for name, b in (("precompile_eval_s", refine), ("precompile_train_s", trainings)):  # in threads, beside the work
+        if b is not None and b.seconds is not None:
+            timing[name] = round(b.seconds, 1)
     say("figures")
     res["figures"] = figures.draw(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
     say("done")

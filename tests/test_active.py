@@ -541,7 +541,7 @@ def test_model_zero_is_the_evaluations_random_model(tmp_path):
     """Model 0 trains on D_0's settled points as reproduce trains its models (train.scratch_key, fit_new) and is
     kept under the evaluation's digest: reproduce reads it as the random model, the same parameters and metrics
     it would train, and trains the other models only. Points that failed in D_0 are left out of model 0."""
-    from tensegrax import reproduction, store
+    from tensegrax import reproduction, scratch, store
 
     p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=3, max_rounds=1, adopt_total=10 ** 9,
                         vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
@@ -554,7 +554,7 @@ def test_model_zero_is_the_evaluations_random_model(tmp_path):
     said = []
     ev = reproduction._Eval(out=out, preset=p, seed=4, settler=None, settle_with=None, bounds=toy.BOUNDS,
                             say=said.append, cached={}, progress=False)
-    got = reproduction._models(ev, sets, 1)
+    got = scratch.models(ev, sets, 1)
     assert said == ["the random model: active learning's model 0 (the same data, configuration and key)",
                     "training the active model from scratch on 120 points, training seeds [0]"]
     assert ev.cached == {"random": False, "active": False}
@@ -569,5 +569,5 @@ def test_model_zero_is_the_evaluations_random_model(tmp_path):
     said.clear()
     ev5 = reproduction._Eval(out=out, preset=p, seed=5, settler=None, settle_with=None, bounds=toy.BOUNDS,
                              say=said.append, cached={}, progress=False)
-    reproduction._models(ev5, {"random": sets["random"]}, 1)
+    scratch.models(ev5, {"random": sets["random"]}, 1)
     assert said == ["training the random model from scratch on %d points, training seeds [0]" % ok0.sum()]

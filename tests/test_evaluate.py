@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from tensegrax import cli, evaluate as ev, geometry as geo, pipeline, reproduction, robot, store
+from tensegrax import cli, evaluate as ev, geometry as geo, pipeline, reproduction, robot, scratch, store
 
 
 def _grid(n=10, voxel=ev.VOXEL):
@@ -306,22 +306,22 @@ def _saved_params(directory):
 
 def test_the_trainings_compile_beside_the_rounds_at_a_capacity_known_before_they_end(monkeypatch, compiles):
     """On an accelerator the reproduction compiles its one vmapped training of the models from scratch while the
-    rounds run (reproduction._Ahead), padded to the most rows the all-measured set can hold. The training takes
+    rounds run (scratch.TrainingsAhead), padded to the most rows the all-measured set can hold. The training takes
     that capacity only for the models it was compiled for and where it pads at most 1 %, and waits for the
     compile first (tests/test_vae.py: a training at a precompiled capacity compiles nothing)."""
     from tensegrax import presets
 
-    monkeypatch.setattr(reproduction, "_one_run", lambda: True)
+    monkeypatch.setattr(scratch, "one_run", lambda: True)
     P = dataclasses.replace(presets.PRESETS["small"], n_initial=300, max_rounds=3, initial_epochs=2)
-    cap = reproduction.trainings_capacity(P)
+    cap = scratch.trainings_capacity(P)
     assert cap == 300 + 3 * P.al.new_per_round  # the rounds, not the adoption target, bound it here
-    assert reproduction.trainings_capacity(dataclasses.replace(P, adopt_total=50)) == 300 + 50 + 47  # the target
-    ahead = reproduction._Ahead(P, 2, settler=None, implicit=None)  # refinement's compile is not started here
+    assert scratch.trainings_capacity(dataclasses.replace(P, adopt_total=50)) == 300 + 50 + 47  # the target
+    ahead = scratch.TrainingsAhead(P, 2)
     assert ahead.models == 5  # random seed 1, active and all-measured seeds 0 and 1
     assert ahead.capacity_for(4, cap) is None and ahead.capacity_for(5, cap - cap // 100 - 1) is None
-    assert ahead.capacity_for(5, cap + 1) is None and ahead.train.seconds is None  # nothing has waited for it
+    assert ahead.capacity_for(5, cap + 1) is None and ahead.seconds is None  # nothing has waited for it
     compiles.clear()
-    assert ahead.capacity_for(5, cap - 2) == cap and ahead.train.seconds > 0 and "jit(train)" in compiles
+    assert ahead.capacity_for(5, cap - 2) == cap and ahead.seconds > 0 and "jit(train)" in compiles
 
 
 @pytest.mark.slow
@@ -532,7 +532,7 @@ def test_reproduce_caches_reference_and_models_by_digest(tmp_path):
 
 
 def test_reproduce_trains_its_models_alike_in_one_run_or_one_a_set(tmp_path, monkeypatch):
-    """reproduce's models (reproduction._models): all of them in one vmapped run (an accelerator's way) or one
+    """reproduce's models (scratch.models): all of them in one vmapped run (an accelerator's way) or one
     run a set (a CPU's) are the same models; a rerun reads back the saved ones and trains only what is missing."""
     from tensegrax import presets, reproduction, toy, train, vae
 
@@ -543,11 +543,11 @@ def test_reproduce_trains_its_models_alike_in_one_run_or_one_a_set(tmp_path, mon
     sets = {"random": toy.sample(rng, 48), "active": toy.sample(rng, 48), "all": toy.sample(rng, 80)}
 
     def models(out, one_run):
-        monkeypatch.setattr(reproduction, "_one_run", lambda: one_run)
+        monkeypatch.setattr(scratch, "one_run", lambda: one_run)
         said = []
         ev = reproduction._Eval(out=out, preset=P, seed=0, settler=None, settle_with=None, bounds=toy.BOUNDS,
                                 say=said.append, cached={}, progress=False)
-        return reproduction._models(ev, sets, 2), said, ev.cached
+        return scratch.models(ev, sets, 2), said, ev.cached
 
     one, said, _ = models(tmp_path / "a", True)
     assert said == ["training the random, active, all models from scratch on 48 / 48 / 80 points, training seeds [0, 1]"]
