@@ -170,6 +170,30 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
     assert (tmp_path / "b" / "model0").exists() and checkpoint.latest_step(tmp_path / "b" / "ckpt") == 0
 
 
+def test_round_one_training_compiles_once_model_zero_has_trained_a_chunk(tmp_path, monkeypatch):
+    """Round 1's training compile starts only after model 0's first chunk of epochs (not beside model 0's own
+    trace and compile), its settle's once D_0's first chunk is in."""
+    events = []
+    real_fit, real_compile = train.fit_new, active._compile_round_training
+
+    def fit_new(*a, on_chunk=None, **k):
+        def tick(done, m):
+            events.append("model 0 chunk")
+            on_chunk(done, m)
+        return real_fit(*a, on_chunk=tick, **k)
+
+    monkeypatch.setattr(train, "fit_new", fit_new)
+    monkeypatch.setattr(active, "_compile_round_training",
+                        lambda *a: (events.append("round training compile"), real_compile(*a)))
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=1, adopt_total=10 ** 9,
+                        vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
+    robot = PrecompilingToy()
+    s = pipeline.run_active_learning(tmp_path, p, robot, progress=False, precompile=True)
+    assert s["rounds"] == 1 and robot.measured_then[0] >= 1  # the settle: after D_0's first chunk
+    assert events.count("round training compile") == 1
+    assert events.index("round training compile") > events.index("model 0 chunk")
+
+
 def test_collect_calls_first_once_after_its_first_chunk_or_at_once_when_it_has_its_data(tmp_path):
     robot, seen = PrecompilingToy(), []
     u = np.random.default_rng(0).uniform(*toy.BOUNDS, size=(30, len(toy.BOUNDS[0])))
