@@ -198,6 +198,18 @@ def vae_inverse_fn(cfg, params, u_data, mask=None, n_samples: int = 100, project
                                            jnp.asarray(targets, jnp.float32), key)
 
 
+def precompile_inverse(cfg, params, n_samples: int, project_steps: int, targets: int) -> None:
+    """Compile, without running, the decoding :func:`vae_inverse_fn` runs for ``targets`` targets (any model of
+    ``params``' configuration and shapes: a template does), so that the first IK of an evaluation starts at once."""
+    import jax
+    import jax.numpy as jnp
+
+    d = cfg.n_z
+    _decoder().lower(cfg, int(n_samples), int(project_steps), params, jnp.zeros(d, jnp.float32),
+                     jnp.eye(d, dtype=jnp.float32), jnp.zeros((int(targets), cfg.n_y), jnp.float32),
+                     jax.random.PRNGKey(0)).compile()
+
+
 @functools.cache
 def _decoder():
     """The jitted decoding of :func:`vae_inverse_fn` (built on first use: this module imports JAX lazily)."""

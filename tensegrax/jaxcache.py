@@ -14,8 +14,10 @@ the folder is always safe.
 """
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
+import threading
 
 MIN_COMPILE_S = 1.0
 
@@ -50,3 +52,51 @@ def enable() -> pathlib.Path | None:
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     return path
+
+
+# ------------------------------------------------------------------------------ where compile time goes
+#: JAX's duration events and the names :class:`CompileClock` gives them: tracing to a jaxpr, lowering it to
+#: MLIR, and XLA's compile (or the read back from the persistent cache, which the same event times)
+_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+           "/jax/core/compile/backend_compile_duration": "compile"}
+_totals: dict = {}
+_lock = threading.Lock()
+
+
+def _listen(event: str, seconds: float, **_) -> None:
+    name = _EVENTS.get(event)
+    if name is not None:
+        key = (threading.current_thread() is threading.main_thread(), name)
+        with _lock:
+            _totals[key] = _totals.get(key, 0.0) + seconds
+
+
+@functools.cache
+def _register() -> None:
+    import jax.monitoring
+
+    jax.monitoring.register_event_duration_secs_listener(_listen)
+
+
+class CompileClock:
+    """Seconds the main thread spent tracing, lowering and compiling (XLA, or reading a program back from the
+    persistent cache) between laps: what a phase waited on besides its work. Compiles in other threads
+    (:class:`~tensegrax.background.Background`) do not count: they overlap the work. One listener a process,
+    registered on the first clock; eager operations count too (each compiles on its first shape)."""
+
+    def __init__(self):
+        _register()
+        self._last = self._now()
+
+    @staticmethod
+    def _now() -> dict:
+        with _lock:
+            return {name: _totals.get((True, name), 0.0) for name in _EVENTS.values()}
+
+    def lap(self) -> dict:
+        """{"trace", "lower", "compile": seconds} since the last lap (or the clock's start), rounded to 0.01 s."""
+        now = self._now()
+        out = {k: round(now[k] - self._last[k], 2) for k in now}
+        self._last = now
+        return out

@@ -41,6 +41,7 @@ from . import active, checkpoint, evaluate, store, train
 from .background import host_idle
 from .checks import check_number, is_int
 from .data import RunFolderError, collect, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
+from .jaxcache import CompileClock
 from .presets import PRESETS, Preset, get_preset
 from .protocols import TraceableRobot
 
@@ -159,13 +160,16 @@ class _Phases:
     def __init__(self, out: pathlib.Path):
         self.path, self.s = out / "phases.jsonl", {}
         self.call, self.t_start = time.strftime("%Y-%m-%dT%H:%M:%S"), time.time()
+        self.clock = CompileClock()
 
     def mark(self, name: str, t_from: float, s: float | None = None) -> None:
-        """Phase ``name`` took from ``t_from`` until now, or ``s`` seconds where given."""
+        """Phase ``name`` took from ``t_from`` until now, or ``s`` seconds where given; ``compile_s``: what the
+        main thread spent compiling since the last mark (:class:`~tensegrax.jaxcache.CompileClock`)."""
         self.s[name] = time.time() - t_from if s is None else s
         with self.path.open("a") as f:
             f.write(json.dumps({"call": self.call, "phase": name, "s": round(self.s[name], 2),
-                                "since_start_s": round(time.time() - self.t_start, 2)}) + "\n")
+                                "since_start_s": round(time.time() - self.t_start, 2),
+                                "compile_s": self.clock.lap()}) + "\n")
 
 
 #: the folder of model 0 in a run folder (``store.save_model``'s layout)

@@ -13,8 +13,10 @@ import numpy as np
 from . import evaluate, figures, report, scratch
 from . import ik as iklib
 from .background import Background, host_idle
+from .checkpoint import params_template
 from .checks import check_int
 from .data import collect, measured, save_json_atomic, save_text_atomic
+from .jaxcache import CompileClock
 from .pipeline import run_active_learning
 from .presets import Preset
 from .store import digest, load_reference, save_reference
@@ -52,10 +54,16 @@ def _sets(active: pathlib.Path) -> tuple[dict, int]:
     return {"random": (d0["u"][ok0], d0["y"][ok0]), "active": (dT["u"], dT["y"]), "all": (u_all, y_all)}, missing
 
 
-def _refine_programs(settler, implicit) -> None:
-    """Compile what refinement runs, without running it: the tip Jacobians in :class:`iklib.RefineConfig`'s
-    chunks and, where the settler compiles, its settle of the report's postures from predicted poses (its
-    targets x :data:`iklib.REPORT_POSTURES`), a program the rounds do not compile."""
+def _eval_programs(settler, implicit, preset: Preset) -> None:
+    """Compile what the evaluation runs first, without running it: the feedforward decodings of the report's and
+    the rings' targets (both decodings), the tip Jacobians in :class:`iklib.RefineConfig`'s chunks and, where the
+    settler compiles, its settle of the report's postures from predicted poses (its targets x
+    :data:`iklib.REPORT_POSTURES`), a program the rounds do not compile."""
+    params = params_template(preset.vae)
+    steps = sorted({0, preset.ik_projection})
+    for T in sorted({evaluate.N_CENTRE + evaluate.N_PERIPHERY, preset.rings * preset.ring_targets}):
+        for k in steps:
+            evaluate.precompile_inverse(preset.vae, params, preset.ik_samples, k, T)
     implicit.precompile(iklib.RefineConfig().chunk)
     if hasattr(settler, "precompile"):
         settler.precompile(iklib.REPORT_POSTURES * (evaluate.N_CENTRE + evaluate.N_PERIPHERY), starts=True)
@@ -155,10 +163,11 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     decoding's where the preset projects: what ``tensegrax ik`` gives and refines from). Returns (row,
     the paper decoding's IK at the report's targets (Fig. 5), the IK refined from, the sweep drawn)."""
     kl = np.asarray(m["kl_units"])
-    laps, t = {}, [time.perf_counter()]
+    laps, compiles, t, clock = {}, {}, [time.perf_counter()], CompileClock()
 
-    def lap(name):  # the stages' seconds (results.json's models.<name>.seconds): where an evaluation's time goes
+    def lap(name):  # the stages' seconds (results.json's models.<name>.seconds) and what of them compiled
         laps[name] = round(time.perf_counter() - t[0], 2)
+        compiles[name] = clock.lap()
         t[0] = time.perf_counter()
 
     nums, ik_paper = _ik_block(ev, params, u, targets, periph, rings, projected=False)
@@ -195,7 +204,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         ev.ahead.join()
     row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
     lap("refined_ik")
-    row["seconds"] = laps
+    row["seconds"], row["compile_s"] = laps, compiles
     return row, ik_paper, ik, sw
 
 
@@ -257,10 +266,11 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta = run_meta()  # at the start: the commit whose code this process runs, not HEAD at the end
-    t0, timing = time.time(), {}
+    t0, timing, clock, compiles, phase = time.time(), {}, CompileClock(), {}, ["start"]
 
-    def say(msg):  # progress line and a phase timer (results.json "timing")
-        timing[msg] = round(time.time() - t0, 1)
+    def say(msg):  # progress line and a phase timer (results.json "timing"; its "compile_s": what the main thread
+        timing[msg] = round(time.time() - t0, 1)  # compiled in the phase that ends here)
+        compiles[phase[0]], phase[0] = clock.lap(), msg
         if progress:
             print(f"[{timing[msg]:6.1f} s] {msg}", flush=True)
 
@@ -270,7 +280,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     # this call's first round, or after active learning where it ran none): refinement's programs, and the one
     # vmapped training of the models from scratch at a capacity known before the rounds end.
     ahead = host_idle() if precompile is None else precompile
-    refine = Background("precompile-eval", _refine_programs, settler, implicit, start=False) if ahead else None
+    refine = Background("precompile-eval", _eval_programs, settler, implicit, preset, start=False) if ahead else None
     trainings = scratch.TrainingsAhead(preset, model_seeds) if ahead and scratch.one_run() else None
 
     def beside():
@@ -321,6 +331,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     res["figures"] = figures.draw(ev, res, sets, models, ref, iks, starts, sweeps, targets, periph, implicit, xml)
     say("done")
     res["timing"] = timing
+    res["compile_s"] = compiles
     res["seconds"] = round(time.time() - t0, 1)
     res["meta"] = meta
     save_json_atomic(out / "results.json", res, indent=1)

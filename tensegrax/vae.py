@@ -15,6 +15,7 @@ Shapes for a model of n controls, m task and d null dimensions (tensegrity: 40, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.linen as nn
@@ -226,15 +227,40 @@ def project(cfg, params, u, y, steps: int, damping: float = PROJECT_DAMPING):
 
 
 # ------------------------------------------------------------------------------ z* sampler (section V-B)
-def fit_z_prior(cfg, params, u, mask=None):
-    """Mean [d] and covariance [d, d] of the encoder means mu_z over a dataset u [N, n] MPa (masked)."""
+#: rows of a dataset encoded at once by :func:`fit_z_prior` (fewer rows: the next power of two above them)
+PRIOR_CHUNK = 8192
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _prior_sums(cfg, params, u, w, mean):
+    """(sum w, sum w mu_z, sum w (mu_z - mean)(mu_z - mean)^T) over one chunk u [C, n] MPa, weights w [C]."""
     _, _, mz, _ = encode(cfg, params, u)
-    w = jnp.ones(u.shape[0]) if mask is None else jnp.asarray(mask, jnp.float32)
-    n = jnp.maximum(w.sum(), 1.0)
-    mean = (w[:, None] * mz).sum(0) / n
     dz = (mz - mean) * w[:, None]
-    cov = dz.T @ dz / jnp.maximum(n - 1.0, 1.0)
-    return mean, cov
+    return w.sum(), (w[:, None] * mz).sum(0), dz.T @ (mz - mean)
+
+
+def fit_z_prior(cfg, params, u, mask=None):
+    """Mean [d] and covariance [d, d] of the encoder means mu_z over a dataset u [N, n] MPa (masked).
+
+    The rows go through in zero-weight-padded chunks of :data:`PRIOR_CHUNK`, the sums are taken in float64 on
+    the host and the covariance about the mean of a first pass: one compiled program serves every dataset of
+    that size or more (the reproduction's 40,000 and 70,000 rows alike), where an eager encoding compiled each
+    of its operations again for each new row count."""
+    u = np.asarray(u, np.float32)
+    w = np.ones(len(u), np.float32) if mask is None else np.asarray(mask, np.float32)
+    c = min(PRIOR_CHUNK, 1 << max(int(len(u)) - 1, 0).bit_length())
+    pad = -len(u) % c
+    u, w = np.concatenate([u, np.zeros((pad, u.shape[1]), np.float32)]), np.concatenate([w, np.zeros(pad, np.float32)])
+
+    def sums(mean):
+        parts = [_prior_sums(cfg, params, u[i:i + c], w[i:i + c], mean) for i in range(0, len(u), c)]
+        return [sum(np.asarray(p[k], np.float64) for p in parts) for k in range(3)]
+
+    n, s1, _ = sums(jnp.zeros(cfg.n_z, jnp.float32))
+    n = max(float(n), 1.0)
+    mean = s1 / n
+    _, _, s2 = sums(jnp.asarray(mean, jnp.float32))
+    return jnp.asarray(mean, jnp.float32), jnp.asarray(s2 / max(n - 1.0, 1.0), jnp.float32)
 
 
 def sample_z(key, mean, cov, n: int):

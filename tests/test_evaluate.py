@@ -355,6 +355,12 @@ def test_reproduce_small_preset_end_to_end(tmp_path, monkeypatch):
         assert res["timing"]["precompile_eval_s"] > 0 and res["active_learning"]["precompile_s"] > 0
         assert list(laps) == ["ik", "sweep", "coverage_interference", "ik_projected", "sweep_projected", "refined_ik"]
         assert all(v >= 0 for v in laps.values()) and sum(laps.values()) > 0
+        spent = res["models"][m]["compile_s"]  # what of each stage the main thread spent compiling
+        assert list(spent) == list(laps) and all(set(c) == {"trace", "lower", "compile"} for c in spent.values())
+        assert all(0 <= c["compile"] <= laps[k] + 0.01 for k, c in spent.items())
+    phases = [json.loads(x) for x in (out / "active" / "phases.jsonl").read_text().splitlines()]
+    assert phases[0]["phase"] == "collect_s" and all(set(p["compile_s"]) == {"trace", "lower", "compile"} for p in phases)
+    assert set(res["compile_s"]) == {"start", *list(res["timing"])[:-1]} - {"precompile_eval_s", "precompile_train_s"}
     d0, dt = np.load(out / "active" / "initial.npz"), np.load(out / "active" / "final.npz")
     # The active data reach the outer shell, the random data do not. At this size (3 rounds) the active data
     # occupy at most a voxel or two of the shell's 73 (3 cm), a count that the CPU's rounding flips: earlier
@@ -593,3 +599,19 @@ def test_feedforward_decoding_compiles_once_for_every_model():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="project_steps must be an integer >= 0"):
             ev.vae_inverse_fn(cfg, models[0], u, project_steps=bad)
+
+
+def test_precompile_inverse_compiles_the_decoding_a_first_ik_runs(compiles):
+    """precompile_inverse (what the reproduction compiles beside its trainings) on a template of the model's
+    shapes: a trained model's IK at that many targets then compiles no decoding of its own."""
+    from tensegrax import checkpoint, toy, vae
+
+    cfg = vae.VAEConfig(n_u=3, n_y=2, n_z=3, hidden=(16, 8))
+    u, y = toy.sample(np.random.default_rng(0), 64)
+    compiles.clear()
+    ev.precompile_inverse(cfg, checkpoint.params_template(cfg), 6, 2, 9)
+    assert "jit(decode)" in compiles
+    compiles.clear()
+    p = vae.init(cfg, jax.random.PRNGKey(5), toy.BOUNDS, y)
+    out = np.asarray(ev.vae_inverse_fn(cfg, p, u, n_samples=6, project_steps=2)(y[:9], jax.random.PRNGKey(3)))
+    assert "jit(decode)" not in compiles and out.shape == (9, 6, 3) and np.all(np.isfinite(out))

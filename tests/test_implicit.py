@@ -118,3 +118,19 @@ def test_precompile_compiles_the_jacobians_a_call_runs(compiles):
     eq, q = s.settle(u, return_qpos=True)
     dn, dx = ie.jacobians(q, u)
     assert "jit(_jacobians_one)" not in compiles and dn.shape == (3, 40, 3, 40) and np.all(np.isfinite(dx))
+
+
+def test_predict_pads_its_rows_so_shrinking_batches_compile_one_shape():
+    """``predict`` pads to the next power of two (at least 8): refinement's shrinking sets of trial samples
+    compile one program for 1..8 rows, and each row moves as it would alone."""
+    s = _settler()
+    ie = ImplicitEquilibrium(s)
+    u = robot.sample_uniform(np.random.default_rng(6), 7)
+    _, q = s.settle(u, return_qpos=True)
+    dx = 1e-3 * np.random.default_rng(7).standard_normal((7, ie.layout.nk))
+    full = ie.predict(q, dx)
+    for n in (1, 3, 5, 7):
+        np.testing.assert_allclose(ie.predict(q[:n], dx[:n]), full[:n], rtol=0, atol=1e-12)
+    assert ie._move._cache_size() == 1
+    assert not np.allclose(full, q)  # the steps moved the poses
+    assert ie.predict(q[:0], dx[:0]).shape == (0, q.shape[1])

@@ -62,3 +62,23 @@ print(float(f(jnp.ones((16, 16))).sum()))
 
 def test_defaults_are_sane():
     assert jaxcache.MIN_COMPILE_S >= 0.5
+
+
+def test_compile_clock_counts_the_main_threads_compiles_only():
+    """CompileClock's laps: a first call of a new program traces, lowers and compiles; its second call and a
+    compile in another thread add nothing."""
+    import threading
+
+    import jax
+    import jax.numpy as jnp
+
+    clock = jaxcache.CompileClock()
+    f = jax.jit(lambda x: jnp.tanh(x) @ x.T + 7.0)
+    f(jnp.ones((5, 5)))
+    first = clock.lap()
+    assert set(first) == {"trace", "lower", "compile"} and first["compile"] > 0
+    f(jnp.ones((5, 5)))
+    t = threading.Thread(target=lambda: jax.jit(lambda x: jnp.cos(x) * 3.0)(jnp.ones(9)).block_until_ready())
+    t.start()
+    t.join()
+    assert clock.lap() == {"trace": 0.0, "lower": 0.0, "compile": 0.0}

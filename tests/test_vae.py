@@ -409,3 +409,23 @@ def test_sets_padded_to_a_precompiled_capacity_train_the_same_models_and_compile
     assert compiles.count("jit(train)") == 1
     with pytest.raises(ValueError, match="capacity must be an integer >= 150"):
         train.fit_sets(CFG, tc, toy.BOUNDS, sets, keys, 1, capacity=149)
+
+
+def test_z_prior_is_the_weighted_mean_and_covariance_and_compiles_once(monkeypatch):
+    """fit_z_prior's chunked two-pass sums give the masked mean and covariance of the encoder means (against
+    numpy in float64), and datasets of different sizes above the chunk share one compiled program."""
+    p, _, _ = _params()
+    monkeypatch.setattr(vae, "PRIOR_CHUNK", 256)
+    vae._prior_sums.clear_cache()
+    rng = np.random.default_rng(4)
+    for n in (700, 1000, 300):
+        u, _ = toy.sample(rng, n)
+        w = rng.random(n) > 0.3
+        mz = np.asarray(vae.encode(CFG, p, jnp.asarray(u, jnp.float32))[2], float)[w]
+        mean, cov = vae.fit_z_prior(CFG, p, u, w)
+        np.testing.assert_allclose(np.asarray(mean), mz.mean(0), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(cov), np.cov(mz.T), rtol=1e-4, atol=1e-6)
+    assert vae._prior_sums._cache_size() == 1
+    small = vae.fit_z_prior(CFG, p, u[:5])  # below the chunk: the next power of two, no mask
+    mz5 = np.asarray(vae.encode(CFG, p, jnp.asarray(u[:5], jnp.float32))[2], float)
+    np.testing.assert_allclose(np.asarray(small[1]), np.cov(mz5.T), rtol=1e-4, atol=1e-6)

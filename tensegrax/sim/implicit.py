@@ -140,9 +140,17 @@ class ImplicitEquilibrium:
         return self.jacobians(qpos, u)[0]
 
     def predict(self, qpos, dx) -> np.ndarray:
-        """qpos [B, nq] moved by tangent steps dx [B, nk] (e.g. dx/du @ du: the first-order equilibrium)."""
+        """qpos [B, nq] moved by tangent steps dx [B, nk] (e.g. dx/du @ du: the first-order equilibrium). The rows
+        are padded to the next power of two (at least 8), so a refinement whose active samples shrink step by
+        step compiles a few shapes once, not one a step (on a GPU each took ~0.5 s of the first evaluation)."""
+        qpos, dx = np.asarray(qpos, np.float64), np.asarray(dx, np.float64)
+        B = len(qpos)
+        if B == 0:
+            return qpos.copy()
+        pad = max(8, 1 << max(B - 1, 0).bit_length()) - B
+        qpos, dx = np.concatenate([qpos, np.repeat(qpos[:1], pad, 0)]), np.concatenate([dx, np.zeros((pad,) + dx.shape[1:])])
         with jax.enable_x64(True):  # traced in float64 mode, like the rest of this class's compiled pieces
-            return np.asarray(self._move(jnp.asarray(qpos, jnp.float64), jnp.asarray(dx, jnp.float64)), float)
+            return np.asarray(self._move(jnp.asarray(qpos), jnp.asarray(dx)), float)[:B]
 
     def tip_jacobian(self, qpos, u) -> np.ndarray:
         """dy/du [B, 3, 40] m/MPa (the mean of the top nodes' rows of :meth:`node_jacobian`)."""
