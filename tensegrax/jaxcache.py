@@ -18,6 +18,7 @@ import functools
 import os
 import pathlib
 import threading
+import time
 
 MIN_COMPILE_S = 1.0
 
@@ -100,3 +101,15 @@ class CompileClock:
         out = {k: round(now[k] - self._last[k], 2) for k in now}
         self._last = now
         return out
+
+
+class Laps:
+    """Named stages one after another: ``laps(name)`` ends the stage ``name`` (begun at the last call, or at
+    construction); ``seconds`` and ``compile_s`` ({name: :meth:`CompileClock.lap`}) say where the time went."""
+
+    def __init__(self):
+        self.seconds, self.compile_s, self._clock, self._t = {}, {}, CompileClock(), time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name], self.compile_s[name], self._t = round(now - self._t, 2), self._clock.lap(), now

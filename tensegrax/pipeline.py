@@ -298,6 +298,7 @@ def _rounds(P: Preset, state, run_round, replaced: _Replaced, y0, save: _Saver, 
                     if beside_rounds is not None:
                         beside_rounds()
                 row = round_log(new, m, timing, initial)
+                row["wall_s"] = round(time.perf_counter() - t_rounds, 3)  # since this call's rounds began
                 lf.write(json.dumps(row) + "\n")  # log first: a kill before the checkpoint redoes this round
                 lf.flush()
                 replaced.add(int(new.t), rep)

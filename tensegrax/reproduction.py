@@ -16,7 +16,7 @@ from .background import Background, host_idle
 from .checkpoint import params_template
 from .checks import check_int
 from .data import collect, measured, save_json_atomic, save_text_atomic
-from .jaxcache import CompileClock
+from .jaxcache import CompileClock, Laps
 from .pipeline import run_active_learning
 from .presets import Preset
 from .store import digest, load_reference, save_reference
@@ -163,12 +163,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
     decoding's where the preset projects: what ``tensegrax ik`` gives and refines from). Returns (row,
     the paper decoding's IK at the report's targets (Fig. 5), the IK refined from, the sweep drawn)."""
     kl = np.asarray(m["kl_units"])
-    laps, compiles, t, clock = {}, {}, [time.perf_counter()], CompileClock()
-
-    def lap(name):  # the stages' seconds (results.json's models.<name>.seconds) and what of them compiled
-        laps[name] = round(time.perf_counter() - t[0], 2)
-        compiles[name] = clock.lap()
-        t[0] = time.perf_counter()
+    lap = Laps()  # the stages' seconds (results.json's models.<name>.seconds) and what of them compiled
 
     nums, ik_paper = _ik_block(ev, params, u, targets, periph, rings, projected=False)
     lap("ik")
@@ -204,7 +199,7 @@ def _evaluate_model(ev: _Eval, params, m: dict, u, y, targets, periph, ref, mid_
         ev.ahead.join()
     row.update(iklib.report_metrics(implicit, targets, ik["u"], ev.bounds, periph))
     lap("refined_ik")
-    row["seconds"], row["compile_s"] = laps, compiles
+    row["seconds"], row["compile_s"] = lap.seconds, lap.compile_s
     return row, ik_paper, ik, sw
 
 
