@@ -6,7 +6,6 @@ import dataclasses
 import pathlib
 
 import jax
-import numpy as np
 
 from . import vae
 from .train import TrainConfig, init_opt_state
@@ -129,9 +128,8 @@ def configs_from_meta(meta: dict) -> tuple[vae.VAEConfig, TrainConfig]:
 
 
 def params_template(cfg: vae.VAEConfig):
-    """Parameters of the right structure and shapes (values meaningless), a restore target."""
-    return vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
-                    np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))
+    """Parameters of the right structure and shapes (values meaningless), a restore target (:func:`vae.template`)."""
+    return vae.template(cfg)
 
 
 def load_checkpoint(directory, step: int | None = None):

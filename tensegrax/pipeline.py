@@ -38,7 +38,7 @@ import numpy as np
 
 from . import acquisition as acq
 from . import active, checkpoint, evaluate, store, train
-from .background import host_idle
+from .background import Background, host_idle
 from .checks import check_number, is_int
 from .data import RunFolderError, collect, read_jsonl, read_run_json, save_json_atomic, save_npz_atomic, save_text_atomic
 from .jaxcache import CompileClock
@@ -179,7 +179,8 @@ MODEL0 = "model0"
 def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, step, log_path, phases: _Phases,
                 progress: bool, first_chunk=None) -> active.ALState:
     """The state after round 0 (model 0 trained on D_0 and checkpointed), or after round ``step`` read back;
-    ``first_chunk()`` called once model 0's first chunk of epochs has trained."""
+    ``first_chunk()`` called once model 0's first chunk of epochs has trained. Model 0 trains on D_0's settled
+    points padded to ``P.n_initial`` rows, so its programs are known before D_0 is (:func:`_ahead_of_model_zero`)."""
     from tqdm import tqdm
 
     cfg, tc = P.vae, P.train
@@ -204,7 +205,7 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
 
         u0, y0 = d0["u"][ok0], d0["y"][ok0]  # trained as the evaluation trains its models: model 0 is the random one
         params, opt_state, m = train.fit_new(cfg, tc, bounds, u0, y0, train.scratch_key(seed), P.initial_epochs,
-                                             on_chunk=tick)
+                                             on_chunk=tick, capacity=P.n_initial)
     jax.block_until_ready(params)
     phases.mark("initial_train_s", t_phase)
     store.save_model(ck.parent / MODEL0, store.model_key(cfg, tc, bounds, u0, y0, P.initial_epochs, seed), params, m)
@@ -212,6 +213,15 @@ def _model_zero(P: Preset, d0: dict, ok0, bounds, seed: int, ck, meta: dict, ste
     checkpoint.save_tree(ck, 0, _to_tree(state), meta)
     save_text_atomic(log_path, "")
     return state
+
+
+def _ahead_of_model_zero(P: Preset, pre: active.RoundPrograms) -> None:
+    """Model 0's training programs (D_0's settled points padded to ``P.n_initial`` rows), then the start of round
+    1's settle compile (``pre.settle``, in its own thread): what a fresh run compiles in a thread while D_0 is
+    measured, model 0's first, since model 0 waits for it."""
+    train.precompile_fit(P.vae, P.train, P.n_initial, P.initial_epochs)
+    if pre.settle is not None:
+        pre.settle.start()
 
 
 def _calibrated(out: pathlib.Path, P: Preset, state: active.ALState, phases: _Phases) -> acq.AcqConfig:
@@ -359,9 +369,15 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     ahead = (host_idle() if precompile is None else precompile) and _host_rounds(robot, traced)
     fresh = step is None and P.max_rounds > 0 and time_budget_s != 0
     pre = active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial, start=False) if ahead and fresh else None
+    zero = None if pre is None else Background("precompile-model0", _ahead_of_model_zero, P, pre, start=False)
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress,
-                 first=None if pre is None or pre.settle is None else pre.settle.start)
+                 first=None if zero is None else zero.start)
     phases.mark("collect_s", phases.t_start)
+    if zero is not None:
+        t_wait = time.time()
+        zero.join()
+        phases.mark("precompile_model0_s", t_wait, zero.seconds)
+        phases.mark("precompile_model0_wait_s", t_wait)
     ok0 = d0["settled"] & np.all(np.isfinite(d0["y"]), axis=1)
     if ok0.sum() < 2:
         raise RuntimeError(f"only {int(ok0.sum())} of {len(ok0)} initial points settled; cannot train")

@@ -230,20 +230,28 @@ def _chunk_fn(cfg: vae.VAEConfig, tc: TrainConfig, epochs: int, stack: str | Non
     return jax.jit(jax.vmap(fn, in_axes=axes) if axes else fn)
 
 
-def precompile_sets(cfg: vae.VAEConfig, tc: TrainConfig, n_models: int, capacity: int, epochs: int,
-                    chunk: int = 50) -> None:
-    """Compile, without training, the programs :func:`fit_sets` runs for ``n_models`` sets padded to ``capacity``
-    rows (its ``capacity``) over ``epochs`` epochs in chunks of ``chunk``: shapes only, so it can run in a thread
-    before the data exist (the reproduction's models, beside the rounds)."""
-    check_int("n_models", n_models, least=2)
+def precompile_fit(cfg: vae.VAEConfig, tc: TrainConfig, capacity: int, epochs: int, chunk: int = 50,
+                   n_models: int | None = None) -> None:
+    """Compile, without training, the programs a training of ``epochs`` epochs in chunks of ``chunk`` on a dataset
+    of ``capacity`` rows runs: :func:`fit_new`'s with that ``capacity`` (``n_models`` None), or :func:`fit_sets`'
+    for ``n_models`` sets padded to it. Shapes only, so it can run in a thread before the data exist (model 0
+    while D_0 is measured, the reproduction's models beside the rounds)."""
     check_int("capacity", capacity)
-    params = vae.init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
-                      np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))  # only shapes matter
+    if n_models is not None:
+        check_int("n_models", n_models, least=2)
+    params = vae.template(cfg)  # only shapes matter
     one = (params, init_opt_state(tc, params),
            make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y))), jax.random.PRNGKey(0))
-    stacked = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((n_models,) + a.shape, a.dtype), one)
+    args = one if n_models is None else jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct((n_models,) + a.shape, a.dtype), one)
     for e in sorted({min(chunk, epochs - d) for d in range(0, epochs, chunk)}):
-        _chunk_fn(cfg, tc, e, "sets").lower(*stacked).compile()
+        _chunk_fn(cfg, tc, e, None if n_models is None else "sets").lower(*args).compile()
+
+
+def precompile_sets(cfg: vae.VAEConfig, tc: TrainConfig, n_models: int, capacity: int, epochs: int,
+                    chunk: int = 50) -> None:
+    """:func:`precompile_fit` of :func:`fit_sets`' program for ``n_models`` sets padded to ``capacity`` rows."""
+    precompile_fit(cfg, tc, capacity, epochs, chunk, n_models=n_models)
 
 
 def _fit_chunks(cfg: vae.VAEConfig, tc: TrainConfig, params, opt_state, data: Dataset, key, epochs: int,
@@ -283,12 +291,17 @@ def scratch_key(seed: int, model_seed: int = 0):
     return key if model_seed == 0 else jax.random.fold_in(key, model_seed)
 
 
-def fit_new(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int, chunk: int = 50, on_chunk=None):
+def fit_new(cfg: vae.VAEConfig, tc: TrainConfig, bounds, u, y, key, epochs: int, chunk: int = 50, on_chunk=None,
+            capacity: int | None = None):
     """A fresh model (initialised from ``key``, normalised by ``bounds`` and y) trained ``epochs`` epochs on
-    u [N, n_u] MPa, y [N, n_y] m as :func:`fit` trains; returns (params, Adam state, per-epoch metrics)."""
+    u [N, n_u] MPa, y [N, n_y] m as :func:`fit` trains; returns (params, Adam state, per-epoch metrics).
+    ``capacity``: the rows the dataset is padded to (default N), e.g. one :func:`precompile_fit` compiled for: the
+    same model up to float rounding, and the same steps where ceil(capacity / batch) = ceil(N / batch)."""
     kinit, kt = jax.random.split(key)
     params = vae.init(cfg, kinit, bounds, y)
-    ds = make_dataset(u, y, n_u=cfg.n_u, n_y=cfg.n_y)
+    if capacity is not None:
+        check_int("capacity", capacity, least=len(u))
+    ds = make_dataset(u, y, capacity=capacity, n_u=cfg.n_u, n_y=cfg.n_y)
     return fit(cfg, tc, params, init_opt_state(tc, params), ds, kt, epochs, chunk, on_chunk)
 
 

@@ -123,6 +123,13 @@ def init(cfg: VAEConfig, key: jax.Array, u_bounds, y_data, mask=None) -> dict:
     return {"net": net, "norm": norm}
 
 
+def template(cfg: VAEConfig) -> dict:
+    """Parameters of the right structure and shapes (values meaningless): a restore target, or what a program is
+    compiled for before a model exists."""
+    return init(cfg, jax.random.PRNGKey(0), (np.zeros(cfg.n_u), np.ones(cfg.n_u)),
+                np.stack([np.zeros(cfg.n_y), np.ones(cfg.n_y)]))
+
+
 # ------------------------------------------------------------------------------ normalisation
 def norm_u(params, u):
     n = params["norm"]

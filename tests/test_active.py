@@ -150,8 +150,8 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
     assert s["rounds"] == 1 and robot.asked == [AL.new_per_round] and s["precompile_s"] > 0
     assert robot.measured_then[0] >= 1  # not before D_0's first chunk (2 chunks of 100), whose settle traces first
     marks = [json.loads(x)["phase"] for x in (tmp_path / "a" / "phases.jsonl").read_text().splitlines()]
-    assert marks == ["collect_s", "initial_train_s", "calibrate_s", "precompile_s", "precompile_wait_s",
-                     "first_round_s"]
+    assert marks == ["collect_s", "precompile_model0_s", "precompile_model0_wait_s", "initial_train_s", "calibrate_s",
+                     "precompile_s", "precompile_wait_s", "first_round_s"]
     robot.asked.clear()  # a resume has no model 0 to train beside the compile: round 1 of the call compiles
     beside = []  # called after the call's first round, as its state stood then
     s = pipeline.run_active_learning(tmp_path / "a", p, robot, progress=False, precompile=True,
@@ -192,6 +192,34 @@ def test_round_one_training_compiles_once_model_zero_has_trained_a_chunk(tmp_pat
     assert s["rounds"] == 1 and robot.measured_then[0] >= 1  # the settle: after D_0's first chunk
     assert events.count("round training compile") == 1
     assert events.index("round training compile") > events.index("model 0 chunk")
+
+
+def test_model_zero_programs_compile_while_d0_is_measured_before_round_one_settle(tmp_path, monkeypatch, compiles):
+    """A fresh run compiles model 0's training (D_0 padded to n_initial rows) in a thread from D_0's first chunk,
+    then starts round 1's settle compile; model 0 trains at that capacity and compiles no program of its own."""
+    events, real_pre, real_fit = [], train.precompile_fit, train.fit_new
+    monkeypatch.setattr(train, "precompile_fit", lambda *a, **k: (events.append(("model 0 programs", a[2])),
+                                                                  real_pre(*a, **k)))
+
+    def fit_new(*a, on_chunk=None, capacity=None, **k):
+        events.append(("model 0 trains", capacity, "jit(train)" in compiles))
+        compiles.clear()
+        out = real_fit(*a, on_chunk=on_chunk, capacity=capacity, **k)
+        events.append(("model 0 trained", "jit(train)" in compiles))
+        return out
+
+    monkeypatch.setattr(train, "fit_new", fit_new)
+    cfg = dataclasses.replace(CFG, hidden=(24, 24))  # a model no other test compiled
+    p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=1, adopt_total=10 ** 9,
+                        vae=cfg, train=TC, acq=AC, al=AL, chunk=100)
+    robot = PrecompilingToy()
+    real_settle = robot.precompile
+    robot.precompile = lambda n: (events.append(("settle", robot.measured)), real_settle(n))
+    s = pipeline.run_active_learning(tmp_path, p, robot, progress=False, precompile=True, time_budget_s=1e-3)
+    assert s["rounds"] == 1 and s["precompile_model0_s"] > 0
+    assert events[0] == ("model 0 programs", 200) and events[1][0] in ("settle", "model 0 trains")
+    assert ("model 0 trains", 200, True) in events and ("model 0 trained", False) in events
+    assert [e for e in events if e[0] == "settle"][0][1] >= 1  # after D_0's first chunk of 100
 
 
 def test_collect_calls_first_once_after_its_first_chunk_or_at_once_when_it_has_its_data(tmp_path):

@@ -411,6 +411,25 @@ def test_sets_padded_to_a_precompiled_capacity_train_the_same_models_and_compile
         train.fit_sets(CFG, tc, toy.BOUNDS, sets, keys, 1, capacity=149)
 
 
+def test_one_model_padded_to_a_precompiled_capacity_trains_the_same_model_and_compiles_nothing(compiles):
+    """train.precompile_fit compiles, from shapes alone, what fit_new runs at ``capacity`` (active learning's model 0
+    while D_0 is measured): the training then compiles nothing, and with as many minibatches an epoch (70 and 90
+    rows at batch 32: 3 either way) the model is the tight one's up to float rounding."""
+    tc = train.TrainConfig(epochs=3, batch_size=32)
+    u, y = toy.sample(np.random.default_rng(8), 70)
+    key = jax.random.PRNGKey(9)
+    tight = train.fit_new(CFG, tc, toy.BOUNDS, u, y, key, tc.epochs, chunk=2)
+    train.precompile_fit(CFG, tc, 90, tc.epochs, chunk=2)
+    compiles.clear()
+    padded = train.fit_new(CFG, tc, toy.BOUNDS, u, y, key, tc.epochs, chunk=2, capacity=90)
+    assert "jit(train)" not in compiles
+    np.testing.assert_allclose(padded[2]["loss"], tight[2]["loss"], rtol=1e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(padded[0]), jax.tree_util.tree_leaves(tight[0])):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    with pytest.raises(ValueError, match="capacity must be an integer >= 70"):
+        train.fit_new(CFG, tc, toy.BOUNDS, u, y, key, 1, capacity=69)
+
+
 def test_z_prior_is_the_weighted_mean_and_covariance_and_compiles_once(monkeypatch):
     """fit_z_prior's chunked two-pass sums give the masked mean and covariance of the encoder means (against
     numpy in float64), and datasets of different sizes above the chunk share one compiled program."""
