@@ -3,6 +3,8 @@
 # mujoco / mujoco-mjx come as cp312 wheels carried in .whl/ (scripts/fetch_device_wheels.sh). Results land in $OUT.
 #   JOBS="train train_flags settle conv al compile scale alrun reproduce ik grad" BATCHES=1024,8192,32768 bash scripts/device_bench.sh
 # compile: the traced round's compile time vs its parts' (scripts/bench_compile.py).
+# switch: host rounds beside a tracing thread at two interpreter switch intervals (scripts/bench_switch.py);
+# evalc: the evaluation's first calls, eager / unpadded against compiled chunks / padded (scripts/bench_eval_compiles.py).
 # AL_WARM (al): on,off runs bench_al with the robot's warm starts on and off (MJX: host rounds); warm: bench_warm.py.
 # AL_RACE (al): on,off runs it with settles from starts raced against the reference pose and without (MjxOptions.race_starts).
 # AL_AHEAD (al): on,off runs it with round 1's programs compiled while D_0 and model 0 run, and in round 1.
@@ -117,6 +119,8 @@ for job in ${JOBS:-train settle}; do
     grad) timeout ${GRAD_TIMEOUT:-200} python3 scripts/bench_grad.py --batch "${GRAD_BATCH:-1024}" --backend mujoco,mjx \
               --out "$OUT/bench_grad_gpu.json" 2>&1 | quiet | tail -n 6 ;;
     compile) timeout ${COMPILE_TIMEOUT:-400} python3 scripts/bench_compile.py --out "$OUT/bench_compile_gpu.json" 2>&1 | quiet ;;
+    switch) timeout ${SWITCH_TIMEOUT:-200} python3 scripts/bench_switch.py --rounds "${SWITCH_ROUNDS:-60}" --out "$OUT/bench_switch_gpu.json" 2>&1 | quiet | tail -n 6 ;;
+    evalc) timeout ${EVALC_TIMEOUT:-200} python3 scripts/bench_eval_compiles.py --out "$OUT/bench_eval_compiles_gpu.json" 2>&1 | quiet | tail -n 8 ;;
     scale) timeout ${SCALE_TIMEOUT:-500} python3 scripts/bench_scale.py --per-device "${PER_DEVICE:-32768}" \
               --out "$OUT/bench_scale_gpu.json" 2>&1 | quiet ;;
     alrun) mkdir -p $REPRO; JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT ${ALRUN_TIMEOUT:-550} python3 -m tensegrax.cli active-learn --preset paper --backend mjx \
