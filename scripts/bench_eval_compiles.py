@@ -6,7 +6,7 @@
   sets): encoded eagerly (each operation compiled again for each new row count, as the evaluation did) against
   :func:`tensegrax.vae.fit_z_prior`'s compiled chunks;
 * refinement's first-order predicted poses at the shrinking trial counts of one refinement (128 down to 3):
-  unpadded (a program each count) against :meth:`ImplicitEquilibrium.predict`'s powers of two.
+  unpadded (a program each count) against :meth:`ImplicitEquilibrium.predict`'s padding (8 x a power of four).
 
 Each row: seconds of each call and what the main thread spent compiling in it
 (:class:`tensegrax.jaxcache.CompileClock`). Prints a table and writes JSON.
@@ -69,7 +69,7 @@ def main():
         before = [timed(clock, unpadded, n) for n in counts]
     fresh = ImplicitEquilibrium(s)  # programs of its own: none of the counts above compiled for it
     after = [timed(clock, fresh.predict, q[:n], dx[:n]) for n in counts]
-    for name, r in (("a program each count (before)", before), ("powers of two", after)):
+    for name, r in (("a program each count (before)", before), ("padded to 8, 32, 128", after)):
         rows.append({"what": "predicted poses", "how": name, "rows": list(counts),
                      **{k: round(sum(x[k] for x in r), 3) for k in r[0]}})
     print("| what | how | rows | s | trace s | lower s | compile s |")

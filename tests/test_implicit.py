@@ -121,8 +121,8 @@ def test_precompile_compiles_the_jacobians_a_call_runs(compiles):
 
 
 def test_predict_pads_its_rows_so_shrinking_batches_compile_one_shape():
-    """``predict`` pads to the next power of two (at least 8): refinement's shrinking sets of trial samples
-    compile one program for 1..8 rows, and each row moves as it would alone."""
+    """``predict`` pads to 8 x a power of four: refinement's shrinking sets of trial samples compile one program
+    for 1..8 rows, and each row moves as it would alone."""
     s = _settler()
     ie = ImplicitEquilibrium(s)
     u = robot.sample_uniform(np.random.default_rng(6), 7)

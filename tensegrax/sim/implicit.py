@@ -141,13 +141,16 @@ class ImplicitEquilibrium:
 
     def predict(self, qpos, dx) -> np.ndarray:
         """qpos [B, nq] moved by tangent steps dx [B, nk] (e.g. dx/du @ du: the first-order equilibrium). The rows
-        are padded to the next power of two (at least 8), so a refinement whose active samples shrink step by
-        step compiles a few shapes once, not one a step (on a GPU each took ~0.5 s of the first evaluation)."""
+        are padded to 8 x a power of four (8, 32, 128, ...), so a refinement whose active samples shrink step by
+        step compiles a few shapes once, not one a step (each compiles in ~0.2 s on the 2-core dev box)."""
         qpos, dx = np.asarray(qpos, np.float64), np.asarray(dx, np.float64)
         B = len(qpos)
         if B == 0:
             return qpos.copy()
-        pad = max(8, 1 << max(B - 1, 0).bit_length()) - B
+        rows = 8
+        while rows < B:
+            rows *= 4
+        pad = rows - B
         qpos, dx = np.concatenate([qpos, np.repeat(qpos[:1], pad, 0)]), np.concatenate([dx, np.zeros((pad,) + dx.shape[1:])])
         with jax.enable_x64(True):  # traced in float64 mode, like the rest of this class's compiled pieces
             return np.asarray(self._move(jnp.asarray(qpos), jnp.asarray(dx)), float)[:B]
