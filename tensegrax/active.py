@@ -36,7 +36,7 @@ from flax import struct
 
 from . import acquisition as acq
 from . import checkpoint, train, vae
-from .background import Background
+from .background import Background, Group
 from .checks import check_int
 
 
@@ -207,32 +207,27 @@ class RoundPrograms:
     """The host rounds' programs that do not depend on model 0, each compiled in a background thread of its own:
     ``settle``, the robot's settle of S points (``robot.precompile(S)``; None for a robot without one: C MuJoCo
     compiles nothing, MJX takes ~25 s on a GPU), and ``training``, the round's training on a dataset of
-    ``capacity`` rows (:func:`round_trainer`). The pipeline starts them apart (``.settle.start()`` once D_0's
-    first chunk is in, ``.training.start()`` once model 0's first chunk is), so that neither traces while the
-    main thread traces: two threads tracing at once share one interpreter lock. :meth:`join` waits for both
-    (starting what has not started); ``seconds``: how long they ran, together. The proposal depends on model 0's
+    ``capacity`` rows (:func:`round_trainer`). The pipeline starts them apart (``.settle.start()`` once model 0's
+    training programs have compiled, in a thread started at D_0's first chunk; ``.training.start()`` once model
+    0's first chunk has trained), so that neither traces while the main thread or the other traces: two threads
+    tracing at once share one interpreter lock. :meth:`join` waits for both (starting what has not started); ``seconds``: how long they ran, together. The proposal depends on model 0's
     calibration (eq. 9's weights are constants of its program) and compiles in round 1."""
 
     def __init__(self, robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int):
         self.settle = (Background("precompile-settle", robot.precompile, al.new_per_round, start=False)
                        if hasattr(robot, "precompile") else None)
         self.training = Background("precompile-training", _compile_round_training, cfg, tc, al, capacity, start=False)
-
-    def _parts(self) -> list:
-        return [b for b in (self.settle, self.training) if b is not None]
+        self._group = Group(self.settle, self.training)
 
     def start(self) -> None:
-        for b in self._parts():
-            b.start()
+        self._group.start()
 
     def join(self) -> None:
-        for b in self._parts():
-            b.join()
+        self._group.join()
 
     @property
     def seconds(self) -> float | None:
-        s = [b.seconds for b in self._parts()]
-        return None if None in s else sum(s)
+        return self._group.seconds
 
 
 def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int,

@@ -74,3 +74,24 @@ class Background:
         self._thread.join()
         if self._error is not None:
             raise self._error
+
+
+class Group:
+    """Several :class:`Background` threads (None entries ignored) started, joined and timed together: ``seconds`` is
+    the sum of their times (None until all have ended)."""
+
+    def __init__(self, *parts):
+        self.parts = [b for b in parts if b is not None]
+
+    def start(self) -> None:
+        for b in self.parts:
+            b.start()
+
+    def join(self) -> None:
+        for b in self.parts:
+            b.join()
+
+    @property
+    def seconds(self) -> float | None:
+        s = [b.seconds for b in self.parts]
+        return None if None in s else sum(s)

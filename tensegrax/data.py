@@ -234,6 +234,18 @@ def measure_resumable(fn, u: np.ndarray, partial, chunk: int = 64, meta: dict | 
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
+def _once(f):
+    """A function that calls ``f()`` (None: nothing) on its first call only."""
+    done = [f is None]
+
+    def call():
+        if not done[0]:
+            done[0] = True
+            f()
+
+    return call
+
+
 def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, desc: str = "collect D0",
             first=None) -> dict:
     """Measure u [N, n] through ``robot`` in chunks; resumable. Returns {u, y [N, m], settled [N]}.
@@ -244,26 +256,22 @@ def collect(robot, u: np.ndarray, path, chunk: int = 64, progress: bool = True, 
     the same u picks up where it stopped; the finished set goes to ``path`` atomically.
     """
     path = pathlib.Path(path)
+    once = _once(first)
     if path.exists():
         d = dict(np.load(path))
         if not np.array_equal(d["u"], u):
             raise ValueError(f"{path} holds other inputs than this run's; use a fresh output folder")
-        if first is not None:
-            first()
+        once()
         return d
-    called = [first is None]
 
     def measure(uc):
         m = robot.measure(uc)
-        if not called[0]:
-            called[0] = True
-            first()
+        once()
         return {"y": np.asarray(m.y, float), "settled": np.asarray(m.settled, bool)}
 
     partial = path.with_suffix(".partial.npz")
     d = {"u": u, **measure_resumable(measure, u, partial, chunk, progress=progress, desc=desc)}
-    if not called[0]:  # a resume with every chunk measured already
-        first()
+    once()  # (a resume with every chunk measured already)
     save_npz_atomic(path, **d)
     partial.unlink()
     return d

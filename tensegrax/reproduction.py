@@ -12,7 +12,7 @@ import numpy as np
 
 from . import evaluate, figures, report, scratch
 from . import ik as iklib
-from .background import Background, host_idle
+from .background import Background, Group, host_idle
 from .checkpoint import params_template
 from .checks import check_int
 from .data import collect, measured, save_json_atomic, save_text_atomic
@@ -277,11 +277,7 @@ def reproduce(out, preset: Preset, robot, seed: int = 0, robot_name: str = "sim"
     ahead = host_idle() if precompile is None else precompile
     refine = Background("precompile-eval", _eval_programs, settler, implicit, preset, start=False) if ahead else None
     trainings = scratch.TrainingsAhead(preset, model_seeds) if ahead and scratch.one_run() else None
-
-    def beside():
-        for b in (refine, trainings):
-            if b is not None:
-                b.start()
+    beside = Group(refine, trainings).start
 
     al_sum = run_active_learning(out / "active", preset, robot, seed=seed, robot_name=robot_name, progress=progress,
                                  time_budget_s=time_budget_s, traced=traced, precompile=precompile,

@@ -42,3 +42,15 @@ def test_the_switch_interval_is_short_while_any_background_runs_and_restored_aft
     second.set()
     b.join()
     assert sys.getswitchinterval() == before
+
+
+def test_a_group_starts_joins_and_times_its_threads_and_ignores_none():
+    calls = []
+    a = Background("a", calls.append, "a", start=False)
+    b = Background("b", calls.append, "b", start=False)
+    g = background.Group(a, None, b)
+    assert g.seconds is None and calls == []
+    g.start()
+    g.join()
+    assert sorted(calls) == ["a", "b"] and g.seconds == a.seconds + b.seconds
+    assert background.Group(None).seconds == 0
