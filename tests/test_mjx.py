@@ -72,6 +72,24 @@ def test_residual_is_mjx_inverse_and_matches_c(mjx_free, free_settler):
         assert np.abs(np.asarray(lean[i]) - rc).max() < 1e-4 * scale  # float32 vs float64
 
 
+def test_nodes_in_closed_form_are_mjx_kinematics_and_c_mujocos_sites(mjx_settler, settler):
+    """The settle's node positions and cylinder lengths (the closed form's kinematics) are MJX's kinematics and
+    tendons to float32 round-off, and C MuJoCo's sites, at bent states."""
+    s = mjx_settler
+    rng = np.random.default_rng(11)
+    q = jax.vmap(s.integrate)(jnp.broadcast_to(s.const.qpos_ref, (4,) + s.const.qpos_ref.shape),
+                              jnp.asarray(0.2 * rng.normal(size=(4, s.layout.nk)), jnp.float32))
+    x, cyl = jax.jit(jax.vmap(s.nodes))(q)
+    xr, cylr = jax.jit(jax.vmap(s.nodes_reference))(q)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(xr), rtol=0, atol=2e-6)
+    np.testing.assert_allclose(np.asarray(cyl), np.asarray(cylr), rtol=0, atol=2e-6)
+    assert np.abs(np.asarray(x) - np.asarray(x[0])).max() > 0.05  # the states differ: a real comparison
+    d = mujoco.MjData(settler.model)
+    d.qpos[:] = np.asarray(q[1], float)
+    mujoco.mj_kinematics(settler.model, d)
+    np.testing.assert_allclose(np.asarray(x[1]), d.site_xpos[settler.site_ids], rtol=0, atol=2e-6)
+
+
 def test_exp_map_matches_mj_integratepos(mjx_settler, settler):
     s = mjx_settler
     rng = np.random.default_rng(3)

@@ -158,7 +158,14 @@ class MjxPhysics:
         return 0.5 * (J + J.T)
 
     def nodes(self, qpos: jax.Array):
-        """Node positions [40, 3] m and cylinder lengths [40] m at qpos [nq]."""
+        """Node positions [40, 3] m and cylinder lengths [40] m at qpos [nq]: the closed form's kinematics
+        (:class:`ClosedFormStatics`' sites and tendon lengths), equal to MJX's to float32 round-off
+        (:meth:`nodes_reference`; a test compares them). Every settle program traces it once: 0.07 s, where MJX's
+        kinematics and tendons took 1.1 s on the 2-core dev box."""
+        return self.statics.sites(qpos)[self.site_ids], self.statics.lengths(qpos)[self.cyl_ids]
+
+    def nodes_reference(self, qpos: jax.Array):
+        """The same through MJX's kinematics and tendons (for checks)."""
         d = self._d0.replace(qpos=qpos)
         d = mjx.kinematics(self.mx, d)
         d = mjx.tendon(self.mx, d)
