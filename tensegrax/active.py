@@ -210,8 +210,9 @@ class RoundPrograms:
     ``capacity`` rows (:func:`round_trainer`). The pipeline starts them apart (``.settle.start()`` once model 0's
     training programs have compiled, in a thread started at D_0's first chunk; ``.training.start()`` once model
     0's first chunk has trained), so that neither traces while the main thread or the other traces: two threads
-    tracing at once share one interpreter lock. :meth:`join` waits for both (starting what has not started); ``seconds``: how long they ran, together. The proposal depends on model 0's
-    calibration (eq. 9's weights are constants of its program) and compiles in round 1."""
+    tracing at once share one interpreter lock. :meth:`join` waits for both (starting what has not started);
+    ``seconds``: how long they ran, together. The proposal depends on model 0's calibration (eq. 9's weights are
+    constants of its program) and compiles in round 1."""
 
     def __init__(self, robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int):
         self.settle = (Background("precompile-settle", robot.precompile, al.new_per_round, start=False)
