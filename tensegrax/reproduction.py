@@ -10,10 +10,9 @@ import time
 import jax
 import numpy as np
 
-from . import evaluate, figures, report, scratch
+from . import evaluate, figures, report, scratch, vae
 from . import ik as iklib
 from .background import Background, Group, host_idle
-from .checkpoint import params_template
 from .checks import check_int
 from .data import collect, measured, save_json_atomic, save_text_atomic
 from .jaxcache import CompileClock, Laps
@@ -59,7 +58,7 @@ def _eval_programs(settler, implicit, preset: Preset) -> None:
     the rings' targets (both decodings), the tip Jacobians in :class:`iklib.RefineConfig`'s chunks and, where the
     settler compiles, its settle of the report's postures from predicted poses (its targets x
     :data:`iklib.REPORT_POSTURES`), a program the rounds do not compile."""
-    params = params_template(preset.vae)
+    params = vae.template(preset.vae)
     steps = sorted({0, preset.ik_projection})
     for T in sorted({evaluate.N_CENTRE + evaluate.N_PERIPHERY, preset.rings * preset.ring_targets}):
         for k in steps:

@@ -239,35 +239,39 @@ PRIOR_CHUNK = 8192
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _prior_sums(cfg, params, u, w, mean):
-    """(sum w, sum w mu_z, sum w (mu_z - mean)(mu_z - mean)^T) over one chunk u [C, n] MPa, weights w [C]."""
+def _prior_moments(cfg, params, u, w):
+    """(sum w, weighted mean, sum w (mu_z - mean)(mu_z - mean)^T about that mean) of the encoder means over
+    one chunk u [C, n] MPa with weights w [C] (a chunk of weight 0 gives a zero mean and scatter)."""
     _, _, mz, _ = encode(cfg, params, u)
-    dz = (mz - mean) * w[:, None]
-    return w.sum(), (w[:, None] * mz).sum(0), dz.T @ (mz - mean)
+    n = w.sum()
+    mean = (w[:, None] * mz).sum(0) / jnp.maximum(n, 1e-30)
+    dz = mz - mean
+    return n, mean, (dz * w[:, None]).T @ dz
 
 
 def fit_z_prior(cfg, params, u, mask=None):
     """Mean [d] and covariance [d, d] of the encoder means mu_z over a dataset u [N, n] MPa (masked).
 
-    The rows go through in zero-weight-padded chunks of :data:`PRIOR_CHUNK`, the sums are taken in float64 on
-    the host and the covariance about the mean of a first pass: one compiled program serves every dataset of
-    that size or more (the reproduction's 40,000 and 70,000 rows alike), where an eager encoding compiled each
-    of its operations again for each new row count."""
+    One pass of zero-weight-padded chunks of :data:`PRIOR_CHUNK`: each chunk's weight, mean and scatter about
+    its own mean, combined on the host in float64 (Chan et al.'s pairwise update), so one compiled program
+    serves every dataset of that size or more (the reproduction's 40,000 and 70,000 rows alike), where an
+    eager encoding compiled each of its operations again for each new row count. Raises ValueError when no
+    row has weight."""
     u = np.asarray(u, np.float32)
     w = np.ones(len(u), np.float32) if mask is None else np.asarray(mask, np.float32)
+    if w.shape != (len(u),):
+        raise ValueError(f"fit_z_prior: a mask of shape {w.shape} for {len(u)} rows")
+    if not w.sum() > 0:
+        raise ValueError(f"fit_z_prior: no row of the {len(u)} has weight")
     c = min(PRIOR_CHUNK, 1 << max(int(len(u)) - 1, 0).bit_length())
     pad = -len(u) % c
     u, w = np.concatenate([u, np.zeros((pad, u.shape[1]), np.float32)]), np.concatenate([w, np.zeros(pad, np.float32)])
-
-    def sums(mean):
-        parts = [_prior_sums(cfg, params, u[i:i + c], w[i:i + c], mean) for i in range(0, len(u), c)]
-        return [sum(np.asarray(p[k], np.float64) for p in parts) for k in range(3)]
-
-    n, s1, _ = sums(jnp.zeros(cfg.n_z, jnp.float32))
-    n = max(float(n), 1.0)
-    mean = s1 / n
-    _, _, s2 = sums(jnp.asarray(mean, jnp.float32))
-    return jnp.asarray(mean, jnp.float32), jnp.asarray(s2 / max(n - 1.0, 1.0), jnp.float32)
+    parts = [[np.asarray(a, np.float64) for a in _prior_moments(cfg, params, u[i:i + c], w[i:i + c])]
+             for i in range(0, len(u), c)]
+    n = sum(p[0] for p in parts)
+    mean = sum(p[0] * p[1] for p in parts) / n
+    scatter = sum(p[2] + p[0] * np.outer(p[1] - mean, p[1] - mean) for p in parts)
+    return jnp.asarray(mean, jnp.float32), jnp.asarray(scatter / max(n - 1.0, 1.0), jnp.float32)
 
 
 def sample_z(key, mean, cov, n: int):

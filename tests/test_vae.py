@@ -431,11 +431,11 @@ def test_one_model_padded_to_a_precompiled_capacity_trains_the_same_model_and_co
 
 
 def test_z_prior_is_the_weighted_mean_and_covariance_and_compiles_once(monkeypatch):
-    """fit_z_prior's chunked two-pass sums give the masked mean and covariance of the encoder means (against
+    """fit_z_prior's chunked one-pass moments give the masked mean and covariance of the encoder means (against
     numpy in float64), and datasets of different sizes above the chunk share one compiled program."""
     p, _, _ = _params()
     monkeypatch.setattr(vae, "PRIOR_CHUNK", 256)
-    vae._prior_sums.clear_cache()
+    vae._prior_moments.clear_cache()
     rng = np.random.default_rng(4)
     for n in (700, 1000, 300):
         u, _ = toy.sample(rng, n)
@@ -444,7 +444,20 @@ def test_z_prior_is_the_weighted_mean_and_covariance_and_compiles_once(monkeypat
         mean, cov = vae.fit_z_prior(CFG, p, u, w)
         np.testing.assert_allclose(np.asarray(mean), mz.mean(0), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(np.asarray(cov), np.cov(mz.T), rtol=1e-4, atol=1e-6)
-    assert vae._prior_sums._cache_size() == 1
+    assert vae._prior_moments._cache_size() == 1
     small = vae.fit_z_prior(CFG, p, u[:5])  # below the chunk: the next power of two, no mask
     mz5 = np.asarray(vae.encode(CFG, p, jnp.asarray(u[:5], jnp.float32))[2], float)
     np.testing.assert_allclose(np.asarray(small[1]), np.cov(mz5.T), rtol=1e-4, atol=1e-6)
+    u, _ = toy.sample(rng, 800)  # a whole chunk without weight adds nothing
+    w = np.ones(800, bool)
+    w[256:512] = False
+    mz = np.asarray(vae.encode(CFG, p, jnp.asarray(u, jnp.float32))[2], float)[w]
+    mean, cov = vae.fit_z_prior(CFG, p, u, w)
+    np.testing.assert_allclose(np.asarray(mean), mz.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cov), np.cov(mz.T), rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="no row of the 0 has weight"):
+        vae.fit_z_prior(CFG, p, np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="no row of the 800 has weight"):
+        vae.fit_z_prior(CFG, p, u, np.zeros(800, bool))
+    with pytest.raises(ValueError, match=r"a mask of shape \(799,\) for 800 rows"):
+        vae.fit_z_prior(CFG, p, u, np.ones(799, bool))
