@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Fill the ignored .whl/ with the Python 3.12 wheels the device image lacks (it has jax+CUDA, flax,
 # optax, numpy, scipy, absl, etils): mujoco and mujoco-mjx at the versions installed here, so the GPU
-# runs the same physics code as the tests, plus what those two import. ~31 MB; carry ".whl" in `run`.
+# runs the same physics code as the tests, plus what those two import, and flatbuffers (jax.export's
+# files, tensegrax/jaxcache.py). ~31 MB; carry ".whl" in `run`.
 #   bash scripts/fetch_device_wheels.sh      (after `pip install -e .`)
 # GL=1 adds the EGL loaders (below). MINIMAL=1: only what the settle and training import (mujoco, mujoco-core, mujoco-mjx, trimesh; ~18 MB,
 # no viewer or GL, so no posture renders), leaving room in the 64 MiB a call carries for a state pack.
@@ -9,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 v() { python -c "from importlib.metadata import version; print(version('$1'))"; }
 MJ=$(v mujoco) MJX=$(v mujoco-mjx)
-pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh) viewer=(websockets glfw pyopengl)
+pkgs=("mujoco==$MJ" "mujoco-mjx==$MJX" trimesh flatbuffers) viewer=(websockets glfw pyopengl)
 # mujoco 4.1 split its compiled core and viewer into packages of their own
 python - <<PY && pkgs+=("mujoco-core==$MJ") && viewer+=("mujoco-studio==$MJ" "mujoco-studio-wasm==$MJ")
 import sys

@@ -11,24 +11,40 @@ Where: ``$TENSEGRAX_COMPILE_CACHE`` if set (``off`` turns the cache off), else
 own is left alone. Programs that compile in under a second are not stored. The folder is not pruned (JAX's
 size bound needs the ``filelock`` package); a paper reproduction adds a few hundred MB at most, and deleting
 the folder is always safe.
+
+XLA's cache starts after tracing and lowering, which a new process runs again (the MJX settle of 8,192 inputs
+traces in ~4 s on the 2-core dev box, ~9 s on the H100 machine's host). :class:`Stored` keeps such a program's
+traced and lowered form beside XLA's entries (``jax.export``), keyed by everything the trace reads, so a rerun
+reads it back in a fraction of a second and goes straight to XLA's cache.
 """
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import os
 import pathlib
+import pickle
+import sys
 import threading
 import time
+import warnings
 
 MIN_COMPILE_S = 1.0
+
+
+def cache_dir_setting() -> str:
+    """``$TENSEGRAX_COMPILE_CACHE`` as set ("off" in any case reads "off"; "" when unset)."""
+    v = os.environ.get("TENSEGRAX_COMPILE_CACHE", "").strip()
+    return "off" if v.lower() == "off" else v
 
 
 def cache_dir() -> pathlib.Path | None:
     """The folder the command line caches compiled programs in, or None (turned off or set by the user)."""
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return None
-    v = os.environ.get("TENSEGRAX_COMPILE_CACHE", "").strip()
-    if v.lower() == "off":
+    v = cache_dir_setting()
+    if v == "off":
         return None
     if v:
         return pathlib.Path(v).expanduser()
@@ -37,10 +53,14 @@ def cache_dir() -> pathlib.Path | None:
 
 
 def enable() -> pathlib.Path | None:
-    """Point JAX's persistent cache at :func:`cache_dir`; a folder that can't be made or written leaves the
-    cache off (compiling as before is never an error). Returns the folder in use, or None."""
+    """Point JAX's persistent cache at :func:`cache_dir`, and keep traced programs beside it
+    (:func:`keep_programs`; in the user's own ``JAX_COMPILATION_CACHE_DIR`` where that is set); a folder that
+    can't be made or written leaves the cache off (compiling as before is never an error). Returns the folder
+    in use, or None."""
     path = cache_dir()
     if path is None:
+        users = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+        keep_programs(pathlib.Path(users) / PROGRAMS if users and cache_dir_setting() != "off" else None)
         return None
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -52,6 +72,7 @@ def enable() -> pathlib.Path | None:
 
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+    keep_programs(path / PROGRAMS)
     return path
 
 
@@ -113,3 +134,130 @@ class Laps:
     def __call__(self, name: str) -> None:
         now = time.perf_counter()
         self.seconds[name], self.compile_s[name], self._t = round(now - self._t, 2), self._clock.lap(), now
+
+
+# ------------------------------------------------------------------------------ traced programs kept on disk
+#: the folder inside XLA's cache folder that :class:`Stored` keeps its programs in
+PROGRAMS = "tensegrax-programs"
+_programs: list = [None]
+
+
+def keep_programs(path) -> None:
+    """Keep :class:`Stored` programs in ``path`` from now on in this process (None: keep none, the default of a
+    library call; the command line keeps them beside XLA's cache, :func:`enable`)."""
+    _programs[0] = None if path is None else pathlib.Path(path)
+
+
+def programs_dir() -> pathlib.Path | None:
+    """Where :class:`Stored` keeps programs (:func:`keep_programs`), or None (nothing kept)."""
+    return _programs[0]
+
+
+@functools.cache
+def source_digest() -> str:
+    """SHA-256 of every module of the package (paths and bytes): a stored program is stale once any changes."""
+    h = hashlib.sha256()
+    root = pathlib.Path(__file__).parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import jax
+    import jaxlib
+    import numpy
+
+    mods = {"jax": jax, "jaxlib": jaxlib, "numpy": numpy}
+    out = {k: getattr(m, "__version__", "?") for k, m in mods.items()}
+    mujoco = sys.modules.get("mujoco")
+    out["mujoco"] = getattr(mujoco, "__version__", None)
+    out["python"] = sys.version.split()[0]
+    out["x64"] = bool(jax.config.jax_enable_x64)
+    return out
+
+
+class Stored:
+    """A jitted function's program for fixed argument shapes, traced and lowered once per machine.
+
+    ``Stored(fn, specs, name, key)``: ``fn`` a ``jax.jit`` function of positional arrays, ``specs`` their
+    ``jax.ShapeDtypeStruct`` (shardings included), ``key`` a JSON-able dict of everything else the trace reads
+    (model, options). The file's name digests that key with the package's source, the jax / jaxlib / numpy /
+    mujoco versions and the devices, so a stale file is never read. The first use exports the program
+    (``jax.export``: trace and lower, as a call would) and writes it; later processes read it back. Either way
+    the calls run the exported program, whose XLA compile the persistent cache then keeps. Where no programs are
+    kept (:func:`keep_programs`), or export, the write or the read fails (a warning says why), it runs ``fn``.
+    ``stored.lower(*specs)`` gives the program's ``Lowered`` (to compile ahead) as ``fn.lower`` does.
+    """
+
+    def __init__(self, fn, specs, name: str, key: dict):
+        self.fn, self.specs, self.name = fn, tuple(specs), name
+        self._key = key
+        self._call = None  # (jitted exported call, output tree), made on first use
+        self._lock = threading.Lock()
+
+    def path(self) -> pathlib.Path | None:
+        import jax
+
+        folder = programs_dir()
+        if folder is None:
+            return None
+        ident = {"name": self.name, "key": self._key, "source": source_digest(), "versions": _versions(),
+                 "devices": [(d.platform, d.device_kind) for d in jax.devices()],
+                 "args": [(tuple(s.shape), str(s.dtype), str(getattr(s, "sharding", None))) for s in self.specs]}
+        digest = hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()[:32]
+        return folder / f"{self.name}-{digest}.pkl"
+
+    def _program(self):
+        with self._lock:
+            if self._call is None:
+                self._call = self._load()
+            return self._call
+
+    def _load(self):
+        import jax
+        from jax import export
+
+        path = self.path()
+        if path is None:
+            return False
+        blob = None
+        if path.exists():
+            try:
+                blob = pickle.loads(path.read_bytes())
+            except Exception:  # damaged (a crash mid-write leaves only a .tmp file, but disks fail): made again
+                path.unlink(missing_ok=True)
+        try:
+            if blob is None:
+                tree = []
+
+                def flat(*args):
+                    out = self.fn(*args)
+                    leaves, t = jax.tree_util.tree_flatten(out)
+                    tree.append(t)
+                    return tuple(leaves)
+
+                exp = export.export(jax.jit(flat))(*self.specs)
+                blob = {"exported": bytes(exp.serialize()), "tree": tree[0]}
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".tmp{os.getpid()}")
+                tmp.write_bytes(pickle.dumps(blob))
+                os.replace(tmp, path)
+            return jax.jit(export.deserialize(bytearray(blob["exported"])).call), blob["tree"]
+        except Exception as e:  # a program kept on disk saves time; never an error
+            warnings.warn(f"{self.name}: traced program not kept ({type(e).__name__}: {str(e)[:200]}); tracing it "
+                          "in each process", RuntimeWarning, stacklevel=3)
+            return False
+
+    def __call__(self, *args):
+        prog = self._program()
+        if not prog:
+            return self.fn(*args)
+        import jax
+
+        call, tree = prog
+        return jax.tree_util.tree_unflatten(tree, list(call(*args)))
+
+    def lower(self, *specs):
+        prog = self._program()
+        return self.fn.lower(*specs) if not prog else prog[0].lower(*specs)

@@ -79,3 +79,13 @@ def compiles():
     jax.monitoring.register_event_duration_secs_listener(on)
     yield seen
     jax.monitoring.unregister_event_duration_listener(on)
+
+
+@pytest.fixture(autouse=True)
+def _no_program_store_between_tests():
+    """A test that runs the command line in this process turns on the traced-program store
+    (``jaxcache.enable``); the next test starts without it, as a library caller does."""
+    yield
+    from tensegrax import jaxcache
+
+    jaxcache.keep_programs(None)

@@ -120,6 +120,28 @@ def test_precompile_compiles_the_jacobians_a_call_runs(compiles):
     assert "jit(_jacobians_one)" not in compiles and dn.shape == (3, 40, 3, 40) and np.all(np.isfinite(dx))
 
 
+def test_stored_jacobians_equal_the_traced_ones(tmp_path):
+    """Where traced programs are kept (the command line), the Jacobians (float64 inside) run exported
+    (jaxcache.Stored) and equal the directly traced program's; a second instance reads the file back."""
+    from tensegrax import jaxcache
+
+    s = _settler()
+    u = robot.sample_uniform(np.random.default_rng(8), 3)
+    _, q = s.settle(u, return_qpos=True)
+    want = ImplicitEquilibrium(s).jacobians(q, u)
+    jaxcache.keep_programs(tmp_path)
+    try:
+        got = ImplicitEquilibrium(s).jacobians(q, u)
+        assert [f.name.split("-")[0] for f in tmp_path.iterdir()] == ["ift"]
+        again = ImplicitEquilibrium(s).jacobians(q, u)
+    finally:
+        jaxcache.keep_programs(None)
+    for a, b, c in zip(want, got, again):
+        assert a.dtype == b.dtype
+        np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-9)
+        np.testing.assert_array_equal(c, b)
+
+
 def test_predict_pads_its_rows_so_shrinking_batches_compile_one_shape():
     """``predict`` pads to 8 x a power of four: refinement's shrinking sets of trial samples compile one program
     for 1..8 rows, and each row moves as it would alone."""

@@ -381,6 +381,28 @@ def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settl
     assert_agrees_with_c(jax.tree.map(lambda a: a[:8], eq), ec)
 
 
+@pytest.mark.slow  # two compiles of the settle (~25 s)
+def test_a_new_settler_reads_its_traced_program_back(tmp_path, agree_inputs, mjx_batch):
+    """Where XLA's persistent cache is in use the settle's traced program is kept (jaxcache.Stored): a second
+    settler, as in a new process, traces nothing, and both give the fixture's equilibria."""
+    from tensegrax import jaxcache
+
+    u = agree_inputs[:8]
+    jaxcache.keep_programs(tmp_path)
+    try:
+        clock = jaxcache.CompileClock()
+        first = MjxSettler().settle(u)
+        assert clock.lap()["trace"] > 0.5 and len(list(tmp_path.iterdir())) == 1
+        again = MjxSettler().settle(u)
+        assert clock.lap()["trace"] < 0.2
+    finally:
+        jaxcache.keep_programs(None)
+    for eq in (first, again):
+        np.testing.assert_array_equal(eq.converged, mjx_batch[0].converged[:8])
+        np.testing.assert_allclose(eq.tip, again.tip, atol=0)
+    np.testing.assert_allclose(first.tip[first.converged], mjx_batch[0].tip[:8][first.converged], atol=2e-4)
+
+
 @pytest.mark.slow  # ~10 s of compiles: the everyday tier keeps under 5 minutes (test_al_step_compiles_once_across_rounds stays in it)
 def test_compiles_once_per_batch_shape(mjx_settler, mjx_batch):
     before = mjx_settler._solve._cache_size()
@@ -686,8 +708,11 @@ from tensegrax.sim.mjx import MjxSettler
 assert len(jax.devices()) == 4, jax.devices()
 u = np.load(sys.argv[1])
 free = assets.without_strut_contact(assets.model_xml())
+from tensegrax import jaxcache
+jaxcache.keep_programs(sys.argv[3])  # the programs run exported (jaxcache.Stored)
 s1, s = MjxSettler(xml=free, relin_frac=1.0), MjxSettler(xml=free)
 e1, eq = s1.settle(u), s.settle(u)
+assert len(list(__import__("pathlib").Path(sys.argv[3]).iterdir())) == 2
 np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip=eq.tip, nodes=eq.nodes,
          converged=eq.converged, linalg=s.linalg)
 """
@@ -696,11 +721,13 @@ np.savez(sys.argv[2], tip1=e1.tip, nodes1=e1.nodes, converged1=e1.converged, tip
 @pytest.mark.slow
 def test_sharded_over_four_cpu_devices_equals_unsharded(mjx_free, agree_inputs, free_settler, tmp_path):
     """Sharding changes nothing but the vectorisation (the contact-free model: the bounds below are its
-    tolerance's, 1e-2 N; with contact's 3e-2 a borderline sample may end on either side)."""
+    tolerance's, 1e-2 N; with contact's 3e-2 a borderline sample may end on either side). The sharded
+    settles run their exported programs (XLA's cache in use, jaxcache.Stored)."""
     settler = free_settler
     np.save(tmp_path / "u.npy", agree_inputs)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz")], env=env)
+    proc = subprocess.Popen([sys.executable, "-c", _SHARDED, str(tmp_path / "u.npy"), str(tmp_path / "o.npz"),
+                             str(tmp_path / "cache")], env=env)
     try:  # the one-device reference compiles here while the sharded run compiles there (compiles use a core each)
         e1 = MjxSettler(xml=mjx_free.xml, relin_frac=1.0).settle(agree_inputs)
         eq = mjx_free.settle(agree_inputs)

@@ -23,6 +23,7 @@ so), never zeros.
 from __future__ import annotations
 
 import functools
+import hashlib
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,7 @@ import mujoco
 import numpy as np
 
 from .. import geometry as geo
+from ..jaxcache import Stored
 from .common import TOP_NODES
 from .mjx_physics import contact_pairs
 from .newton import Layout, integrate
@@ -65,6 +67,7 @@ class ImplicitEquilibrium:
         self.nq = m.nq
         self.settle = self._make_settle()
         self._jac = jax.jit(jax.vmap(self._jacobians_one))
+        self._jac_stored = {}  # batch size: jaxcache.Stored of _jac (its trace kept where XLA's cache is in use)
         self._move = jax.jit(jax.vmap(self._integrate))
 
     # ------------------------------------------------------------------ pure pieces (float64 inside)
@@ -125,14 +128,23 @@ class ImplicitEquilibrium:
         """Compile, without running anything, :meth:`jacobians` of B samples (the reproduction does it while its
         models train: on the H200 of 2026-12-23 tracing and compiling it took 10.5 s of the first evaluation)."""
         with jax.enable_x64(True):  # the caller's thread only (jax's config contexts are thread-local)
-            self._jac.lower(jax.ShapeDtypeStruct((int(B), self.nq), jnp.float32),
-                            jax.ShapeDtypeStruct((int(B), self.settler.model.nu), jnp.float32)).compile()
+            prog = self._jac_program(int(B))
+            prog.lower(*prog.specs).compile()
+
+    def _jac_program(self, B: int) -> Stored:
+        """:meth:`jacobians`' program for B samples (call it under ``jax.enable_x64``)."""
+        if B not in self._jac_stored:
+            specs = (jax.ShapeDtypeStruct((B, self.nq), jnp.float32),
+                     jax.ShapeDtypeStruct((B, self.settler.model.nu), jnp.float32))
+            self._jac_stored[B] = Stored(self._jac, specs, "ift-jacobians",
+                                         {"xml": hashlib.sha256(self.settler.xml.encode()).hexdigest()})
+        return self._jac_stored[B]
 
     def jacobians(self, qpos, u) -> tuple[np.ndarray, np.ndarray]:
         """(dnodes/du [B, 40, 3, 40] m/MPa, dx/du [B, nk, 40] in the settle's tangent space) at equilibria
         qpos [B, nq] under u [B, 40] MPa: one compiled, batched call."""
         with jax.enable_x64(True):
-            out = self._jac(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32))
+            out = self._jac_program(len(u))(jnp.asarray(qpos, jnp.float32), jnp.asarray(u, jnp.float32))
         return tuple(np.asarray(a) for a in out)
 
     def node_jacobian(self, qpos, u) -> np.ndarray:

@@ -48,6 +48,7 @@ needs ~10.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +57,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from .. import assets
+from ..jaxcache import Stored
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
 from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
 from .mjx_physics import MjxPhysics
@@ -113,6 +115,7 @@ class MjxSettler(MjxPhysics):
         # warm starts (settle's qpos0): programs of their own, compiled on first use
         self._solve_from = jax.jit(per_device(lambda u, q0: self.solve_batch(self.const, u, q0), 2))
         self._in_sharding = NamedSharding(self.mesh, spec)
+        self._stored = {}  # (padded batch, starts, streamed): jaxcache.Stored
         if self.pool is not None:
             self._stream = jax.jit(per_device(lambda u: self.solve_stream(self.const, u, self.pool)))
             self._stream_from = jax.jit(per_device(lambda u, q0: self.solve_stream(self.const, u, self.pool, q0), 2))
@@ -364,19 +367,26 @@ class MjxSettler(MjxPhysics):
         """Compile, without running, the program a :meth:`settle` of B inputs runs (its first part above the largest
         of ``batch_sizes``), with ``starts`` the one from given starts (``qpos0``), so that call starts at once."""
         n = self.padded_size(min(int(B), self._cap(int(B))))
-        spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32, sharding=self._in_sharding)
-        args = (spec(n, self.model.nu),) + ((spec(n, self.model.nq),) if starts else ())
-        self._program(n, starts).lower(*args).compile()
+        prog = self._program(n, starts)
+        prog.lower(*prog.specs).compile()
 
     def _cap(self, B: int) -> int:
         """The most inputs one compiled call settles (a call of B above it goes in parts)."""
         return self.batch_sizes[-1] if self.batch_sizes is not None else B
 
     def _program(self, padded: int, starts: bool):
-        """The jitted settle a call of ``padded`` inputs runs: streamed or one batch, from given starts or not."""
-        if self.streams(padded):
-            return self._stream_from if starts else self._stream
-        return self._solve_from if starts else self._solve
+        """The jitted settle a call of ``padded`` inputs runs: streamed or one batch, from given starts or not;
+        its traced program kept on disk where XLA's persistent cache is in use (:class:`jaxcache.Stored`)."""
+        stream = self.streams(padded)
+        key = (padded, starts, stream)
+        if key not in self._stored:
+            fn = (self._stream_from if starts else self._stream) if stream else self._solve_from if starts else self._solve
+            spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32, sharding=self._in_sharding)
+            specs = (spec(padded, self.model.nu),) + ((spec(padded, self.model.nq),) if starts else ())
+            what = {"xml": hashlib.sha256(self.xml.encode()).hexdigest(), "options": repr(self.options),
+                    "devices": [str(d) for d in self.devices], "starts": starts, "stream": stream}
+            self._stored[key] = Stored(fn, specs, "mjx-settle", what)
+        return self._stored[key]
 
     def settle(self, u, clip: bool = False, return_qpos: bool = False, qpos0=None):
         """Settle pressures u: [B, 40] MPa. Returns :class:`Equilibrium` (numpy); with ``return_qpos``
