@@ -219,7 +219,7 @@ class Stored:
         from jax import export
 
         path = self.path()
-        if path is None:
+        if path is None or path.with_suffix(".failed").exists():  # an export failed here before: not again
             return False
         blob = None
         if path.exists():
@@ -229,25 +229,40 @@ class Stored:
                 path.unlink(missing_ok=True)
         try:
             if blob is None:
-                tree = []
-
-                def flat(*args):
-                    out = self.fn(*args)
-                    leaves, t = jax.tree_util.tree_flatten(out)
-                    tree.append(t)
-                    return tuple(leaves)
-
-                exp = export.export(jax.jit(flat))(*self.specs)
-                blob = {"exported": bytes(exp.serialize()), "tree": tree[0]}
+                blob = self._export()
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(f".tmp{os.getpid()}")
                 tmp.write_bytes(pickle.dumps(blob))
                 os.replace(tmp, path)
             return jax.jit(export.deserialize(bytearray(blob["exported"])).call), blob["tree"]
         except Exception as e:  # a program kept on disk saves time; never an error
-            warnings.warn(f"{self.name}: traced program not kept ({type(e).__name__}: {str(e)[:200]}); tracing it "
-                          "in each process", RuntimeWarning, stacklevel=3)
+            why = f"{type(e).__name__}: {str(e)[:200]}"
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.with_suffix(".failed").write_text(why + "\n")
+            except OSError:
+                pass
+            warnings.warn(f"{self.name}: traced program not kept ({why}); tracing it in each process",
+                          RuntimeWarning, stacklevel=4)
             return False
+
+    def _export(self) -> dict:
+        """The program exported (traced and lowered) and serialised, with its output's tree structure. Custom
+        calls (LAPACK, cuSOLVER) are let through: the file is only read by the same versions on the same kind
+        of device, so export's cross-version stability check does not apply."""
+        import jax
+        from jax import export
+
+        tree = []
+
+        def flat(*args):
+            leaves, t = jax.tree_util.tree_flatten(self.fn(*args))
+            tree.append(t)
+            return tuple(leaves)
+
+        exp = export.export(jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")])(
+            *self.specs)
+        return {"exported": bytes(exp.serialize()), "tree": tree[0]}
 
     def __call__(self, *args):
         prog = self._program()

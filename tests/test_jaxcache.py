@@ -167,6 +167,13 @@ def test_a_damaged_file_is_made_again_and_a_failed_export_runs_the_function(tmp_
         with pytest.warns(RuntimeWarning, match="toy: traced program not kept .RuntimeError: no export."):
             _close(other(x, y), want)
         assert not other.path().exists()
+        assert other.path().with_suffix(".failed").read_text() == "RuntimeError: no export\n"
+        monkeypatch.undo()  # export works again, but a failure here is not retried: the function runs
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            _close(jaxcache.Stored(_fn(), SPECS, "toy", {"k": "fails"})(x, y), want)
+        assert not other.path().exists()
 
 
 def test_the_source_digest_covers_every_module():

@@ -381,13 +381,14 @@ def test_settles_the_periphery_bends_active_learning_acquires(mjx_settler, settl
     assert_agrees_with_c(jax.tree.map(lambda a: a[:8], eq), ec)
 
 
-@pytest.mark.slow  # two compiles of the settle (~25 s)
+@pytest.mark.slow  # three compiles of the settle (~35 s)
 def test_a_new_settler_reads_its_traced_program_back(tmp_path, agree_inputs, mjx_batch):
     """Where XLA's persistent cache is in use the settle's traced program is kept (jaxcache.Stored): a second
-    settler, as in a new process, traces nothing, and both give the fixture's equilibria."""
+    settler, as in a new process, traces nothing, and both give the traced program's equilibria, bit for bit."""
     from tensegrax import jaxcache
 
     u = agree_inputs[:8]
+    traced = MjxSettler().settle(u)
     jaxcache.keep_programs(tmp_path)
     try:
         clock = jaxcache.CompileClock()
@@ -398,9 +399,9 @@ def test_a_new_settler_reads_its_traced_program_back(tmp_path, agree_inputs, mjx
     finally:
         jaxcache.keep_programs(None)
     for eq in (first, again):
-        np.testing.assert_array_equal(eq.converged, mjx_batch[0].converged[:8])
-        np.testing.assert_allclose(eq.tip, again.tip, atol=0)
-    np.testing.assert_allclose(first.tip[first.converged], mjx_batch[0].tip[:8][first.converged], atol=2e-4)
+        for f in ("tip", "nodes", "converged", "iterations", "residual"):
+            np.testing.assert_array_equal(getattr(eq, f), getattr(traced, f))
+    np.testing.assert_array_equal(traced.converged, mjx_batch[0].converged[:8])
 
 
 @pytest.mark.slow  # ~10 s of compiles: the everyday tier keeps under 5 minutes (test_al_step_compiles_once_across_rounds stays in it)
