@@ -62,10 +62,23 @@ def sigma_terms(cfg: vae.VAEConfig, params, u):
     return sy.mean(-1), sz.mean(-1), su.mean(-1)
 
 
-def acquisition(cfg: vae.VAEConfig, params, u, ac: AcqConfig):
-    """F(u) [B] for u [B, n] MPa (eq. 9): sum of K * sigma / scale over the three terms."""
+def acquisition(cfg: vae.VAEConfig, params, u, ac: AcqConfig, scales=None):
+    """F(u) [B] for u [B, n] MPa (eq. 9): sum of K * sigma / scale over the three terms. ``scales`` [3] (an
+    array, e.g. traced: :func:`scales_of`) replaces ``ac``'s scale_y/z/u, so a program need not hold them."""
     sy, sz, su = sigma_terms(cfg, params, u)
-    return ac.Ky * sy / ac.scale_y + ac.Kz * sz / ac.scale_z + ac.Ku * su / ac.scale_u
+    if scales is None:
+        return ac.Ky * sy / ac.scale_y + ac.Kz * sz / ac.scale_z + ac.Ku * su / ac.scale_u
+    return ac.Ky * sy / scales[0] + ac.Kz * sz / scales[1] + ac.Ku * su / scales[2]
+
+
+def scales_of(ac: AcqConfig) -> np.ndarray:
+    """``ac``'s divisors (scale_y, scale_z, scale_u) as a float32 [3] array (:func:`acquisition`'s ``scales``)."""
+    return np.asarray([ac.scale_y, ac.scale_z, ac.scale_u], np.float32)
+
+
+def uncalibrated(ac: AcqConfig) -> AcqConfig:
+    """``ac`` without its calibration (divisors 1): the configuration a program taking ``scales`` is built for."""
+    return dataclasses.replace(ac, scale_y=1.0, scale_z=1.0, scale_u=1.0)
 
 
 def calibrate(cfg: vae.VAEConfig, params, u, mask, ac: AcqConfig, chunk: int = 8192) -> AcqConfig:

@@ -99,11 +99,13 @@ def split_round_key(key):
     return k[0], k[1], k[2]
 
 
-def propose(cfg: vae.VAEConfig, ac: acq.AcqConfig, al: ALConfig, params, data: train.Dataset, key) -> Proposal:
-    """Algorithm 1, lines 1-12, with the model ``params``. CEM runs in normalised control space [-1, 1]^n."""
+def propose(cfg: vae.VAEConfig, ac: acq.AcqConfig, al: ALConfig, params, data: train.Dataset, key,
+            scales=None) -> Proposal:
+    """Algorithm 1, lines 1-12, with the model ``params``. CEM runs in normalised control space [-1, 1]^n.
+    ``scales``: eq. 9's divisors as an array in place of ``ac``'s (:func:`acquisition.acquisition`)."""
     S, n = al.new_per_round, cfg.n_u
     lo, hi = -jnp.ones(n), jnp.ones(n)
-    f = lambda un: acq.acquisition(cfg, params, vae.denorm_u(params, un)[0], ac)
+    f = lambda un: acq.acquisition(cfg, params, vae.denorm_u(params, un)[0], ac, scales)
     existing = vae.norm_u(params, data.u)
 
     def cond(c):
@@ -121,8 +123,8 @@ def propose(cfg: vae.VAEConfig, ac: acq.AcqConfig, al: ALConfig, params, data: t
     new, mask, runs, _ = jax.lax.while_loop(cond, body, c0)
     u_new = jnp.clip(vae.denorm_u(params, new)[0], params["norm"]["u_lo"], params["norm"]["u_hi"])
     u_new = jnp.where(mask[:, None], u_new, 0.5 * (params["norm"]["u_lo"] + params["norm"]["u_hi"]))
-    F_train = acq.acquisition(cfg, params, data.u, ac)
-    F_new = acq.acquisition(cfg, params, u_new, ac)
+    F_train = acq.acquisition(cfg, params, data.u, ac, scales)
+    F_new = acq.acquisition(cfg, params, u_new, ac, scales)
     return Proposal(u=u_new, mask=mask, F_train=F_train, F_new=F_new, cem_runs=runs)
 
 
@@ -196,28 +198,41 @@ def round_trainer(cfg: vae.VAEConfig, tc: train.TrainConfig, epochs: int):
     return jax.jit(train.make_train_fn(cfg, tc, epochs=epochs))
 
 
-def _compile_round_training(cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int) -> None:
+@functools.lru_cache(maxsize=None)
+def round_proposer(cfg: vae.VAEConfig, ac: acq.AcqConfig, al: ALConfig):
+    """The host round's compiled proposal ``f(params, data, key, scales)`` (eq. 9's divisors an argument, so
+    model 0's calibration is not part of the program), one jitted function a configuration (``ac``
+    :func:`acquisition.uncalibrated`): one compiled ahead of the first round serves it."""
+    return jax.jit(lambda p, d, k, sc: propose(cfg, ac, al, p, d, k, sc))
+
+
+def _compile_round_programs(cfg: vae.VAEConfig, tc: train.TrainConfig, ac: acq.AcqConfig, al: ALConfig,
+                            capacity: int) -> None:
+    """Compile the round's training and proposal for D_0's ``capacity`` rows, one after the other."""
     params = checkpoint.params_template(cfg)  # only shapes matter
     data = train.make_dataset(np.zeros((capacity, cfg.n_u)), np.zeros((capacity, cfg.n_y)))
-    round_trainer(cfg, tc, al.epochs_per_round).lower(
-        params, train.init_opt_state(tc, params), data, jax.random.PRNGKey(0)).compile()
+    key = jax.random.PRNGKey(0)
+    round_trainer(cfg, tc, al.epochs_per_round).lower(params, train.init_opt_state(tc, params), data, key).compile()
+    round_proposer(cfg, acq.uncalibrated(ac), al).lower(params, data, key, acq.scales_of(ac)).compile()
 
 
 class RoundPrograms:
     """The host rounds' programs that do not depend on model 0, each compiled in a background thread of its own:
     ``settle``, the robot's settle of S points (``robot.precompile(S)``; None for a robot without one: C MuJoCo
-    compiles nothing, MJX takes ~25 s on a GPU), and ``training``, the round's training on a dataset of
-    ``capacity`` rows (:func:`round_trainer`). The pipeline starts them apart (``.settle.start()`` once model 0's
+    compiles nothing, MJX takes ~25 s on a GPU), and ``training``, the round's training and then its proposal
+    on a dataset of ``capacity`` rows (:func:`round_trainer`, :func:`round_proposer`). The pipeline starts them apart (``.settle.start()`` once model 0's
     training programs have compiled, in a thread started at D_0's first chunk; ``.training.start()`` once model
     0's first chunk has trained), so that neither traces while the main thread or the other traces: two threads
     tracing at once share one interpreter lock. :meth:`join` waits for both (starting what has not started);
-    ``seconds``: how long they ran, together. The proposal depends on model 0's calibration (eq. 9's weights are
-    constants of its program) and compiles in round 1."""
+    ``seconds``: how long they ran, together. Model 0's calibration of eq. 9 is an argument of the proposal's
+    program, not part of it."""
 
-    def __init__(self, robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int):
+    def __init__(self, robot, cfg: vae.VAEConfig, tc: train.TrainConfig, ac: acq.AcqConfig, al: ALConfig,
+                 capacity: int):
         self.settle = (Background("precompile-settle", robot.precompile, al.new_per_round, start=False)
                        if hasattr(robot, "precompile") else None)
-        self.training = Background("precompile-training", _compile_round_training, cfg, tc, al, capacity, start=False)
+        self.training = Background("precompile-training", _compile_round_programs, cfg, tc, ac, al, capacity,
+                                   start=False)
         self._group = Group(self.settle, self.training)
 
     def start(self) -> None:
@@ -231,10 +246,10 @@ class RoundPrograms:
         return self._group.seconds
 
 
-def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, al: ALConfig, capacity: int,
-                     start: bool = True) -> RoundPrograms:
+def precompile_round(robot, cfg: vae.VAEConfig, tc: train.TrainConfig, ac: acq.AcqConfig, al: ALConfig,
+                     capacity: int, start: bool = True) -> RoundPrograms:
     """:class:`RoundPrograms` of a round, both started at once (``start``) or left to the caller."""
-    pre = RoundPrograms(robot, cfg, tc, al, capacity)
+    pre = RoundPrograms(robot, cfg, tc, ac, al, capacity)
     if start:
         pre.start()
     return pre
@@ -253,7 +268,8 @@ class HostRound:
     def __init__(self, cfg: vae.VAEConfig, tc: train.TrainConfig, ac: acq.AcqConfig, al: ALConfig):
         self.cfg, self.al = cfg, al
         self.train = round_trainer(cfg, tc, al.epochs_per_round)
-        self.propose = jax.jit(lambda p, d, k: propose(cfg, ac, al, p, d, k))
+        proposer, scales = round_proposer(cfg, acq.uncalibrated(ac), al), jnp.asarray(acq.scales_of(ac))
+        self.propose = lambda p, d, k: proposer(p, d, k, scales)  # Algorithm 1 with ac's calibration
         self.update = jax.jit(lambda d, pr, y, ok: update(d, pr, y, ok))
         self.metrics = jax.jit(_round_metrics)
 

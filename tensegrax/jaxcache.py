@@ -15,7 +15,8 @@ the folder is always safe.
 XLA's cache starts after tracing and lowering, which a new process runs again (the MJX settle of 8,192 inputs
 traces in ~4 s on the 2-core dev box, ~9 s on the H100 machine's host). :class:`Stored` keeps such a program's
 traced and lowered form beside XLA's entries (``jax.export``), keyed by everything the trace reads, so a rerun
-reads it back in a fraction of a second and goes straight to XLA's cache.
+reads it back in a fraction of a second and goes straight to XLA's cache (~2 MB a program, a new file whenever the
+package's source changes; deleting them is as safe).
 """
 from __future__ import annotations
 

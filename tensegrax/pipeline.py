@@ -368,7 +368,8 @@ def run_active_learning(out, preset: Preset, robot, seed: int = 0, robot_name: s
     # round's traced side by side in 13.5 and 17.2 s; on an H100 D_0's took 8.4 s alone).
     ahead = (host_idle() if precompile is None else precompile) and _host_rounds(robot, traced)
     fresh = step is None and P.max_rounds > 0 and time_budget_s != 0
-    pre = active.precompile_round(robot, P.vae, P.train, P.al, P.n_initial, start=False) if ahead and fresh else None
+    pre = (active.precompile_round(robot, P.vae, P.train, P.acq, P.al, P.n_initial, start=False)
+           if ahead and fresh else None)
     zero = None if pre is None else Background("precompile-model0", _ahead_of_model_zero, P, pre, start=False)
     d0 = collect(robot, u0, out / "initial.npz", chunk=P.chunk, progress=progress,
                  first=None if zero is None else zero.start)

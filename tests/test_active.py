@@ -122,21 +122,31 @@ class PrecompilingToy(ToyRobot):
 
 
 def test_round_programs_compile_ahead_so_round_one_compiles_neither(state0, compiles):
-    """precompile_round asks the robot to compile its settle of S points and compiles the round's training for
-    D_0's shape: the round's call then compiles nothing. A training it did not compile ahead still compiles
-    in the call (so the check can fail)."""
-    al = dataclasses.replace(AL, epochs_per_round=2)  # a round training no other test compiles
+    """precompile_round asks the robot to compile its settle of S points and compiles the round's training and
+    proposal for D_0's shape: the round's calls then compile nothing, whatever model 0's calibration (an
+    argument of the proposal's program). A training it did not compile ahead still compiles in the call (so
+    the check can fail)."""
+    al = dataclasses.replace(AL, epochs_per_round=2, cem_budget=2)  # programs no other test compiles
     robot = PrecompilingToy()
-    pre = active.precompile_round(robot, CFG, TC, al, state0.data.capacity)
+    pre = active.precompile_round(robot, CFG, TC, AC, al, state0.data.capacity)
     pre.join()
     assert robot.asked == [al.new_per_round] and pre.seconds > 0
     compiles.clear()
     args = (state0.params, state0.opt_state, state0.data, jax.random.PRNGKey(5))  # model 0 and D_0 as a round gets them
     jax.block_until_ready(active.round_trainer(CFG, TC, 2)(*args))
+    calibrated = dataclasses.replace(AC, scale_y=0.5, scale_z=2.0, scale_u=3.0)
+    host = active.HostRound(CFG, TC, calibrated, al)
+    prop = host.propose(state0.params, state0.data, jax.random.PRNGKey(6))
     assert compiles == []
     jax.block_until_ready(active.round_trainer(CFG, TC, 1)(*args))
     assert compiles == ["jit(train)"]
-    assert active.HostRound(CFG, TC, AC, al).train is active.round_trainer(CFG, TC, 2)  # the rounds' own function
+    assert host.train is active.round_trainer(CFG, TC, 2)  # the rounds' own function
+    # the same proposal as a program holding the calibration as constants
+    want = jax.jit(lambda p, d, k: active.propose(CFG, calibrated, al, p, d, k))(state0.params, state0.data,
+                                                                                  jax.random.PRNGKey(6))
+    np.testing.assert_array_equal(np.asarray(prop.mask), np.asarray(want.mask))
+    np.testing.assert_allclose(np.asarray(prop.u), np.asarray(want.u), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(prop.F_train), np.asarray(want.F_train), rtol=1e-5)
 
 
 def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
@@ -171,10 +181,10 @@ def test_a_fresh_run_compiles_round_one_ahead_and_a_resume_does_not(tmp_path):
 
 
 def test_round_one_training_compiles_once_model_zero_has_trained_a_chunk(tmp_path, monkeypatch):
-    """Round 1's training compile starts only after model 0's first chunk of epochs (not beside model 0's own
-    trace and compile), its settle's once D_0's first chunk is in."""
+    """Round 1's training and proposal compile only after model 0's first chunk of epochs (not beside model 0's
+    own trace and compile), its settle once D_0's first chunk is in."""
     events = []
-    real_fit, real_compile = train.fit_new, active._compile_round_training
+    real_fit, real_compile = train.fit_new, active._compile_round_programs
 
     def fit_new(*a, on_chunk=None, **k):
         def tick(done, m):
@@ -183,15 +193,15 @@ def test_round_one_training_compiles_once_model_zero_has_trained_a_chunk(tmp_pat
         return real_fit(*a, on_chunk=tick, **k)
 
     monkeypatch.setattr(train, "fit_new", fit_new)
-    monkeypatch.setattr(active, "_compile_round_training",
-                        lambda *a: (events.append("round training compile"), real_compile(*a)))
+    monkeypatch.setattr(active, "_compile_round_programs",
+                        lambda *a: (events.append("round programs compile"), real_compile(*a)))
     p = pipeline.Preset(name="toy", n_initial=200, initial_epochs=2, max_rounds=1, adopt_total=10 ** 9,
                         vae=CFG, train=TC, acq=AC, al=AL, chunk=100)
     robot = PrecompilingToy()
     s = pipeline.run_active_learning(tmp_path, p, robot, progress=False, precompile=True)
     assert s["rounds"] == 1 and robot.measured_then[0] >= 1  # the settle: after D_0's first chunk
-    assert events.count("round training compile") == 1
-    assert events.index("round training compile") > events.index("model 0 chunk")
+    assert events.count("round programs compile") == 1
+    assert events.index("round programs compile") > events.index("model 0 chunk")
 
 
 def test_model_zero_programs_compile_while_d0_is_measured_before_round_one_settle(tmp_path, monkeypatch, compiles):
