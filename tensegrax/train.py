@@ -134,7 +134,13 @@ def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
 
 
 def init_opt_state(tc: TrainConfig, params):
-    return make_optimizer(tc).init(params["net"])
+    """Adam's initial state for ``params``' network (one compiled program a configuration and shape)."""
+    return _opt_init(tc)(params["net"])
+
+
+@functools.lru_cache(maxsize=None)
+def _opt_init(tc: TrainConfig):
+    return jax.jit(make_optimizer(tc).init)
 
 
 METRICS = ("loss", "recon", "kl", "task", "u_mse", "kl_units")

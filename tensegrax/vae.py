@@ -119,8 +119,14 @@ def init(cfg: VAEConfig, key: jax.Array, u_bounds, y_data, mask=None) -> dict:
         raise ValueError("y statistics are not finite/positive; check the dataset")
     norm = {"u_lo": jnp.asarray(lo), "u_hi": jnp.asarray(hi),
             "y_mean": jnp.asarray(ym, jnp.float32), "y_std": jnp.asarray(ys, jnp.float32)}
-    net = VAENet(cfg).init(key, jnp.zeros((1, cfg.n_u)))["params"]
-    return {"net": net, "norm": norm}
+    return {"net": _init_net(cfg, key), "norm": norm}
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_net(cfg: VAEConfig, key: jax.Array) -> dict:
+    """The network's initial weights, one compiled program a configuration: run eagerly, Flax's initialisers
+    compiled each of their operations on first use (the paper preset's: 6.5 of 8.1 s on the 2-core dev box)."""
+    return VAENet(cfg).init(key, jnp.zeros((1, cfg.n_u)))["params"]
 
 
 def template(cfg: VAEConfig) -> dict:

@@ -461,3 +461,22 @@ def test_z_prior_is_the_weighted_mean_and_covariance_and_compiles_once(monkeypat
         vae.fit_z_prior(CFG, p, u, np.zeros(800, bool))
     with pytest.raises(ValueError, match=r"a mask of shape \(799,\) for 800 rows"):
         vae.fit_z_prior(CFG, p, u, np.ones(799, bool))
+
+
+def test_initial_weights_are_flax_s_and_compile_once_a_configuration():
+    """vae.init's network weights come from one compiled program a configuration (eager initialisers compiled each
+    operation on first use), bit for bit Flax's; Adam's initial state likewise."""
+    key = jax.random.PRNGKey(11)
+    eager = vae.VAENet(CFG).init(key, jnp.zeros((1, CFG.n_u)))["params"]
+    before = vae._init_net._cache_size()
+    p = vae.init(CFG, key, toy.BOUNDS, np.random.default_rng(0).normal(size=(10, 2)))
+    vae.init(CFG, jax.random.PRNGKey(12), toy.BOUNDS, np.random.default_rng(1).normal(size=(10, 2)))
+    assert vae._init_net._cache_size() - before <= 1  # (none where another test compiled CFG's already)
+    for a, b in zip(jax.tree_util.tree_leaves(p["net"]), jax.tree_util.tree_leaves(eager)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    tc = train.TrainConfig(epochs=1)
+    s = train.init_opt_state(tc, p)
+    want = train.make_optimizer(tc).init(p["net"])
+    assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(want)
+    for a, b in zip(jax.tree_util.tree_leaves(s), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
