@@ -220,9 +220,10 @@ class RoundPrograms:
     """The host rounds' programs that do not depend on model 0, each compiled in a background thread of its own:
     ``settle``, the robot's settle of S points (``robot.precompile(S)``; None for a robot without one: C MuJoCo
     compiles nothing, MJX takes ~25 s on a GPU), and ``training``, the round's training and then its proposal
-    on a dataset of ``capacity`` rows (:func:`round_trainer`, :func:`round_proposer`). The pipeline starts them apart (``.settle.start()`` once model 0's
-    training programs have compiled, in a thread started at D_0's first chunk; ``.training.start()`` once model
-    0's first chunk has trained), so that neither traces while the main thread or the other traces: two threads
+    on a dataset of ``capacity`` rows (:func:`round_trainer`, :func:`round_proposer`). The pipeline starts them
+    apart (``.settle.start()`` once model 0's training programs have compiled, in a thread started at D_0's first
+    chunk; ``.training.start()`` once model 0's first chunk has trained), so that neither traces while the main
+    thread or the other traces: two threads
     tracing at once share one interpreter lock. :meth:`join` waits for both (starting what has not started);
     ``seconds``: how long they ran, together. Model 0's calibration of eq. 9 is an argument of the proposal's
     program, not part of it."""
