@@ -49,20 +49,30 @@ class SimRobot:
         The equilibria are the same within the settle's tolerance, not the same bits, so a run's numbers
         depend slightly on what this robot settled before (a resumed run starts with none kept).
       warm_capacity: equilibria kept (the newest; 65,536 poses are ~70 MB).
+      learned_starts: also fit learned starts on the kept equilibria (``WarmStarts(learn=...)``,
+        :mod:`tensegrax.sim.starts`) and start every row the nearest-neighbour rule does not warm-start at
+        its predicted pose; needs warm starts (not ``warm_start=False``) and turns them on. Default False.
     """
 
     #: no warm starts unless ``__init__`` sets them up (subclasses that bring their own settler)
     warm: WarmStarts | None = None
 
-    def __init__(self, backend: str = "mujoco", warm_start: bool | None = None, warm_capacity: int = 65536, **kw):
+    def __init__(self, backend: str = "mujoco", warm_start: bool | None = None, warm_capacity: int = 65536,
+                 learned_starts: bool = False, **kw):
         from .sim import make_settler
 
+        if learned_starts and warm_start is False:
+            raise ValueError("learned_starts are fitted on the warm starts' store: leave warm_start on or None")
         self.settler = make_settler(backend, **kw)
         self.bounds = paper_bounds()
+        warm_start = True if learned_starts else warm_start
         if warm_start and not takes_starts(self.settler):
             raise ValueError(f"warm_start needs a settler that takes starts; {backend!r} does not")
         if warm_start or (warm_start is None and getattr(self.settler, "warm_starts", False)):
-            self.warm = WarmStarts(*self.bounds, self.settler.model.nq, warm_capacity)
+            from .sim.starts import ball_addresses
+
+            learn = (ball_addresses(self.settler.model), self.settler.qpos_ref) if learned_starts else None
+            self.warm = WarmStarts(*self.bounds, self.settler.model.nq, warm_capacity, learn=learn)
         elif hasattr(self.settler, "measure_fn"):  # MJX: traceable, so active learning compiles the round whole
             self.measure_fn, self.replicate = self.settler.measure_fn, self.settler.replicate
 

@@ -11,6 +11,13 @@ depend on the path to it, so the settle finds the same equilibrium from either s
 :class:`~tensegrax.robot.SimRobot` settles again from the reference pose any sample a warm start left
 unconverged (or the MJX settle has raced the two starts, :mod:`tensegrax.sim.mjx_passes`), so the warm start
 never loses a point the cold start settles.
+
+With ``learn`` the store also fits learned starts on what it keeps (:mod:`tensegrax.sim.starts`: a quadratic map
+from the pressures to the pose, fitted once :data:`LEARN_AFTER` equilibria are kept and again whenever as many
+have been added since the last fit, on the newest :data:`LEARN_ROWS`); a row the nearest-neighbour rule does not
+warm-start then starts at its predicted pose instead of the reference pose. Random inputs, which have no near
+neighbour in the 40-channel box, take the MJX settle ~11 iterations from there against ~19 (BENCHMARKS.md,
+"Learned starts").
 """
 from __future__ import annotations
 
@@ -28,6 +35,12 @@ WARM_DISTANCE = 2.5
 
 #: rows of the distance matrix computed at once (B x capacity float32 blocks of at most ~256 MB)
 _BLOCK = 1024
+#: learned starts are fitted once this many equilibria are kept (with fewer the quadratic map predicts poses no
+#: better than the reference pose: 1,024 random equilibria gave 11 mm median slide error and no fewer iterations)
+LEARN_AFTER = 4096
+#: ... on at most the newest this many (the held-out error improves little beyond; a fit of 16,384 rows is
+#: ~25 GFLOP on the host)
+LEARN_ROWS = 16384
 
 
 class WarmStarts:
@@ -39,9 +52,11 @@ class WarmStarts:
       nq: the pose length (``MjModel.nq``).
       capacity: rows kept; once full, the oldest are overwritten (the newest equilibria are the ones nearest
         to what is asked next: active learning's rounds move outward together).
+      learn: (ball_q [nb, 4], qpos_ref [nq]), the model's quaternion addresses and reference pose, to fit
+        learned starts on the kept equilibria (:mod:`tensegrax.sim.starts`); None (default): none.
     """
 
-    def __init__(self, lo, hi, nq: int, capacity: int = 65536):
+    def __init__(self, lo, hi, nq: int, capacity: int = 65536, learn=None):
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         if lo.shape != hi.shape or lo.ndim != 1 or not np.all(hi > lo):
             raise ValueError(f"lo and hi must be 1-D of one shape with hi > lo; got {lo.shape}, {hi.shape}")
@@ -52,6 +67,7 @@ class WarmStarts:
         self.q = np.zeros((int(capacity), int(nq)))
         self.tip = np.zeros((int(capacity), 3))
         self.size, self._head = 0, 0
+        self.learn, self.model, self._added, self._fitted_at = learn, None, 0, 0
 
     def __len__(self) -> int:
         return self.size
@@ -74,6 +90,24 @@ class WarmStarts:
         self.x[idx], self.sq[idx], self.q[idx], self.tip[idx] = x, np.einsum("ij,ij->i", x, x), q, tip
         self._head = int((self._head + len(x)) % cap)
         self.size = min(cap, self.size + len(x))
+        self._added += len(x)
+
+    def learned(self):
+        """The learned starts' :class:`~tensegrax.sim.starts.StartModel`, fitted (again) here where it is due:
+        at :data:`LEARN_AFTER` kept equilibria, then whenever as many have been added since the last fit as
+        that fit saw (on the newest :data:`LEARN_ROWS`); None without ``learn`` or before the first fit."""
+        if self.learn is None or self.size < LEARN_AFTER:
+            return self.model
+        if self.model is None or self._added - self._fitted_at >= min(self._fitted_at, LEARN_ROWS):
+            from .starts import fit_start_model
+
+            n = min(self.size, LEARN_ROWS)
+            rows = (self._head - n + np.arange(n)) % len(self.x)  # the newest n
+            u = self.lo + self.x[rows].astype(float) / self.scale
+            self.model = fit_start_model(u, self.q[rows], self.learn[0], self.learn[1],
+                                         bounds=(self.lo, self.lo + 1.0 / self.scale))
+            self._fitted_at = self._added
+        return self.model
 
     def nearest(self, u) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """For each row of u [B, n]: the nearest kept pose [B, nq], its tip [B, 3] and its distance in the unit
@@ -90,9 +124,10 @@ class WarmStarts:
         return self.q[idx].copy(), self.tip[idx].copy(), dist
 
     def starts(self, u, qpos_ref) -> tuple[np.ndarray, np.ndarray]:
-        """Starts [B, nq] for pressures u [B, n] and which of them are warm [B]: the nearest kept pose where
-        that neighbour is nearer than ``WARM_DISTANCE`` and its tip farther than ``WARM_RADIUS`` from the
-        axis (:func:`use_warm`), ``qpos_ref`` elsewhere."""
+        """Starts [B, nq] for pressures u [B, n] and which of them are warm (not ``qpos_ref``) [B]: the nearest
+        kept pose where that neighbour is nearer than ``WARM_DISTANCE`` and its tip farther than
+        ``WARM_RADIUS`` from the axis (:func:`use_warm`); elsewhere the learned start where one is fitted
+        (:meth:`learned`), else ``qpos_ref``."""
         u = np.asarray(u, float)
         q0 = np.broadcast_to(np.asarray(qpos_ref, float), (len(u), self.q.shape[1])).copy()
         near = self.nearest(u)
@@ -100,6 +135,12 @@ class WarmStarts:
             return q0, np.zeros(len(u), bool)
         warm = use_warm(near[1], near[2])
         q0[warm] = near[0][warm]
+        model = self.learned()
+        if model is not None and not warm.all():  # the others from their predicted poses
+            from .starts import predict_starts
+
+            q0[~warm] = np.asarray(predict_starts(model, u), float)[~warm]  # every row: one program a batch shape
+            warm = np.ones(len(u), bool)
         return q0, warm
 
 
