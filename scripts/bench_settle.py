@@ -7,6 +7,9 @@ call with fresh random inputs; the first call, which compiles, settles the same 
 pressures (a few iterations), so ``first_call_s`` is ~ the compile time and a 128k row runs once.
 Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm). ``--contact on,off`` runs
 the whole table for the committed asset (strut contact) and the contact-free model, one after the other.
+``--starts reference,model``: each row also from learned starts (tensegrax.sim.starts): a quadratic map of the
+pressures fitted, untimed, on the cold settles of --fit-samples other random inputs; the timed call includes
+the prediction, and runs without the race against the reference pose (a start that fails counts unconverged).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import numpy as np
 
 from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
+from tensegrax.sim import starts
 from tensegrax.sim.mjx import MjxSettler
 from tensegrax.sim.mujoco_c import MujocoSettler
 
@@ -54,6 +58,10 @@ def main():
                     "and/or the contact-free model (--no-strut-contact)")
     ap.add_argument("--factor", default="default", help="comma list of default/lu/inverse: MjxSettler.factor, "
                     "what a sample keeps of its stiffness between Jacobians (default: the settler's own)")
+    ap.add_argument("--starts", default="reference", help="comma list of reference/model: settles from the "
+                    "reference pose and/or from learned starts (tensegrax.sim.starts, fitted on --fit-samples)")
+    ap.add_argument("--fit-samples", type=int, default=4096,
+                    help="random inputs settled cold (untimed) to fit the learned starts on")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -73,6 +81,8 @@ def main():
 
     if set(a.tail.split(",")) - {"default", "on", "off"}:
         raise SystemExit(f"--tail takes default, on and/or off; got {a.tail!r}")
+    if set(a.starts.split(",")) - {"reference", "model"}:
+        raise SystemExit(f"--starts takes reference and/or model; got {a.starts!r}")
     for contact in a.contact.split(","):
         if contact not in ("on", "off"):
             raise SystemExit(f"--contact takes on and/or off; got {contact!r}")
@@ -96,14 +106,14 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     settlers = {}
 
     def settler(st, frac, pool=0, br=False, jc=0, rc=0, mh="default", tl="default", fa="default"):  # one per configuration, shared by the agreement check and the grid
-        key = (st, frac, pool, br, jc, rc, mh, tl, fa)
+        key = (st, frac, pool, br, jc, rc, mh, tl, fa)  # (learned starts run without the race: race_starts=False)
         if key not in settlers:
             kw = {} if mh == "default" else {"max_halvings": None if mh == "none" else int(mh)}
             settlers[key] = MjxSettler(xml=xml, jacobian_mode=a.mode, jac_chunk=jc or None, res_chunk=rc or None, **kw,
                                        tail_chunks=None if tl == "default" else tl == "on",
                                        relin_frac=frac,
                                        pool=pool or None, broyden=br, stiffness=st[0], step_residual=st[1],
-                                       factor=None if fa == "default" else fa)
+                                       factor=None if fa == "default" else fa, race_starts=False)
         return settlers[key]
 
     settler(stiff[0], fracs[0])
@@ -123,17 +133,30 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     dump()
     c_rate = rows[-1]["eq_per_s"]
 
-    # agreement on the accelerator, per stiffness mode
+    start_model = _fit_starts(a, settler(stiff[0], fracs[0]), rng, meta, model, dump) if "model" in a.starts else None
+    if start_model is not None:  # C MuJoCo from the same learned starts, the same inputs as its cold row
+        t = time.perf_counter()
+        ec2 = c.settle(u, qpos0=np.asarray(starts.predict_starts(start_model, u)))
+        dt = time.perf_counter() - t
+        rows.append({"model": model, "backend": f"mujoco C, {c.nthread} threads, learned starts", "batch": a.c_samples,
+                     "seconds": dt, "converged_frac": float(ec2.converged.mean()),
+                     "eq_per_s": float(ec2.converged.sum() / dt), "iters_mean": float(ec2.iterations.mean()),
+                     "iters_max": int(ec2.iterations.max()), "starts": "model"})
+        print(rows[-1], flush=True)
+        dump()
+    # agreement on the accelerator, per stiffness mode (and from learned starts)
     ua = robot.sample_uniform(rng, a.agree)
     ecc = c.settle(ua)
     tag = lambda st: f"{st[0]}" + (", closed-form steps" if st[1] == "closed_form" else "")
-    for st in stiff:
-        em = settler(st, fracs[0]).settle(ua)
+    for st, learned in ((st, s) for st in stiff for s in a.starts.split(",")):
+        q0 = np.asarray(starts.predict_starts(start_model, ua)) if learned == "model" else None
+        em = settler(st, fracs[0]).settle(ua, qpos0=q0)
         both = em.converged & ecc.converged
-        agree[f"{model}, {tag(st)}"] = {"n": a.agree, "both_converged": int(both.sum()),
-                     "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
-                     "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
-        print("agreement", model, tag(st), agree[f"{model}, {tag(st)}"], flush=True)
+        key = f"{model}, {tag(st)}" + (", learned starts" if learned == "model" else "")
+        agree[key] = {"n": a.agree, "both_converged": int(both.sum()),
+                      "tip_max_mm": float(1e3 * np.linalg.norm(em.tip - ecc.tip, axis=-1)[both].max()),
+                      "node_max_mm": float(1e3 * np.linalg.norm(em.nodes - ecc.nodes, axis=-1)[both].max())}
+        print("agreement", key, agree[key], flush=True)
         dump()
 
     pools = [int(p) for p in a.pools.split(",")]
@@ -146,7 +169,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
     grid = [(st, f, p, br, jc, rc, mh, tl, fa, int(b)) for st in stiff for f in fracs for p in pools for br in broydens
             for jc in chunks for rc in rchunks for mh in halvings for tl in tails for fa in factors
             for b in a.batches.split(",")]
-    for st, frac, pool, br, jc, rc, mh, tl, fa, B in grid:
+    for (st, frac, pool, br, jc, rc, mh, tl, fa, B), learned in ((g, s) for g in grid for s in a.starts.split(",")):
+        learned = learned == "model"
         mj = settler(st, frac, pool, br, jc, rc, mh, tl, fa)
         if pool and not mj.streams(B):  # the batch fits the pool: that row is the batch loop's
             continue
@@ -157,14 +181,17 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
                 + (f", tail {tl}" if len(tails) > 1 else "")
                 + (f", {mj.factor}" if len(factors) > 1 else "")
                 + (", closed-form K" if st[0] == "closed_form" else "")
-                + (", closed-form steps)" if st[1] == "closed_form" else ")"))
+                + (", closed-form steps" if st[1] == "closed_form" else "")
+                + (", learned starts)" if learned else ")"))
+        start_of = (lambda u: np.asarray(starts.predict_starts(start_model, u))) if learned else (lambda u: None)
         try:
             t = time.perf_counter()
-            jax.block_until_ready(mj.settle(np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))).tip)
+            u = np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))
+            jax.block_until_ready(mj.settle(u, qpos0=start_of(u)).tip)
             compile_s = time.perf_counter() - t
             u = robot.sample_uniform(rng, B)
             t = time.perf_counter()
-            eq = mj.settle(u)
+            eq = mj.settle(u, qpos0=start_of(u))
             dt = time.perf_counter() - t
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
             rows.append({"model": model, "backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
@@ -174,7 +201,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
         rows.append({"model": model, "backend": name, "batch": B, "relin_frac": frac, "pool": pool, "broyden": br,
                      "jac_chunk": mj.jac_chunk, "res_chunk": mj.res_chunk, "max_halvings": mj.max_halvings,
                      "tail_chunks": mj.tail_chunks, "stiffness": st[0], "factor": mj.factor,
-                     "step_residual": st[1],
+                     "step_residual": st[1], "starts": "model" if learned else "reference",
                      "seconds": dt, "first_call_s": compile_s,
                      "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
                      "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
@@ -183,6 +210,20 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
         print(rows[-1], flush=True)
         dump()
 
+
+def _fit_starts(a, mj, rng, meta, model, dump):
+    """Learned starts (tensegrax.sim.starts) fitted on --fit-samples random inputs settled cold by mj (untimed)."""
+    t = time.perf_counter()
+    u = robot.sample_uniform(rng, a.fit_samples)
+    eq, q = mj.settle(u, return_qpos=True)
+    settle_s = time.perf_counter() - t
+    t = time.perf_counter()
+    sm = starts.fit_for(mj.model, u[eq.converged], q[eq.converged])
+    meta.setdefault("learned_starts", {})[model] = {"fit_samples": a.fit_samples, "fitted_on": int(sm.n_fit),
+                                                    "settle_s": settle_s, "fit_s": time.perf_counter() - t}
+    print("learned starts", model, meta["learned_starts"][model], flush=True)
+    dump()
+    return sm
 
 
 if __name__ == "__main__":
