@@ -152,13 +152,14 @@ def _robot(a, backend: str | None = None):
     from . import robot
     from .sim import resolve_backend
 
-    warm = {"auto": None, "on": True, "off": False}[a.warm_starts]
+    warm = {"auto": None, "on": True, "learned": True, "off": False}[a.warm_starts]
     if a.robot == "sim":
         if warm and _traced(a):  # before anything is built or measured
-            raise SystemExit("--warm-starts on keeps the equilibria on the host, so its rounds are host rounds: "
+            raise SystemExit(f"--warm-starts {a.warm_starts} keeps the equilibria on the host, so its rounds are host rounds: "
                              "pass --rounds-mode host or auto, or --warm-starts off for traced rounds")
         backend = resolve_backend(backend or a.backend)
-        rob = robot.SimRobot(backend=backend, xml=assets.sim_xml(a.strut_contact), warm_start=warm)
+        rob = robot.SimRobot(backend=backend, xml=assets.sim_xml(a.strut_contact), warm_start=warm,
+                             learned_starts=a.warm_starts == "learned")
         return rob, f"sim:{backend}" + ("+strut-contact" if a.strut_contact else "")
     if a.robot == "hardware":
         if warm is not None:
@@ -195,9 +196,11 @@ def _add_experiment_args(p, out: str):
     p.add_argument("--rounds-mode", default="auto", choices=["auto", "traced", "host"],
                    help="traced: the MJX settle inside the compiled round; host: compiled propose / host "
                         "measure / compiled update (any robot); auto: traced where the robot allows it")
-    p.add_argument("--warm-starts", default="auto", choices=["auto", "on", "off"],
+    p.add_argument("--warm-starts", default="auto", choices=["auto", "on", "learned", "off"],
                    help="simulated robot: start each settle from the nearest equilibrium it has settled (auto: on "
-                        "with C MuJoCo, off with MJX; on: MJX races each start against the reference pose, host rounds)")
+                        "with C MuJoCo, off with MJX; on: MJX races each start against the reference pose, host rounds; "
+                        "learned: on, and the rows without a near bent neighbour from a quadratic map of the pressures "
+                        "to the pose fitted on the kept equilibria, tensegrax.sim.starts)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=out)
     p.add_argument("--quiet", action="store_true")

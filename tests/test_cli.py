@@ -73,7 +73,8 @@ def test_auto_backend_is_named_by_what_it_resolved_to():
 
 
 @pytest.mark.parametrize("flag, backend, warm", [("auto", "mujoco", True), ("off", "mujoco", False),
-                                                 ("auto", "mjx", False), ("on", "mjx", True)])
+                                                 ("auto", "mjx", False), ("on", "mjx", True),
+                                                 ("learned", "mujoco", True), ("learned", "mjx", True)])
 def test_warm_starts_follow_the_flag_and_the_backend(flag, backend, warm):
     """--warm-starts: auto keeps the backend's default (C MuJoCo warm, MJX not: traced rounds), on / off set it;
     the MJX robot is then built, not compiled."""
@@ -83,6 +84,7 @@ def test_warm_starts_follow_the_flag_and_the_backend(flag, backend, warm):
     rob, _ = cli._robot(a)
     assert (rob.warm is not None) is warm
     assert hasattr(rob, "measure_fn") is (backend == "mjx" and not warm)  # traceable only without the host store
+    assert (warm and rob.warm.learn is not None) is (flag == "learned")  # learned starts: fitted on that store
 
 
 def test_atomic_writes_leave_the_old_file_when_a_write_fails(tmp_path, monkeypatch):

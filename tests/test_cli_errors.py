@@ -146,11 +146,11 @@ def test_active_learn_refuses_a_d0_smaller_than_a_round_and_a_negative_seed(tmp_
     assert not out.exists()
 
 
-@pytest.mark.parametrize("cmd", ["active-learn", "reproduce"])
-def test_warm_starts_on_with_traced_rounds_are_refused_before_anything_is_built(tmp_path, cmd):
+@pytest.mark.parametrize("cmd, flag", [("active-learn", "on"), ("reproduce", "on"), ("active-learn", "learned")])
+def test_warm_starts_on_with_traced_rounds_are_refused_before_anything_is_built(tmp_path, cmd, flag):
     out = tmp_path / "run"
-    _refused(_cli(cmd, "--preset", "small", "--warm-starts", "on", "--rounds-mode", "traced", "--out", str(out)),
-             "--warm-starts on keeps the equilibria on the host, so its rounds are host rounds")
+    _refused(_cli(cmd, "--preset", "small", "--warm-starts", flag, "--rounds-mode", "traced", "--out", str(out)),
+             f"--warm-starts {flag} keeps the equilibria on the host, so its rounds are host rounds")
     assert not out.exists()
 
 
