@@ -95,11 +95,12 @@ def test_bad_fits_are_refused_with_one_clear_error(case, match):
 @pytest.mark.slow  # 768 MJX settles and their programs (~1-2 min on 2 cores)
 def test_mjx_settles_from_learned_starts_to_the_cold_equilibria(settler):
     """Fitted on 704 cold MJX equilibria (too few for a speed-up: BENCHMARKS' 4,096 gave one), the starts lie
-    centimetres from the answers and the settle from them (no race) returns the cold settle's equilibria and
-    C MuJoCo's (the backends' 1 mm)."""
+    centimetres from the answers, and the settle from them, raced against the reference pose (the default),
+    settles every input the cold settle does, to its equilibria and C MuJoCo's (the backends' 1 mm).
+    Unraced, 54 of these 64 settled both ways: a coarse map's start can be worse than the reference pose."""
     from tensegrax.sim.mjx import MjxSettler
 
-    s = MjxSettler(race_starts=False)
+    s = MjxSettler()
     rng = np.random.default_rng(5)
     u = robot.sample_uniform(rng, 768)
     cold, q = s.settle(u, return_qpos=True)
@@ -112,8 +113,8 @@ def test_mjx_settles_from_learned_starts_to_the_cold_equilibria(settler):
     ref_err = np.abs(s.qpos_ref - q[test])[:, slides].max(axis=1)
     assert np.median(err) < 0.5 * np.median(ref_err), (np.median(err), np.median(ref_err))
     warm = s.settle(u[test], qpos0=q0)
+    assert (warm.converged | ~cold.converged[test]).all()
     both = warm.converged & cold.converged[test]
-    assert both.mean() > 0.95
     np.testing.assert_allclose(warm.tip[both], cold.tip[test][both], atol=1e-3)
     ec = settler.settle(u[test])
     np.testing.assert_allclose(warm.tip[warm.converged & ec.converged], ec.tip[warm.converged & ec.converged], atol=1e-3)
@@ -162,18 +163,18 @@ def test_a_robot_with_learned_starts_needs_its_warm_start_store():
 
 @pytest.mark.slow  # ~600 C MuJoCo settles on 2 threads
 def test_a_robot_with_learned_starts_settles_the_same_equilibria(monkeypatch):
-    """Fitted early (512 equilibria, where the map is still coarse), the learned starts settle every input the
+    """Fitted early (~510 equilibria, where the map is still coarse), the learned starts settle every input the
     cold robot settles, to its equilibria (within 0.05 mm: C MuJoCo's float64 Newton to its tolerance)."""
     from tensegrax.sim import warm as warmlib
 
-    monkeypatch.setattr(warmlib, "LEARN_AFTER", 512)
+    monkeypatch.setattr(warmlib, "LEARN_AFTER", 500)  # (of 512 inputs a few may not settle)
     r = robot.SimRobot("mujoco", warm_start=True, learned_starts=True, nthread=2)
     cold = robot.SimRobot("mujoco", warm_start=False, nthread=2)
     rng = np.random.default_rng(11)
     r.settle(robot.sample_uniform(rng, 512))
     u = robot.sample_uniform(rng, 48)
     eq, ec = r.settle(u), cold.settle(u)
-    assert r.warm.model is not None and int(r.warm.model.n_fit) >= 512
+    assert r.warm.model is not None and int(r.warm.model.n_fit) >= 500
     assert (eq.converged | ~ec.converged).all()
     both = eq.converged & ec.converged
     np.testing.assert_allclose(eq.tip[both], ec.tip[both], atol=5e-5)

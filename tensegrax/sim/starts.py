@@ -3,11 +3,11 @@ equilibria, so a settle begins a few millimetres from its answer instead of at t
 
 Static equilibrium does not depend on the path to it, so a settle from any start in the basin of the same
 equilibrium returns it (the convergence test and the stability check are the settler's own). From the
-reference pose, random inputs take the MJX settle ~19 iterations, most of them steps capped at
-``max_step`` while the struts swing to a pose up to decimetres away. A least-squares fit of qpos on the
-pressures' monomials up to degree two (861 features for 40 channels, ridge-regularised), made on a few
-thousand settled equilibria, predicts held-out poses within a median ~5 mm (slides) and ~0.6 deg (ball
-joints) on 3,584 random equilibria with strut contact, and the settle from there needs ~12 chord / ~9 Newton
+reference pose, random inputs take the MJX settle ~19 iterations, about half of them steps capped at
+``max_step`` while the struts swing to a pose a median 155 mm (slides) and 15.6 deg (ball joints) away. A
+least-squares fit of qpos on the pressures' monomials up to degree two (861 features for 40 channels,
+ridge-regularised), made on 3,577 settled random equilibria with strut contact, predicts held-out ones
+within a median 4.8 mm and 0.63 deg, and the MJX settle from there needs ~11.5 chord / ~8.5 Newton
 iterations (BENCHMARKS.md, "Learned starts"). Quaternions are fitted as components (each aligned in sign
 with the reference pose's) and normalised after the prediction.
 
@@ -23,8 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-#: fewest equilibria a fit takes (the quadratic map has 861 coefficients a coordinate for 40 channels; the
-#: ridge keeps a smaller fit solvable, but below a few hundred rows it predicts worse than the reference pose)
+#: fewest equilibria a fit takes, a floor against mistakes (the quadratic map has 861 coefficients a coordinate
+#: for 40 channels; the ridge keeps a smaller fit solvable, but fitted on 1,024 random equilibria it lies a median
+#: 11 mm from held-out ones and saves no iterations, on 3,577 4.8 mm and a third of them)
 MIN_ROWS = 256
 #: ridge weight a row: (F^T F + RIDGE * N * I) W = F^T Y in unit-cube features (held-out errors were flat
 #: from 1e-6 to 1e-3 on 3,584 random equilibria, 1.8x worse at 1e-2)

@@ -16,8 +16,8 @@ With ``learn`` the store also fits learned starts on what it keeps (:mod:`tenseg
 from the pressures to the pose, fitted once :data:`LEARN_AFTER` equilibria are kept and again whenever as many
 have been added since the last fit, on the newest :data:`LEARN_ROWS`); a row the nearest-neighbour rule does not
 warm-start then starts at its predicted pose instead of the reference pose. Random inputs, which have no near
-neighbour in the 40-channel box, take the MJX settle ~11 iterations from there against ~19 (BENCHMARKS.md,
-"Learned starts").
+neighbour in the 40-channel box, take the MJX settle ~11.5 chord iterations from there against ~19, C MuJoCo's
+10 against 16 (BENCHMARKS.md, "Learned starts").
 """
 from __future__ import annotations
 
@@ -35,8 +35,8 @@ WARM_DISTANCE = 2.5
 
 #: rows of the distance matrix computed at once (B x capacity float32 blocks of at most ~256 MB)
 _BLOCK = 1024
-#: learned starts are fitted once this many equilibria are kept (with fewer the quadratic map predicts poses no
-#: better than the reference pose: 1,024 random equilibria gave 11 mm median slide error and no fewer iterations)
+#: learned starts are fitted once this many equilibria are kept (fitted on 1,024 random equilibria the quadratic map
+#: lies a median 11 mm from the answers and saves no iterations; on 704, ~10 of 64 unraced MJX settles from it failed)
 LEARN_AFTER = 4096
 #: ... on at most the newest this many (the held-out error improves little beyond; a fit of 16,384 rows is
 #: ~25 GFLOP on the host)
