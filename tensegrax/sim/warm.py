@@ -38,8 +38,8 @@ _BLOCK = 1024
 #: learned starts are fitted once this many equilibria are kept (fitted on 1,024 random equilibria the quadratic map
 #: lies a median 11 mm from the answers and saves no iterations; on 704, ~10 of 64 unraced MJX settles from it failed)
 LEARN_AFTER = 4096
-#: ... on at most the newest this many (the held-out error improves little beyond; a fit of 16,384 rows is
-#: ~25 GFLOP on the host)
+#: ... on at most the newest this many, a bound on the host's work (a fit of 16,384 rows is ~25 GFLOP; the held-out
+#: error is measured only up to 3,577 rows, where it still falls: 11.4 mm at 1,024, 5.6 at 2,045, 4.8 at 3,577)
 LEARN_ROWS = 16384
 
 
