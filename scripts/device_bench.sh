@@ -12,7 +12,8 @@
 # alrun: the paper preset's active learning into runs/reproduce_paper/active for AL_MINUTES of rounds;
 # reproduce: resumes it (REPRO_ARGS="--max-minutes M" bounds the rounds), then evaluates; REPRO_FRESH=1 starts it
 # from an empty folder (XLA's cache in .jaxcache is kept: a second call on a warm machine compiles nothing);
-# repro2: from an empty folder twice in one call (REPRO2_FIRST_S / REPRO2_SECOND_S: each one's limit), cold then cached.
+# repro2: from an empty folder twice in one call (REPRO2_FIRST_S / REPRO2_SECOND_S: each one's limit), cold then cached; REPRO_ARGS as for reproduce
+#   (e.g. REPRO_ARGS="--warm-starts learned").
 # ablate: the final model trained on other data or in other ways (scripts/ablate_final_model.py) on that folder;
 #   by default the final model (all+ynormD0) with gamma 0.8 and wider + longer, 3 seeds each (ABLATE_VARIANTS, ABLATE_SEEDS).
 # JAC_CHUNK (settle): comma list of MjxSettler.jac_chunk (0: its default); profile: scripts/profile_settle.py at PROFILE_BATCH.
@@ -139,7 +140,7 @@ for job in ${JOBS:-train settle}; do
     # fresh machine: empty), the second with what the first left; the first's pack kept as reproduce_first.tgz
     repro2) for k in first second; do rm -rf $REPRO; mkdir -p $REPRO
               JAX_LOG_COMPILES=${LOG_COMPILES:-1} timeout -s ABRT $([ $k = first ] && echo ${REPRO2_FIRST_S:-330} || echo ${REPRO2_SECOND_S:-240}) \
-                python3 -m tensegrax.cli reproduce --preset paper --backend mjx --rounds-mode "${AL_MODE:-host}" --out $REPRO 2>&1 \
+                python3 -m tensegrax.cli reproduce --preset paper --backend mjx --rounds-mode "${AL_MODE:-host}" ${REPRO_ARGS:-} --out $REPRO 2>&1 \
                 | logged "reproduce_$k" | tail -n 12
               RESUME_PACK=0 pack; [ $k = first ] && mv -f "$OUT/reproduce_paper.tgz" "$OUT/reproduce_first.tgz"; done ;;
   esac

@@ -178,3 +178,22 @@ def test_a_robot_with_learned_starts_settles_the_same_equilibria(monkeypatch):
     assert (eq.converged | ~ec.converged).all()
     both = eq.converged & ec.converged
     np.testing.assert_allclose(eq.tip[both], ec.tip[both], atol=5e-5)
+
+
+def test_joint_addresses_cover_the_asset_once_and_address_its_quaternions():
+    """The fit's quaternion addresses are the settle's (newton.joint_addresses): every qpos and dof addressed once,
+    unit quaternions at the ball joints' addresses of the reference pose."""
+    import mujoco
+
+    from tensegrax import assets
+    from tensegrax.sim.newton import joint_addresses
+
+    m = mujoco.MjModel.from_xml_string(assets.model_xml())
+    j = joint_addresses(m)
+    assert np.array_equal(starts.ball_addresses(m), j["ball_q"]) and j["ball_q"].shape == (20, 4)
+    assert np.array_equal(np.sort(np.concatenate([j["slide_q"], j["ball_q"].ravel()])), np.arange(m.nq))
+    assert np.array_equal(np.sort(np.concatenate([j["slide_v"], j["ball_v"].ravel()])), np.arange(m.nv))
+    assert np.array_equal(j["spin"], j["ball_v"][:, 2])
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    np.testing.assert_allclose(np.linalg.norm(d.qpos[j["ball_q"]], axis=1), 1.0, atol=1e-9)

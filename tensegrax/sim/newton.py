@@ -222,25 +222,34 @@ class Const:
 
 
 
+def joint_addresses(m: mujoco.MjModel) -> dict:
+    """The qpos and dof addresses of an ``MjModel``'s joints (numpy): ``slide_q``, ``slide_v`` [ns];
+    ``ball_q`` [nb, 4] (the quaternions), ``ball_v`` [nb, 3]; ``spin`` [nb], each ball's dof about its strut."""
+    slide_q, slide_v, ball_q, ball_v, spin = [], [], [], [], []
+    for j in range(m.njnt):
+        qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+            slide_q.append(qa)
+            slide_v.append(va)
+        elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+            ball_q.append(range(qa, qa + 4))
+            ball_v.append(range(va, va + 3))
+            spin.append(va + 2)
+        else:  # pragma: no cover - the asset only has slides and balls
+            raise ValueError(f"unsupported joint type {m.jnt_type[j]}")
+    return {"slide_q": np.array(slide_q, int), "slide_v": np.array(slide_v, int),
+            "ball_q": np.array(ball_q, int).reshape(-1, 4), "ball_v": np.array(ball_v, int).reshape(-1, 3),
+            "spin": np.array(spin, int)}
+
+
 class Layout:
     """Index maps between qpos, dofs and the reduced (spin-free) tangent space. Static numpy."""
 
     def __init__(self, m: mujoco.MjModel, contact_pairs: np.ndarray):
-        slide_q, slide_v, ball_q, ball_v, spin = [], [], [], [], []
-        for j in range(m.njnt):
-            qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
-            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
-                slide_q.append(qa)
-                slide_v.append(va)
-            elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
-                ball_q.append(range(qa, qa + 4))
-                ball_v.append(range(va, va + 3))
-                spin.append(va + 2)
-            else:  # pragma: no cover - the asset only has slides and balls
-                raise ValueError(f"unsupported joint type {m.jnt_type[j]}")
-        self.slide_q, self.slide_v = np.array(slide_q), np.array(slide_v)
-        self.ball_q, self.ball_v = np.array(ball_q), np.array(ball_v)
-        self.keep = np.setdiff1d(np.arange(m.nv), spin)
+        j = joint_addresses(m)
+        self.slide_q, self.slide_v = j["slide_q"], j["slide_v"]
+        self.ball_q, self.ball_v = j["ball_q"], j["ball_v"]
+        self.keep = np.setdiff1d(np.arange(m.nv), j["spin"])
         self.nv, self.nk = m.nv, len(self.keep)
         # Structural sparsity of the stiffness (a distance-2 colouring: one forward-mode pass per colour
         # recovers the whole Jacobian, 40 passes, not 92): common.stiffness_pattern.

@@ -115,10 +115,9 @@ def predict_starts(model: StartModel, u: jax.Array) -> jax.Array:
 
 def ball_addresses(model) -> np.ndarray:
     """[nb, 4] the qpos addresses of an ``MjModel``'s ball joints' quaternions."""
-    import mujoco
+    from .newton import joint_addresses
 
-    balls = [range(a, a + 4) for a, t in zip(model.jnt_qposadr, model.jnt_type) if t == mujoco.mjtJoint.mjJNT_BALL]
-    return np.array(balls, int).reshape(-1, 4)
+    return joint_addresses(model)["ball_q"]
 
 
 def fit_for(model, u, qpos, bounds=None, ridge: float = RIDGE) -> StartModel:
