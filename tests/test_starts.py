@@ -181,12 +181,12 @@ def test_a_robot_with_learned_starts_settles_the_same_equilibria(monkeypatch):
 
 
 def test_joint_addresses_cover_the_asset_once_and_address_its_quaternions():
-    """The fit's quaternion addresses are the settle's (newton.joint_addresses): every qpos and dof addressed once,
+    """The fit's quaternion addresses are the settle's (common.joint_addresses): every qpos and dof addressed once,
     unit quaternions at the ball joints' addresses of the reference pose."""
     import mujoco
 
     from tensegrax import assets
-    from tensegrax.sim.newton import joint_addresses
+    from tensegrax.sim.common import joint_addresses
 
     m = mujoco.MjModel.from_xml_string(assets.model_xml())
     j = joint_addresses(m)

@@ -205,3 +205,25 @@ def colour_columns(pattern: np.ndarray) -> np.ndarray:
             c += 1
         color[j] = c
     return color
+
+
+def joint_addresses(m) -> dict:
+    """The qpos and dof addresses of an ``MjModel``'s joints (numpy): ``slide_q``, ``slide_v`` [ns];
+    ``ball_q`` [nb, 4] (the quaternions), ``ball_v`` [nb, 3]; ``spin`` [nb], each ball's dof about its strut."""
+    import mujoco
+
+    slide_q, slide_v, ball_q, ball_v, spin = [], [], [], [], []
+    for j in range(m.njnt):
+        qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+            slide_q.append(qa)
+            slide_v.append(va)
+        elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+            ball_q.append(range(qa, qa + 4))
+            ball_v.append(range(va, va + 3))
+            spin.append(va + 2)
+        else:  # pragma: no cover - the asset only has slides and balls
+            raise ValueError(f"unsupported joint type {m.jnt_type[j]}")
+    return {"slide_q": np.array(slide_q, int), "slide_v": np.array(slide_v, int),
+            "ball_q": np.array(ball_q, int).reshape(-1, 4), "ball_v": np.array(ball_v, int).reshape(-1, 3),
+            "spin": np.array(spin, int)}

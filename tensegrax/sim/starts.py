@@ -115,7 +115,7 @@ def predict_starts(model: StartModel, u: jax.Array) -> jax.Array:
 
 def ball_addresses(model) -> np.ndarray:
     """[nb, 4] the qpos addresses of an ``MjModel``'s ball joints' quaternions."""
-    from .newton import joint_addresses
+    from .common import joint_addresses
 
     return joint_addresses(model)["ball_q"]
 
