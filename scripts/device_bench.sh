@@ -85,7 +85,7 @@ logged() { stdbuf -oL tr '\r' '\n' | grep --line-buffered -v "^W0000\|^I0000\|wa
 # A state made elsewhere resumes the same way: e.g. D_0 and model 0 on a CPU with the MJX settle
 #   tensegrax active-learn --preset paper --backend mjx --rounds-mode host --max-minutes 0 --out runs/reproduce_paper/active
 #   tensegrax snapshot pack runs/reproduce_paper .resume/state --part-mib 15     (~28 MiB)
-# then JOBS=alrun spends the call on rounds; beside that pack carry the MINIMAL=1 wheels and no .gl.
+# then JOBS=alrun spends the call on rounds; beside that pack carry the wheels (without GL=1) and no .gl.
 REPRO=runs/reproduce_paper
 if [ -f .resume/state.json ] && [ ! -d $REPRO ]; then python3 -m tensegrax.snapshot unpack .resume/state.json --into runs || exit 1; fi
 pack() { [ -d $REPRO ] || return 0

@@ -2,10 +2,11 @@
 # Fill the ignored .whl/ with the Python 3.12 wheels the device image lacks (it has jax+CUDA, flax,
 # optax, numpy, scipy, absl, etils): mujoco and mujoco-mjx at the versions installed here, so the GPU
 # runs the same physics code as the tests, plus what those two import, and flatbuffers (jax.export's
-# files, tensegrax/jaxcache.py). ~31 MB; carry ".whl" in `run`.
+# files, tensegrax/jaxcache.py): ~18 MB; carry ".whl" in `run` (a call carries at most 64 MiB with the
+# working tree, whose tracked files are ~36 MB).
 #   bash scripts/fetch_device_wheels.sh      (after `pip install -e .`)
-# GL=1 adds the EGL loaders (below). MINIMAL=1: only what the settle and training import (mujoco, mujoco-core, mujoco-mjx, trimesh; ~18 MB,
-# no viewer or GL, so no posture renders), leaving room in the 64 MiB a call carries for a state pack.
+# GL=1 adds MuJoCo's viewer wheels and PyOpenGL (~13 MB more) and the EGL loaders (below), for posture renders
+# rather than wireframes; check the carry still fits.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 v() { python -c "from importlib.metadata import version; print(version('$1'))"; }
@@ -20,7 +21,7 @@ try:
 except PackageNotFoundError:
     sys.exit(1)
 PY
-[ "${MINIMAL:-0}" = 1 ] || pkgs+=("${viewer[@]}")
+if [ "${GL:-0}" = 1 ]; then pkgs+=("${viewer[@]}"); fi
 rm -rf .whl && mkdir .whl
 python -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform any -d .whl "${pkgs[@]}"
