@@ -135,6 +135,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
 
     start_model = _fit_starts(a, settler(stiff[0], fracs[0]), rng, meta, model, dump) if "model" in a.starts else None
     if start_model is not None:  # C MuJoCo from the same learned starts, the same inputs as its cold row
+        starts.predict_starts(start_model, u).block_until_ready()  # compiled for this shape outside the timing
         t = time.perf_counter()
         ec2 = c.settle(u, qpos0=np.asarray(starts.predict_starts(start_model, u)))
         dt = time.perf_counter() - t

@@ -94,9 +94,14 @@ pack() { [ -d $REPRO ] || return 0
     [ "${RESUME_PACK:-1}" = 1 ] && rm -f "$TMPD"/state.* && python3 -m tensegrax.snapshot pack $REPRO "$TMPD/state" --part-mib 15 >/dev/null \
       && rm -f "$OUT"/state.json "$OUT"/state.tgz.* && cp "$TMPD"/state.tgz.* "$OUT"/ && cp "$TMPD/state.json" "$OUT"/  # manifest last
   ) 9>"$TMPD/pack.lock"; }
-# Also every 60 s while the call runs: a command killed at the device's limit still returns what it had.
-(while sleep 60; do pack; done) & PACKER=$!
-trap 'kill $PACKER 2>/dev/null; rm -rf "$TMPD"' EXIT
+# Also every 60 s while a job that writes the reproduction runs: a command killed at the device's limit still
+# returns what it had. Only then: beside a timing job the packer's compression would share its cores (a folder
+# left by an earlier call on the warm machine would be packed again and again).
+case " ${JOBS:-train settle} " in
+  *" reproduce "*|*" repro2 "*|*" alrun "*|*" ablate "*)
+    (while sleep 60; do pack; done) & PACKER=$!
+    trap 'kill $PACKER 2>/dev/null; rm -rf "$TMPD"' EXIT ;;
+esac
 for job in ${JOBS:-train settle}; do
   case $job in
     train) timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --seeds "${TRAIN_SEEDS:-1}" --sets "${TRAIN_SETS:-}" --out "$OUT/bench_train_gpu.json" 2>&1 | tail -n 12 ;;
