@@ -14,6 +14,7 @@ the prediction, and runs without the race against the reference pose (a start th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import time
@@ -21,10 +22,12 @@ import time
 import jax
 import numpy as np
 
+import trace_kernels  # scripts/, beside this file
 from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
 from tensegrax.sim import starts
 from tensegrax.sim.mjx import MjxSettler
+from tensegrax.sim.newton import MjxOptions
 from tensegrax.sim.mujoco_c import MujocoSettler
 
 
@@ -62,6 +65,13 @@ def main():
                     "reference pose and/or from learned starts (tensegrax.sim.starts, fitted on --fit-samples)")
     ap.add_argument("--fit-samples", type=int, default=4096,
                     help="random inputs settled cold (untimed) to fit the learned starts on")
+    ap.add_argument("--variants", default="", help="semicolon list of settler variants, each a comma list of "
+                    "MjxOptions fields (e.g. 'factor=cholesky,check_at=step;jac_chunk=2048'; an empty item: the "
+                    "base settler): replaces the grid of --relin-frac ... --factor; every variant settles the same "
+                    "inputs of each batch, and the first --agree of them are compared with C MuJoCo")
+    ap.add_argument("--trace", default="", help="with --variants: a folder; every variant's row then settles its "
+                    "inputs a third time inside jax.profiler.trace, and the row keeps the kernels' summary "
+                    "(scripts/trace_kernels.py)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_settle.json")
     a = ap.parse_args()
@@ -145,6 +155,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
                      "iters_max": int(ec2.iterations.max()), "starts": "model"})
         print(rows[-1], flush=True)
         dump()
+    if a.variants:
+        return _bench_variants(a, xml, model, rng, fracs[0], stiff[0], c, c_rate, start_model, rows, dump)
     # agreement on the accelerator, per stiffness mode (and from learned starts)
     ua = robot.sample_uniform(rng, a.agree)
     ecc = c.settle(ua)
@@ -210,6 +222,84 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
                      "x_c_mujoco": float(eq.converged.sum() / dt / c_rate)})
         print(rows[-1], flush=True)
         dump()
+
+
+def _variant(text: str) -> dict:
+    """MjxOptions overrides of one --variants item: 'name=value,...' (ints, floats, true/false/none, else text)."""
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, value = item.partition("=")
+        if not sep or name not in {f.name for f in dataclasses.fields(MjxOptions)}:
+            raise SystemExit(f"--variants: {item!r} is not field=value of an MjxOptions field")
+        low = value.lower()
+        if low in ("true", "false", "none"):
+            out[name] = {"true": True, "false": False, "none": None}[low]
+            continue
+        for kind in (int, float):
+            try:
+                out[name] = kind(value)
+                break
+            except ValueError:
+                pass
+        else:
+            out[name] = value
+    return out
+
+
+def _bench_variants(a, xml, model, rng, frac, st, c, c_rate, start_model, rows, dump):
+    """MJX rows of the --variants settlers on the same inputs per batch (and starts), each with its own agreement
+    with C MuJoCo on the first --agree inputs (C settles them once per batch) and, against the first variant, the
+    inputs whose converged flag differs."""
+    variants = [_variant(v) for v in a.variants.split(";")]
+    for B in (int(b) for b in a.batches.split(",")):
+        u = robot.sample_uniform(rng, B)
+        ec = c.settle(u[:a.agree])
+        for learned in (s == "model" for s in a.starts.split(",")):
+            first = None
+            for kw in variants:
+                opts = {**dict(jacobian_mode=a.mode, relin_frac=frac, stiffness=st[0], step_residual=st[1],
+                               race_starts=False), **kw}
+                name = "mjx (" + (", ".join(f"{k} {v}" for k, v in kw.items()) or "base") + (", learned starts)" if learned else ")")
+                start_of = (lambda x: np.asarray(starts.predict_starts(start_model, x))) if learned else (lambda x: None)
+                try:
+                    mj = MjxSettler(xml=xml, **opts)
+                    t = time.perf_counter()
+                    mid = np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))
+                    jax.block_until_ready(mj.settle(mid, qpos0=start_of(mid)).tip)
+                    compile_s = time.perf_counter() - t
+                    t = time.perf_counter()
+                    eq = mj.settle(u, qpos0=start_of(u))
+                    dt = time.perf_counter() - t
+                except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
+                    rows.append({"model": model, "backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+                    print(rows[-1], flush=True)
+                    dump()
+                    continue
+                traced = _traced(a.trace, f"{B}-{len(rows)}", lambda: mj.settle(u, qpos0=start_of(u)).tip) if a.trace else None
+                first = eq.converged if first is None else first
+                both = eq.converged[:a.agree] & ec.converged
+                tips = 1e3 * np.linalg.norm(eq.tip[:a.agree] - ec.tip, axis=-1)[both]
+                rows.append({"model": model, "backend": name, "batch": B, "variant": kw, "options": repr(mj.options),
+                             "starts": "model" if learned else "reference", "seconds": dt, "first_call_s": compile_s,
+                             "converged_frac": float(eq.converged.mean()), "eq_per_s": float(eq.converged.sum() / dt),
+                             "iters_mean": float(eq.iterations.mean()), "iters_max": int(eq.iterations.max()),
+                             "relinearisations": mj.last_jacobians.tolist(),
+                             "converged_unlike_first_variant": int(np.sum(eq.converged != first)),
+                             "agree_both_converged": int(both.sum()),
+                             "agree_tip_max_mm": float(tips.max()) if len(tips) else None,
+                             "x_c_mujoco": float(eq.converged.sum() / dt / c_rate), "trace": traced})
+                print({k: v for k, v in rows[-1].items() if k != "trace"}, flush=True)
+                if traced:
+                    trace_kernels.print_summary({**traced, "kernels": traced["kernels"][:15]})
+                dump()
+
+
+def _traced(folder, name, call):
+    """The kernel summary (scripts/trace_kernels.py) of call() run inside jax.profiler.trace(folder/name)."""
+    d = pathlib.Path(folder) / name
+    with jax.profiler.trace(str(d)):
+        jax.block_until_ready(call())
+    return trace_kernels.summarise(d, top=60)
 
 
 def _fit_starts(a, mj, rng, meta, model, dump):

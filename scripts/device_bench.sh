@@ -30,6 +30,8 @@
 # STEP_RESIDUAL (settle): mjx,closed_form (default): steps on MJX's residual, or on the closed form with MJX's deciding at the end.
 # STARTS (settle): reference (default),model: from the reference pose and/or from learned starts fitted on FIT_SAMPLES
 #   cold settles (tensegrax.sim.starts); SETTLE_MODE: chord (default) or newton (MjxOptions.jacobian_mode).
+# VARIANTS (settle): settlers as MjxOptions fields, e.g. "factor=cholesky,check_at=step;jac_chunk=2048" (bench_settle
+#   --variants: replaces the grid above, the same inputs for each); TRACE=1: each variant's kernels, traced once more.
 # Measured on one H100 (2026-12-15): train ~35 s; settle BATCHES=8192,32768 RELIN=0.5,0.375 POOLS=0,8192
 # made 4 MJX rows (first calls 41-70 s, ~35 s of it compile) before its 420 s limit;
 # conv ~40 s; al (paper preset) spends ~100 s on D0 + model 0, and its traced round's first compile
@@ -108,7 +110,8 @@ for job in ${JOBS:-train settle}; do
     train_flags) XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }${TRAIN_XLA_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL}" \
               timeout ${TRAIN_TIMEOUT:-150} python3 scripts/bench_train.py --epochs "${TRAIN_EPOCHS:-500}" --unroll "${TRAIN_UNROLL:-auto}" --row-align "${TRAIN_ALIGN:-auto}" --flat "${TRAIN_FLAT:-0}" --out "$OUT/bench_train_gpu_flags.json" 2>&1 | tail -n 5 ;;
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
-              --c-samples "${C_SAMPLES:-2000}" --agree 64 --contact "${CONTACT:-on,off}" --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --jac-chunk "${JAC_CHUNK:-0}" --res-chunk "${RES_CHUNK:-0}" --max-halvings "${HALVINGS:-default}" --tail "${TAIL:-default}" --stiffness "${STIFFNESS:-assembled}" --factor "${FACTOR:-default}" --step-residual "${STEP_RESIDUAL:-mjx,closed_form}" --starts "${STARTS:-reference}" --fit-samples "${FIT_SAMPLES:-8192}" --mode "${SETTLE_MODE:-chord}" --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
+              --c-samples "${C_SAMPLES:-2000}" --agree 64 --contact "${CONTACT:-on,off}" --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --jac-chunk "${JAC_CHUNK:-0}" --res-chunk "${RES_CHUNK:-0}" --max-halvings "${HALVINGS:-default}" --tail "${TAIL:-default}" --stiffness "${STIFFNESS:-assembled}" --factor "${FACTOR:-default}" --step-residual "${STEP_RESIDUAL:-mjx,closed_form}" --starts "${STARTS:-reference}" --fit-samples "${FIT_SAMPLES:-8192}" --mode "${SETTLE_MODE:-chord}" \
+              --variants "${VARIANTS:-}" ${TRACE:+--trace "$TMPD/trace"} --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
     csettle) timeout ${CSETTLE_TIMEOUT:-200} python3 scripts/bench_settle_cpu.py --n "${CS_N:-400}" --jacobian "${CS_JACOBIAN:-mujoco,coloured}" \
               --threads "${CS_THREADS:-1,4,16}" --out "$OUT/bench_settle_cpu_host.json" 2>&1 | quiet ;;
     profile) timeout ${PROFILE_TIMEOUT:-300} python3 scripts/profile_settle.py --batch "${PROFILE_BATCH:-8192}" --pool "${PROFILE_POOL:-0}" \

@@ -794,38 +794,52 @@ def test_options_come_as_one_dataclass_with_keyword_overrides():
         MjxOptions(step_residual="closed-form")
 
 
-def test_the_kept_factor_is_the_inverse_unless_lu_is_asked_for_where_lapack_serves():
-    """factor None resolves to "inverse" (with or without Broyden or the plain-JAX linear algebra), "lu" stays
-    "lu" on one device; "lu" where it cannot serve (Broyden, plain JAX, "auto" on several CPU devices) is
-    refused with a one-line reason, as is an unknown mode."""
+def test_the_kept_factor_is_the_inverse_unless_lu_or_cholesky_is_asked_for_where_lapack_serves():
+    """factor None resolves to "inverse" (with or without Broyden or the plain-JAX linear algebra), "lu" and
+    "cholesky" stay so on one device; either where it cannot serve (Broyden, plain JAX, "auto" on several CPU
+    devices) is refused with a one-line reason, as is an unknown mode, and so is an unknown ``check_at``."""
     from tensegrax.sim.newton import MjxOptions
 
     for kw in ({}, {"broyden": True}, {"linalg": "jax"}):
         assert MjxOptions(**kw).resolved(True, "gpu", 1).factor == "inverse"
     assert MjxOptions().resolved(True, "cpu", 4).factor == "inverse"
-    assert MjxOptions(factor="lu").resolved(True, "cpu", 1).factor == "lu"
-    assert MjxOptions(factor="lu").resolved(True, "gpu", 1).factor == "lu"
-    for kw in ({"broyden": True}, {"linalg": "jax"}):
-        with pytest.raises(ValueError, match="factor='lu' needs"):
-            MjxOptions(factor="lu", **kw)
-    with pytest.raises(ValueError, match="factor='lu' needs LAPACK"):
-        MjxOptions(factor="lu").resolved(True, "cpu", 4)
+    for f in ("lu", "cholesky"):
+        assert MjxOptions(factor=f).resolved(True, "cpu", 1).factor == f
+        assert MjxOptions(factor=f).resolved(True, "gpu", 1).factor == f
+        for kw in ({"broyden": True}, {"linalg": "jax"}):
+            with pytest.raises(ValueError, match=f"factor='{f}' needs"):
+                MjxOptions(factor=f, **kw)
+        with pytest.raises(ValueError, match=f"factor='{f}' needs LAPACK"):
+            MjxOptions(factor=f).resolved(True, "cpu", 4)
     with pytest.raises(ValueError, match="factor must be"):
-        MjxOptions(factor="cholesky")
+        MjxOptions(factor="qr")
+    assert MjxOptions().check_at == "state" and MjxOptions(check_at="step").check_at == "step"
+    with pytest.raises(ValueError, match="check_at must be one of"):
+        MjxOptions(check_at="end")
 
 
-@pytest.mark.parametrize("factor", ["lu", "inverse"])
-def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, monkeypatch, factor):
-    """_chord(_factor(K), r) solves K x = r for both kept forms, on the tangent stiffnesses of 4 perturbed
+@pytest.mark.parametrize("factor", ["lu", "inverse", "cholesky"])
+def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, mjx_batch, agree_inputs, monkeypatch, factor):
+    """_chord(_factor(K), r) solves K x = r for every kept form, on the tangent stiffnesses of 4 perturbed
     states: these are ill-conditioned (condition ~1e6-1e8), so the test is the normwise backward error
-    |K x - r| / (|K| |x| + |r|) in float64, measured 0.3e-8-5e-8 for both forms (float32 eps 6e-8; a wrong
-    solve is O(1)); and newton.no_factor has the factor's shapes and dtypes."""
+    |K x - r| / (|K| |x| + |r|) in float64, measured 0.3e-8-5e-8 for the forms (float32 eps 6e-8; a wrong
+    solve is O(1)); and newton.no_factor has the factor's shapes and dtypes. For "cholesky" the states are
+    4 stable equilibria instead, two of their stiffnesses negated (not positive definite): those rows are
+    flagged and solved with the inverse."""
     from tensegrax.sim.newton import no_factor
 
     s, B = mjx_settler, 4
     monkeypatch.setattr(s, "factor", factor)
     q, u = _perturbed(s, B=B, seed=31)
+    if factor == "cholesky":
+        eq, qs = mjx_batch
+        assert eq.converged[:B].all()
+        q, u = jnp.asarray(qs[:B], jnp.float32), jnp.asarray(agree_inputs[:B], jnp.float32)
     K = jax.jit(jax.vmap(s.jacobian))(q, u)
+    if factor == "cholesky":
+        K = K * jnp.asarray([1.0, -1.0, 1.0, -1.0])[:, None, None]
+        _, pd = jax.jit(s._factor)(K)
+        assert np.asarray(pd).tolist() == [True, False, True, False]
     r = jax.random.normal(jax.random.PRNGKey(3), (B, K.shape[-1]))
     x = np.asarray(jax.jit(lambda K, r: s._chord(s._factor(K), r))(K, r), np.float64)
     K64, r64 = np.asarray(K, np.float64), np.asarray(r, np.float64)
@@ -848,6 +862,32 @@ def test_a_settle_on_lu_factors_agrees_with_c_mujoco(agree_inputs, settler):
     both = eq.converged & ec.converged
     assert s.factor == "lu" and eq.converged.sum() >= 15 and both.sum() >= 15
     assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
+
+
+@pytest.mark.slow  # two settlers of their own (~80 s of compiles on 2 cores)
+def test_newton_steps_on_cholesky_factors_take_their_stability_verdict_from_the_last_step(agree_inputs, settler):
+    """factor="cholesky", check_at="step", Newton mode: 16 random inputs with contact settle within 1 mm of C
+    MuJoCo's tips, every converged sample's verdict taken from the Jacobian of its converging step, so the loop
+    ends without the check iteration "state" runs after the last step (fewer loop iterations with Jacobians,
+    the same iterations a sample). With a stability test that rejects every stiffness (factor "inverse", whose
+    verdicts come from ``_is_pd``), the same equilibria come back, all flagged not converged."""
+    u = agree_inputs[:16]
+    ec = settler.settle(u)
+    s = MjxSettler(jacobian_mode="newton", factor="cholesky", check_at="step")
+    eq = s.settle(u)
+    both = eq.converged & ec.converged
+    assert eq.converged.sum() >= 15 and both.sum() >= 15 and np.all(eq.residual[eq.converged] < s.tol)
+    assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
+    nj_step = int(np.sum(s.last_jacobians))
+    t = MjxSettler(jacobian_mode="newton", factor="cholesky")
+    et = t.settle(u)
+    assert np.array_equal(et.iterations, eq.iterations) and np.array_equal(et.converged, eq.converged)
+    assert nj_step < int(np.sum(t.last_jacobians))
+    r = MjxSettler(jacobian_mode="newton", check_at="step")
+    r._is_pd = lambda A: jnp.zeros(A.shape[0], bool)  # traced into this instance's settle only
+    er = r.settle(u)
+    assert not er.converged.any() and np.all(er.residual[eq.converged] < r.tol)
+    assert np.linalg.norm(er.tip - ec.tip, axis=-1)[both].max() < 1e-3
 
 
 @pytest.mark.slow  # two MJX programs (~2 min of compiles on 2 cores)

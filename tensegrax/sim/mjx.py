@@ -225,18 +225,23 @@ class MjxSettler(MjxPhysics):
         newton = self.jacobian_mode == "newton"
         need = (s["stale"] & active) | check
         no = jnp.zeros_like(need)
+        by_step = self.check_stability and self.check_at == "step"
 
         def factor(J, mask):
-            """(factorisations, PD verdicts) of J; the Cholesky only on iterations where a checked sample
-            (mask) holds a slot, and the factorisation after it (newton.after: never two LAPACK kernels at once)."""
-            pd = jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), lambda: jnp.zeros(J.shape[0], bool))
+            """(factorisations, PD verdicts) of J: the Cholesky factor's own, else a Cholesky on iterations where
+            a checked sample (mask) holds a slot (every one with ``check_at="step"``), and the factorisation
+            after it (newton.after: never two LAPACK kernels at once)."""
+            if self.factor == "cholesky":
+                f = self._factor(J)
+                return f, f[1]
+            no_pd = lambda: jnp.zeros(J.shape[0], bool)  # noqa: E731
+            pd = self._is_pd(J) if by_step else jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), no_pd)
             return self._factor(after(J, pd) if self.linalg == "lapack" else J), pd
 
         def relinearise():
             return relinearise_askers(self, s, u, need, check, n_slots, factor)
 
         Kf, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kf"], no, no))
-        checked = served & check
         dx = -self._chord(Kf, s["r"])
         smax = jnp.max(jnp.abs(dx), axis=-1)
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
@@ -247,6 +252,10 @@ class MjxSettler(MjxPhysics):
         n_new = jnp.linalg.norm(r_new, axis=-1)
         finite = jnp.all(jnp.isfinite(r_new), axis=-1)
         ok = active & (n_new < n_old) & finite
+        # stability verdicts: the frozen converged samples served a Jacobian at their state, and with
+        # check_at="step" those that converge on a step taken with this iteration's Jacobian
+        converging = ok & (jnp.max(jnp.abs(r_new), axis=-1) < self.tol) if by_step else False
+        checked = served & (check | converging)
         sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
         if self.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
             Kf = broyden_inverse_update(Kf, dx, r_new - s["r"], active & finite)  # factor "inverse" (resolved)

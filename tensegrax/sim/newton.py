@@ -18,7 +18,8 @@ from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
 LINALG_MODES = ("auto", "lapack", "jax")
-FACTOR_MODES = ("lu", "inverse")  # what a sample keeps of its stiffness between Jacobians
+FACTOR_MODES = ("lu", "inverse", "cholesky")  # what a sample keeps of its stiffness between Jacobians
+CHECK_MODES = ("state", "step")  # where the stability verdict of a converged sample is taken
 STIFFNESS_MODES = ("mjx", "closed_form", "assembled")  # how Jacobians are taken
 RESIDUAL_MODES = ("mjx", "closed_form")  # which residual the iterations step on
 
@@ -32,6 +33,12 @@ class MjxOptions:
       than ``refresh_ratio``) or "newton" (a fresh Jacobian every iteration).
     refresh_ratio: a chord step whose residual norm falls by less than this factor asks for a fresh Jacobian.
     check_stability: a converged sample counts only with a positive-definite tangent stiffness (default True).
+    check_at: where that stiffness is taken. "state" (default): a fresh Jacobian at the returned state (one
+      more Jacobian slot a sample, after its last step). "step": a sample whose converging step was taken
+      with a Jacobian of the same iteration (every step in "newton" mode) takes that Jacobian's verdict,
+      the stiffness one step before the returned state, as C MuJoCo's settle does; the others as "state".
+      With ``factor="cholesky"`` the verdict comes with the factorisation; otherwise every served Jacobian
+      also gets a Cholesky.
     colored: Jacobians by one forward-mode pass a colour of the structural sparsity (default) or a full jacfwd.
     tol: converged when max |r| < tol [N or N m] (float32: keep >= ~1e-2). Default 1e-2, 3e-2 for a
       model with contact: at C MuJoCo's float64 equilibria with struts touching, MJX's float32
@@ -128,6 +135,9 @@ class MjxOptions:
       is ~3 % slower (the factorisation 0.42 against 0.94 us a sample, but the two triangular solves of
       every step cost more than that saves; BENCHMARKS). The two converge as often, but their float32 round-off
       differs, so a straggler near a contact's kink may settle with one and not the other.
+      "cholesky": the Cholesky factor of K where K is positive definite, which is also the stability
+      verdict (:attr:`check_at`), and K^-1 where it is not (a state away from a stable equilibrium), one
+      triangular solve pair or matrix-vector product a step (not with ``broyden`` nor ``linalg="jax"``).
     race_starts: a settle from given starts (``settle(qpos0=...)``, one batch, not a streamed call) runs every
       sample that starts away from the reference pose twice in one loop, from its start and from the
       reference pose, and the first copy to settle answers (:mod:`tensegrax.sim.mjx_passes`), so a start that
@@ -145,6 +155,7 @@ class MjxOptions:
     jacobian_mode: str = "chord"
     refresh_ratio: float = 0.5
     check_stability: bool = True
+    check_at: str = "state"
     colored: bool = True
     jac_chunk: int | None = None
     res_chunk: int | None = None
@@ -161,7 +172,7 @@ class MjxOptions:
 
     def __post_init__(self):
         for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
-                            ("jacobian_mode", JACOBIAN_MODES)):
+                            ("jacobian_mode", JACOBIAN_MODES), ("check_at", CHECK_MODES)):
             if getattr(self, name) not in modes:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
         for name in ("jac_chunk", "res_chunk", "pool", "max_halvings"):
@@ -169,8 +180,8 @@ class MjxOptions:
         check_int("max_iter", self.max_iter)
         if self.factor is not None and self.factor not in FACTOR_MODES:
             raise ValueError(f"factor must be None or one of {FACTOR_MODES}; got {self.factor!r}")
-        if self.factor == "lu" and (self.broyden or self.linalg == "jax"):
-            raise ValueError("factor='lu' needs the LAPACK path without Broyden updates (linalg 'auto' or "
+        if self.factor in ("lu", "cholesky") and (self.broyden or self.linalg == "jax"):
+            raise ValueError(f"factor={self.factor!r} needs the LAPACK path without Broyden updates (linalg 'auto' or "
                              "'lapack', broyden False); use factor='inverse' or None")
         for name in ("tail_chunks", "race_starts"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name), bool):
@@ -196,9 +207,9 @@ class MjxOptions:
         jac_chunk = self.jac_chunk or (1024 if self.stiffness == "mjx" else 64 if on_cpu else 512)
         res_chunk = self.res_chunk or (64 if on_cpu else 2048)
         linalg = self.linalg if self.linalg != "auto" else "jax" if on_cpu and n_devices > 1 else "lapack"
-        if self.factor == "lu" and linalg == "jax":
-            raise ValueError(f"factor='lu' needs LAPACK, and linalg 'auto' means 'jax' on {n_devices} CPU devices; "
-                             "use factor='inverse' or None")
+        if self.factor in ("lu", "cholesky") and linalg == "jax":
+            raise ValueError(f"factor={self.factor!r} needs LAPACK, and linalg 'auto' means 'jax' on {n_devices} CPU "
+                             "devices; use factor='inverse' or None")
         return dataclasses.replace(
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
             relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
@@ -265,10 +276,16 @@ def inv_gauss_jordan(A: jax.Array) -> jax.Array:
 
 def factorise(A: jax.Array, factor: str, linalg: str):
     """What the chord steps keep of stiffnesses A [B, n, n] (:attr:`MjxOptions.factor`): LU factors and
-    pivots ([B, n, n], [B, n]; LAPACK / cuSOLVER) or the inverse [B, n, n] (``jnp.linalg.inv``, or plain-JAX
-    Gauss-Jordan where ``linalg`` is "jax")."""
+    pivots ([B, n, n], [B, n]; LAPACK / cuSOLVER), the inverse [B, n, n] (``jnp.linalg.inv``, or plain-JAX
+    Gauss-Jordan where ``linalg`` is "jax"), or for "cholesky" (M [B, n, n], pd [B]): the lower Cholesky
+    factor where A is positive definite (pd), else the inverse (computed only when some row needs it)."""
     if factor == "lu":
         return jax.vmap(jax.scipy.linalg.lu_factor)(A)
+    if factor == "cholesky":
+        L = jnp.linalg.cholesky(A)
+        pd = jnp.all(jnp.isfinite(L), axis=(-2, -1))
+        inv = jax.lax.cond(jnp.any(~pd), lambda: jnp.linalg.inv(after(A, pd)), lambda: jnp.zeros_like(A))
+        return jnp.where(pd[:, None, None], L, inv), pd
     return jnp.linalg.inv(A) if linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
 
 
@@ -276,6 +293,10 @@ def solve_factor(Kf, r: jax.Array, factor: str) -> jax.Array:
     """K^-1 r [B, n] from factorisations Kf of :func:`factorise`."""
     if factor == "lu":
         return jax.vmap(jax.scipy.linalg.lu_solve)(Kf, r)
+    if factor == "cholesky":
+        M, pd = Kf
+        x = jax.vmap(lambda L, b: jax.scipy.linalg.cho_solve((L, True), b))(M, r)
+        return jnp.where(pd[:, None], x, jnp.einsum("bij,bj->bi", M, r))
     return jnp.einsum("bij,bj->bi", Kf, r)
 
 
@@ -284,6 +305,8 @@ def no_factor(n: int, nk: int, dtype, factor: str):
     before their first step)."""
     if factor == "lu":
         return jnp.zeros((n, nk, nk), dtype), jnp.zeros((n, nk), jnp.int32)
+    if factor == "cholesky":
+        return jnp.zeros((n, nk, nk), dtype), jnp.zeros(n, bool)
     return jnp.zeros((n, nk, nk), dtype)
 
 
