@@ -216,7 +216,7 @@ class MjxSettler(MjxPhysics):
         """[B] samples of solver state c that take steps: not converged and not stalled."""
         return (c["rmax"] >= self.tol) & ~self._stalled(c)
 
-    def _iterate(self, s, u, active, n_slots, check, resid):
+    def _iterate(self, s, u, active, n_slots, check, resid, res_chunk=None):
         """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
 
         ``check`` [B] (converged, frozen samples whose stability is not known yet) take Jacobian slots
@@ -247,7 +247,7 @@ class MjxSettler(MjxPhysics):
         cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
         dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
         q_new = jax.vmap(self.integrate)(s["q"], dx)
-        r_new = residuals(resid, q_new, u, active, s["r"], self.res_chunk, self.tail_chunks)  # the frozen keep theirs
+        r_new = residuals(resid, q_new, u, active, s["r"], res_chunk or self.res_chunk, self.tail_chunks)  # the frozen keep theirs
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)
         finite = jnp.all(jnp.isfinite(r_new), axis=-1)
@@ -284,27 +284,50 @@ class MjxSettler(MjxPhysics):
     def _loop(self, u: jax.Array, c, resid, idle=None):
         """Iterate solver state c of pressures u [B] on ``resid`` until every sample has converged (and its
         stability is known) or spent ``max_iter``; returns (state, iterations with a re-linearisation).
-        ``idle(c)`` [B]: samples that neither step nor take a stability check this iteration."""
-        B = u.shape[0]
-        n_slots = self._n_slots(B)
-        k_max = self.max_iter + -(-B // n_slots) + 1  # a guard only: the checks after the last step
+        ``idle(c)`` [B]: samples that neither step nor take a stability check this iteration.
 
-        def masks(s):  # (stepping, waiting for the stability check)
-            c = s["c"]
-            free = True if idle is None else ~idle(c)
-            return self._stepping(c) & (s["k"] < self.max_iter) & free, self._unchecked(c) & free
+        With ``compact`` (and no ``idle``), once at most B // compact samples are still busy they are
+        gathered into a batch of that many rows that iterates on alone (:meth:`_run`), so the last
+        stragglers no longer pay for the whole batch's state every iteration; their rows are put back after."""
+        B = u.shape[0]
+        k_max = self.max_iter + -(-B // self._n_slots(B)) + 1  # a guard only: the checks after the last step
+        small = B // self.compact if self.compact and idle is None and B // self.compact >= 1 else 0
+        c, nj, k = self._run(u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small)
+        if not small:
+            return c, nj
+
+        def tail():
+            active, check = self._masks(c, k, idle)
+            idx = jnp.nonzero(active | check, size=small, fill_value=B)[0]
+            at = jnp.minimum(idx, B - 1)  # fill rows copy row B - 1 and are dropped when put back
+            sub, nj2, _ = self._run(u[at], jax.tree.map(lambda a: a[at], c), resid, None, nj, k, k_max, 0,
+                                    res_chunk=max(1, small // 4))
+            return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), c, sub), nj2
+
+        return jax.lax.cond(k < k_max, tail, lambda: (c, nj))
+
+    def _masks(self, c, k, idle=None):
+        """(stepping, waiting for the stability check) [B] of solver state c at loop iteration k."""
+        free = True if idle is None else ~idle(c)
+        return self._stepping(c) & (k < self.max_iter) & free, self._unchecked(c) & free
+
+    def _run(self, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None):
+        """The loop of :meth:`_loop` from iteration k until no sample is busy, k reaches k_max, or (``stop`` > 0)
+        at most ``stop`` samples are busy; returns (state, nj + iterations with a re-linearisation, k)."""
+        n_slots = self._n_slots(u.shape[0])
 
         def cond(s):
-            active, check = masks(s)
-            return (s["k"] < k_max) & (jnp.any(active) | jnp.any(check))
+            active, check = self._masks(s["c"], s["k"], idle)
+            busy = jnp.sum(active | check)
+            return (s["k"] < k_max) & (busy > stop)
 
         def body(s):
-            active, check = masks(s)
-            c, asked = self._iterate(s["c"], u, active, n_slots, check, resid)
+            active, check = self._masks(s["c"], s["k"], idle)
+            c, asked = self._iterate(s["c"], u, active, n_slots, check, resid, res_chunk)
             return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
-        s = jax.lax.while_loop(cond, body, dict(c=c, nj=jnp.int32(0), k=jnp.int32(0)))
-        return s["c"], s["nj"]
+        s = jax.lax.while_loop(cond, body, dict(c=c, nj=nj, k=k))
+        return s["c"], s["nj"], s["k"]
 
     def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
         if q0 is not None and self.race_starts:

@@ -138,6 +138,11 @@ class MjxOptions:
       "cholesky": the Cholesky factor of K where K is positive definite, which is also the stability
       verdict (:attr:`check_at`), and K^-1 where it is not (a state away from a stable equilibrium), one
       triangular solve pair or matrix-vector product a step (not with ``broyden`` nor ``linalg="jax"``).
+    compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
+      the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
+      a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
+      when it is done. A batch loop otherwise runs its state of B rows (stiffness factors, residuals, masks)
+      through every iteration until its slowest sample is done. It traces the loop's body a second time.
     race_starts: a settle from given starts (``settle(qpos0=...)``, one batch, not a streamed call) runs every
       sample that starts away from the reference pose twice in one loop, from its start and from the
       reference pose, and the first copy to settle answers (:mod:`tensegrax.sim.mjx_passes`), so a start that
@@ -169,6 +174,7 @@ class MjxOptions:
     stiffness: str = "assembled"
     step_residual: str = "mjx"
     race_starts: bool | None = None
+    compact: int | None = None
 
     def __post_init__(self):
         for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
@@ -177,6 +183,7 @@ class MjxOptions:
                 raise ValueError(f"{name} must be one of {modes}; got {getattr(self, name)!r}")
         for name in ("jac_chunk", "res_chunk", "pool", "max_halvings"):
             check_int(name, getattr(self, name), none_ok=True)
+        check_int("compact", self.compact, least=2, none_ok=True)
         check_int("max_iter", self.max_iter)
         if self.factor is not None and self.factor not in FACTOR_MODES:
             raise ValueError(f"factor must be None or one of {FACTOR_MODES}; got {self.factor!r}")
