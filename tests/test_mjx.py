@@ -597,6 +597,37 @@ def test_bad_chunk_raises_at_construction(name, chunk):
         MjxSettler(**{name: chunk})
 
 
+@pytest.mark.parametrize("compact", [1, 0, -4, 2.5, "8", True])
+def test_bad_compact_raises_at_construction(compact):
+    from tensegrax.sim.newton import MjxOptions
+
+    with pytest.raises(ValueError, match="compact must be an integer >= 2 or None"):
+        MjxOptions(compact=compact)
+
+
+@pytest.mark.slow  # a settler of its own (~50 s of compiles on 2 cores: the loop's body traced for two shapes)
+def test_a_compacted_tail_settles_the_same_equilibria(mjx_batch, settler, agree_inputs, monkeypatch):
+    """compact=4 on 64 inputs: the batch loop runs on all 64 rows until at most 16 are busy, then on a gathered
+    batch of 16 (the loop traced for both shapes); the equilibria are the default settler's (the same samples
+    converged; at least the 48 done before the tail bit for bit, the tail's within 0.5 mm: measured 0.19 mm,
+    float32 round-off of another batch shape along the soft sway modes) and C MuJoCo's."""
+    s = MjxSettler(compact=4)
+    shapes, run = [], s._run
+
+    def watched(u, *a, **kw):
+        shapes.append(u.shape[0])  # at trace time: each loop's batch
+        return run(u, *a, **kw)
+
+    monkeypatch.setattr(s, "_run", watched)
+    eq = s.settle(agree_inputs)
+    assert shapes == [64, 16]
+    eq0, _ = mjx_batch
+    assert eq.converged.all() and np.array_equal(eq.converged, eq0.converged) and np.all(eq.residual < s.tol)
+    d = np.linalg.norm(eq.tip - eq0.tip, axis=-1)
+    assert np.sum(d == 0.0) >= 48 and d.max() < 5e-4
+    assert_agrees_with_c(eq, settler.settle(agree_inputs))
+
+
 @pytest.mark.parametrize("name", ["tail_chunks", "race_starts"])
 @pytest.mark.parametrize("flag", [1, 0, "yes", 1.0])
 def test_bad_flags_raise_at_construction(name, flag):
