@@ -178,7 +178,7 @@ def test_only_the_samples_that_ask_get_jacobians_in_as_many_chunks_as_they_need(
               Kf=jnp.zeros((B, nk, nk), jnp.float32))
     rows = []  # rows served by each chunk that ran
 
-    def factor(J, mask):
+    def factor(J, mask, at):
         jax.debug.callback(lambda m: rows.append(int(m.sum())), mask)
         return J, mask
 
@@ -879,6 +879,47 @@ def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, mjx_batch, agree_
     assert np.all(eta < 1e-6), eta
     kf, none = s._factor(K), no_factor(B, K.shape[-1], K.dtype, factor)
     assert jax.tree.map(lambda a: (a.shape, a.dtype), kf) == jax.tree.map(lambda a: (a.shape, a.dtype), none)
+
+
+def test_the_newton_direction_solves_by_cholesky_and_by_lu_where_not_positive_definite(mjx_settler, mjx_batch,
+                                                                                       agree_inputs):
+    """newton.newton_direction on the stiffnesses of 4 stable equilibria (positive definite: Cholesky) and of
+    the same 4 with two negated (a chunk with indefinite rows: those by LU): every row solves K x = r to float32
+    backward error (as the kept factors' test), the verdicts say which rows are positive definite; and
+    factor "direction" needs Newton mode with every asker served."""
+    from tensegrax.sim.newton import MjxOptions, newton_direction
+
+    s, B = mjx_settler, 4
+    eq, qs = mjx_batch
+    q, u = jnp.asarray(qs[:B], jnp.float32), jnp.asarray(agree_inputs[:B], jnp.float32)
+    K = jax.jit(jax.vmap(s.jacobian))(q, u)
+    r = jax.random.normal(jax.random.PRNGKey(4), (B, K.shape[-1]))
+    for sign, want in (([1.0] * 4, [True] * 4), ([1.0, -1.0, 1.0, -1.0], [True, False, True, False])):
+        Ks = K * jnp.asarray(sign)[:, None, None]
+        x, pd = jax.jit(newton_direction)(Ks, r)
+        assert np.asarray(pd).tolist() == want
+        K64, x64, r64 = (np.asarray(a, np.float64) for a in (Ks, x, r))
+        res = np.linalg.norm(np.einsum("bij,bj->bi", K64, x64) - r64, axis=-1)
+        eta = res / (np.linalg.norm(K64, 2, axis=(1, 2)) * np.linalg.norm(x64, axis=-1) + np.linalg.norm(r64, axis=-1))
+        assert np.all(eta < 1e-6), eta
+    assert MjxOptions(factor="direction", jacobian_mode="newton").resolved(True, "gpu", 1).factor == "direction"
+    for kw in ({}, {"jacobian_mode": "newton", "relin_frac": 0.5}):
+        with pytest.raises(ValueError, match="factor='direction' needs jacobian_mode='newton' and relin_frac 1.0"):
+            MjxOptions(factor="direction", **kw).resolved(True, "gpu", 1)
+    with pytest.raises(ValueError, match="factor='direction' needs"):
+        MjxOptions(factor="direction", jacobian_mode="newton", broyden=True)
+
+
+@pytest.mark.slow  # a settler of its own (~50 s of compiles on 2 cores)
+def test_newton_steps_kept_as_directions_with_a_compacted_tail_agree_with_c_mujoco(agree_inputs, settler):
+    """factor="direction", check_at="step", compact=4, Newton mode:
+    16 random inputs with contact settle within 1 mm of C MuJoCo's tips, MJX's residual below tol."""
+    s = MjxSettler(jacobian_mode="newton", factor="direction", check_at="step", compact=4)
+    u = agree_inputs[:16]
+    eq, ec = s.settle(u), settler.settle(u)
+    both = eq.converged & ec.converged
+    assert eq.converged.sum() >= 15 and both.sum() >= 15 and np.all(eq.residual[eq.converged] < s.tol)
+    assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
 
 
 @pytest.mark.slow  # a settler of its own (~40 s of compiles on 2 cores)

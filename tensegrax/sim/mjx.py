@@ -64,7 +64,7 @@ from .mjx_physics import MjxPhysics
 from .mjx_passes import race, verify
 from .mjx_stream import work_queue
 from .newton import (Const, MjxOptions, after, broyden_inverse_update, factorise, is_pd_elimination,
-                     solve_factor)
+                     newton_direction, no_factor, solve_factor)
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -182,7 +182,8 @@ class MjxSettler(MjxPhysics):
         # pose's is exact); chk: the stability at q is known (from the start when no check is asked for);
         # stable: its verdict
         c = dict(q=jnp.broadcast_to(const.qpos_ref, (B,) + const.qpos_ref.shape), r=r, rmax=jnp.max(jnp.abs(r), axis=-1),
-                 Kf=self._factor(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc)), stale=stale, fresh=~stale,
+                 Kf=no_factor(B, self.layout.nk, r.dtype, "direction") if self.factor == "direction" else
+                 self._factor(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc)), stale=stale, fresh=~stale,
                  scale=jnp.ones(B), it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
                  chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
         return c if q0 is None else self._start_at(c, const, u, q0)
@@ -227,10 +228,13 @@ class MjxSettler(MjxPhysics):
         no = jnp.zeros_like(need)
         by_step = self.check_stability and self.check_at == "step"
 
-        def factor(J, mask):
-            """(factorisations, PD verdicts) of J: the Cholesky factor's own, else a Cholesky on iterations where
-            a checked sample (mask) holds a slot (every one with ``check_at="step"``), and the factorisation
-            after it (newton.after: never two LAPACK kernels at once)."""
+        def factor(J, mask, at):
+            """(factorisations, PD verdicts) of the Jacobians J of samples ``at``: the Newton step with the
+            residual at their state (factor "direction"), the Cholesky factor's own, else a Cholesky on
+            iterations where a checked sample (mask) holds a slot (every one with ``check_at="step"``), and
+            the factorisation after it (newton.after: never two LAPACK kernels at once)."""
+            if self.factor == "direction":
+                return newton_direction(J, s["r"][at])
             if self.factor == "cholesky":
                 f = self._factor(J)
                 return f, f[1]

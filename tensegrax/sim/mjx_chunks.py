@@ -45,7 +45,8 @@ def relinearise(solver, s, u, need, check, n_slots: int, factor):
     """Fresh stiffness factorisations for at most ``n_slots`` of the samples that ask (``need`` [B]), longest wait
     first, then largest residual; their Jacobians (``solver.jacobian``) in equal chunks of <= ``solver.jac_chunk``,
     only as many chunks as there are askers (a tail in one small chunk with ``solver.tail_chunks``).
-    ``factor(J, mask)`` gives (factorisations, a pytree of [chunk, ...] arrays, and PD verdicts) of a chunk.
+    ``factor(J, mask, rows)`` gives (factorisations, a pytree of [chunk, ...] arrays, and PD verdicts) of a chunk
+    (the Jacobians J of samples ``rows``; mask: the rows whose verdict is asked for).
     Returns (factorisations [B], served [B], PD verdicts [B] of the served ones)."""
     B = u.shape[0]
     k, c = chunks(n_slots, solver.jac_chunk)  # k * c >= n_slots rows; rows past B are padding, never served
@@ -58,7 +59,7 @@ def relinearise(solver, s, u, need, check, n_slots: int, factor):
     def step(acc, idx, take):
         Kf, served, pd = acc
         at = jnp.minimum(idx, B - 1)
-        f, ok = factor(jax.vmap(solver.jacobian)(s["q"][at], u[at]), take & check[at])
+        f, ok = factor(jax.vmap(solver.jacobian)(s["q"][at], u[at]), take & check[at], at)
         w = jnp.where(take, idx, B)  # rows not served are dropped from the scatters
         return (jax.tree.map(lambda a, b: a.at[w].set(b, mode="drop"), Kf, f), served.at[w].set(True, mode="drop"),
                 pd.at[w].set(ok, mode="drop"))

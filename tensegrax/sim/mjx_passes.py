@@ -45,6 +45,7 @@ def verify(solver, u: jax.Array, out, Kf, F: int):
     their stiffness factorisations Kf [N] of :meth:`MjxSettler._factor`, else a fresh Jacobian); returns (out with
     MJX's max |r|, iterations with a re-linearisation)."""
     N = u.shape[0]
+    Kf = None if solver.factor == "direction" else Kf  # a kept step was solved with the closed form's residual
     r = jax.vmap(solver.residual)(out["q"], u)
     rmax = jnp.max(jnp.abs(r), axis=-1)
     bad = rmax >= solver.tol

@@ -18,7 +18,7 @@ from .statics import _quat_mul
 
 JACOBIAN_MODES = ("chord", "newton")
 LINALG_MODES = ("auto", "lapack", "jax")
-FACTOR_MODES = ("lu", "inverse", "cholesky")  # what a sample keeps of its stiffness between Jacobians
+FACTOR_MODES = ("lu", "inverse", "cholesky", "direction")  # what a sample keeps of its stiffness between Jacobians
 CHECK_MODES = ("state", "step")  # where the stability verdict of a converged sample is taken
 STIFFNESS_MODES = ("mjx", "closed_form", "assembled")  # how Jacobians are taken
 RESIDUAL_MODES = ("mjx", "closed_form")  # which residual the iterations step on
@@ -138,6 +138,12 @@ class MjxOptions:
       "cholesky": the Cholesky factor of K where K is positive definite, which is also the stability
       verdict (:attr:`check_at`), and K^-1 where it is not (a state away from a stable equilibrium), one
       triangular solve pair or matrix-vector product a step (not with ``broyden`` nor ``linalg="jax"``).
+      "direction" (``jacobian_mode="newton"`` with every asker served, ``relin_frac`` 1.0): no stiffness
+      at all, only the Newton step K^-1 r solved when K is taken (Cholesky, and LU for a chunk where some K
+      is not positive definite; the Cholesky is also the stability verdict). Every step of a sample is
+      either that one, the stiffness taken at its state this iteration, or the same step halved after a
+      refusal (which leaves q and r where they were), so nothing else is needed: no inverse, no [B, n, n]
+      state and no matrix-vector product over it each iteration.
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
@@ -187,7 +193,7 @@ class MjxOptions:
         check_int("max_iter", self.max_iter)
         if self.factor is not None and self.factor not in FACTOR_MODES:
             raise ValueError(f"factor must be None or one of {FACTOR_MODES}; got {self.factor!r}")
-        if self.factor in ("lu", "cholesky") and (self.broyden or self.linalg == "jax"):
+        if self.factor in ("lu", "cholesky", "direction") and (self.broyden or self.linalg == "jax"):
             raise ValueError(f"factor={self.factor!r} needs the LAPACK path without Broyden updates (linalg 'auto' or "
                              "'lapack', broyden False); use factor='inverse' or None")
         for name in ("tail_chunks", "race_starts"):
@@ -214,12 +220,16 @@ class MjxOptions:
         jac_chunk = self.jac_chunk or (1024 if self.stiffness == "mjx" else 64 if on_cpu else 512)
         res_chunk = self.res_chunk or (64 if on_cpu else 2048)
         linalg = self.linalg if self.linalg != "auto" else "jax" if on_cpu and n_devices > 1 else "lapack"
-        if self.factor in ("lu", "cholesky") and linalg == "jax":
+        if self.factor in ("lu", "cholesky", "direction") and linalg == "jax":
             raise ValueError(f"factor={self.factor!r} needs LAPACK, and linalg 'auto' means 'jax' on {n_devices} CPU "
                              "devices; use factor='inverse' or None")
+        relin = float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375)
+        if self.factor == "direction" and (self.jacobian_mode != "newton" or relin != 1.0):
+            raise ValueError(f"factor='direction' needs jacobian_mode='newton' and relin_frac 1.0 (every step on a "
+                             f"fresh stiffness); got {self.jacobian_mode!r} and {relin:g}")
         return dataclasses.replace(
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
-            relin_frac=float(self.relin_frac if self.relin_frac is not None else 1.0 if contact else 0.375),
+            relin_frac=relin,
             jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
             factor=self.factor or "inverse",
             tail_chunks=not on_cpu if self.tail_chunks is None else self.tail_chunks,
@@ -296,8 +306,21 @@ def factorise(A: jax.Array, factor: str, linalg: str):
     return jnp.linalg.inv(A) if linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
 
 
+def newton_direction(A: jax.Array, r: jax.Array):
+    """(A^-1 r [B, n], positive definiteness [B]) of stiffnesses A [B, n, n] and residuals r [B, n]: by
+    Cholesky, and by LU (``jnp.linalg.solve``) for all rows where some A is not positive definite."""
+    L = jnp.linalg.cholesky(A)
+    pd = jnp.all(jnp.isfinite(L), axis=(-2, -1))
+    x = jax.vmap(lambda l, b: jax.scipy.linalg.cho_solve((l, True), b))(L, r)
+    lu = lambda: jnp.where(pd[:, None], x, jnp.linalg.solve(after(A, pd), r[..., None])[..., 0])  # noqa: E731
+    return jax.lax.cond(jnp.all(pd), lambda: x, lu), pd
+
+
 def solve_factor(Kf, r: jax.Array, factor: str) -> jax.Array:
-    """K^-1 r [B, n] from factorisations Kf of :func:`factorise`."""
+    """K^-1 r [B, n] from factorisations Kf of :func:`factorise` (for "direction": the kept K^-1 r itself,
+    solved with the residual of the state where K was taken)."""
+    if factor == "direction":
+        return Kf
     if factor == "lu":
         return jax.vmap(jax.scipy.linalg.lu_solve)(Kf, r)
     if factor == "cholesky":
@@ -314,6 +337,8 @@ def no_factor(n: int, nk: int, dtype, factor: str):
         return jnp.zeros((n, nk, nk), dtype), jnp.zeros((n, nk), jnp.int32)
     if factor == "cholesky":
         return jnp.zeros((n, nk, nk), dtype), jnp.zeros(n, bool)
+    if factor == "direction":
+        return jnp.zeros((n, nk), dtype)
     return jnp.zeros((n, nk, nk), dtype)
 
 
