@@ -314,8 +314,8 @@ def test_a_sample_whose_newton_direction_does_not_descend_stops_after_max_halvin
     c["Kf"] = c["Kf"].at[1].multiply(-1.0)  # the default factor, the inverse
     seen = []  # per loop iteration: (sample 1 asks for a Jacobian, its step scale)
 
-    def watched(st, u, active, n_slots, check, resid, it=s._iterate):
-        out, asked = it(st, u, active, n_slots, check, resid)
+    def watched(st, u, active, n_slots, check, resid, res_chunk=None, it=s._iterate):
+        out, asked = it(st, u, active, n_slots, check, resid, res_chunk)
         jax.debug.callback(lambda a, sc: seen.append((bool(a), float(sc))), out["stale"][1], out["scale"][1])
         return out, asked
 
