@@ -10,6 +10,9 @@ the whole table for the committed asset (strut contact) and the contact-free mod
 ``--starts reference,model``: each row also from learned starts (tensegrax.sim.starts): a quadratic map of the
 pressures fitted, untimed, on the cold settles of --fit-samples other random inputs; the timed call includes
 the prediction, and runs without the race against the reference pose (a start that fails counts unconverged).
+``--variants "factor=direction,compact=32;check_at=step"``: instead of the grid, one row a settler with those
+``MjxOptions`` fields, all on the same inputs, each compared with C MuJoCo on the first --agree of them;
+``--trace DIR`` adds each row's device kernels (a third call inside ``jax.profiler.trace``, scripts/trace_kernels.py).
 """
 from __future__ import annotations
 
@@ -198,14 +201,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
                 + (", learned starts)" if learned else ")"))
         start_of = (lambda u: np.asarray(starts.predict_starts(start_model, u))) if learned else (lambda u: None)
         try:
-            t = time.perf_counter()
-            u = np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))
-            jax.block_until_ready(mj.settle(u, qpos0=start_of(u)).tip)
-            compile_s = time.perf_counter() - t
-            u = robot.sample_uniform(rng, B)
-            t = time.perf_counter()
-            eq = mj.settle(u, qpos0=start_of(u))
-            dt = time.perf_counter() - t
+            eq, compile_s, dt = _timed_settle(mj, B, lambda: robot.sample_uniform(rng, B), start_of)
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
             rows.append({"model": model, "backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
             print(rows[-1], flush=True)
@@ -263,13 +259,7 @@ def _bench_variants(a, xml, model, rng, frac, st, c, c_rate, start_model, rows, 
                 start_of = (lambda x: np.asarray(starts.predict_starts(start_model, x))) if learned else (lambda x: None)
                 try:
                     mj = MjxSettler(xml=xml, **opts)
-                    t = time.perf_counter()
-                    mid = np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))
-                    jax.block_until_ready(mj.settle(mid, qpos0=start_of(mid)).tip)
-                    compile_s = time.perf_counter() - t
-                    t = time.perf_counter()
-                    eq = mj.settle(u, qpos0=start_of(u))
-                    dt = time.perf_counter() - t
+                    eq, compile_s, dt = _timed_settle(mj, B, lambda: u, start_of)
                 except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
                     rows.append({"model": model, "backend": name, "batch": B, "error": f"{type(e).__name__}: {str(e)[:200]}"})
                     print(rows[-1], flush=True)
@@ -292,6 +282,19 @@ def _bench_variants(a, xml, model, rng, frac, st, c, c_rate, start_model, rows, 
                 if traced:
                     trace_kernels.print_summary({**traced, "kernels": traced["kernels"][:15]})
                 dump()
+
+
+def _timed_settle(mj, B: int, inputs, start_of):
+    """(Equilibrium, first call s, timed call s): mj settles B mid-range pressures (the compiling call, from
+    start_of's starts), then ``inputs()``, timed, the prediction of the starts included."""
+    t = time.perf_counter()
+    mid = np.broadcast_to(mj.u_mid, (B, mj.u_mid.shape[0]))
+    jax.block_until_ready(mj.settle(mid, qpos0=start_of(mid)).tip)
+    compile_s = time.perf_counter() - t
+    u = inputs()
+    t = time.perf_counter()
+    eq = mj.settle(u, qpos0=start_of(u))
+    return eq, compile_s, time.perf_counter() - t
 
 
 def _traced(folder, name, call):

@@ -34,7 +34,7 @@ import numpy as np
 from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
 from tensegrax.sim.mjx import MjxSettler
-from tensegrax.sim.newton import inv_gauss_jordan
+from tensegrax.sim.newton import inv_gauss_jordan, newton_direction
 
 
 def _timed(f, args, repeat: int) -> tuple[float, float]:
@@ -77,6 +77,7 @@ def _stages(s: MjxSettler, q, u, r, A):
         "Cholesky solve, one right-hand side": (jax.vmap(lambda c, b: jax.scipy.linalg.cho_solve((c, False), b)),
                                                 (jax.jit(cho)(A), r)),
         "chord step, K^-1 r": (lambda K, r: -jnp.einsum("bij,bj->bi", K, r), (A, r)),
+        "Newton direction (factor direction: Cholesky, LU where indefinite)": (newton_direction, (A, r)),
         "tangent update (integrate)": (jax.vmap(s.integrate), (q, 1e-3 * r)),
     }
 

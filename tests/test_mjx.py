@@ -611,14 +611,16 @@ def test_a_compacted_tail_settles_the_same_equilibria(mjx_batch, settler, agree_
     batch of 16 (the loop traced for both shapes); the equilibria are the default settler's (the same samples
     converged; at least the 48 done before the tail bit for bit, the tail's within 0.5 mm: measured 0.19 mm,
     float32 round-off of another batch shape along the soft sway modes) and C MuJoCo's."""
+    from tensegrax.sim import mjx_passes
+
     s = MjxSettler(compact=4)
-    shapes, run = [], s._run
+    shapes, run = [], mjx_passes.run
 
-    def watched(u, *a, **kw):
+    def watched(solver, u, *a, **kw):
         shapes.append(u.shape[0])  # at trace time: each loop's batch
-        return run(u, *a, **kw)
+        return run(solver, u, *a, **kw)
 
-    monkeypatch.setattr(s, "_run", watched)
+    monkeypatch.setattr(mjx_passes, "run", watched)
     eq = s.settle(agree_inputs)
     assert shapes == [64, 16]
     eq0, _ = mjx_batch

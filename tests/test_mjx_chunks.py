@@ -111,7 +111,7 @@ def test_a_tail_of_askers_gets_its_jacobians_in_one_small_chunk():
     st = dict(q=q, rmax=jnp.full(B, 0.5), wait=jnp.zeros(B, jnp.int32), Kf=jnp.full((B, nk, nk), -1.0))
     chunk_rows = []
 
-    def factor(J, mask):
+    def factor(J, mask, at):
         jax.debug.callback(lambda m: chunk_rows.append(m.shape[0]), mask)
         return J, mask
     f = jax.jit(lambda need: mjx_chunks.relinearise(solver, st, u, need, jnp.zeros(B, bool), B, factor))

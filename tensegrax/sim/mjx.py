@@ -33,14 +33,16 @@ needs ~10.
 * Loop: one ``lax.while_loop`` over the local batch that stops when every sample has converged or the
   iteration budget is spent; converged samples are frozen (masks, fixed shapes). Opt-in (``pool=P``): a
   work queue of P slots per device that take the next inputs as samples finish, so a large batch does not
-  run as long as its slowest member (:meth:`MjxSettler.solve_stream`).
+  run as long as its slowest member (:meth:`MjxSettler.solve_stream`); or (``compact=C``) the batch loop's last
+  B // C busy samples gathered into a batch of their own (:meth:`MjxSettler._loop`).
 * Globalisation: per-sample max-norm step cap and step halving when the residual does not decrease.
 * Convergence: max |r| < ``tol`` (float32 floor measured at ~5e-3 N at a float64 solution, hence the
   default 1e-2 N) AND a positive-definite tangent stiffness at the returned state (Cholesky of a fresh
   Jacobian), so unstable equilibria are flagged, never returned as good. That Jacobian is taken inside the
   loop: a converged sample waits for a Jacobian slot like a stale one and is checked there, so the program
   traces the Jacobian once (a separate check after the loop was a second copy of the 40 JVPs: ~30 % of the
-  settle's lowering and compile time).
+  settle's lowering and compile time). With ``check_at="step"`` a sample converging on a step taken with
+  that iteration's Jacobian takes that Jacobian's verdict instead, as C MuJoCo does.
 * Devices: the batch axis is split over all local devices with ``jax.shard_map``; each device runs its own
   loop (no cross-device synchronisation per iteration). Batches are padded to a multiple of the device
   count with mid-range pressures and the padding is dropped from the result.
@@ -61,7 +63,7 @@ from ..jaxcache import Stored
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
 from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
 from .mjx_physics import MjxPhysics
-from .mjx_passes import race, verify
+from .mjx_passes import loop, race, verify
 from .mjx_stream import work_queue
 from .newton import (Const, MjxOptions, after, broyden_inverse_update, factorise, is_pd_elimination,
                      newton_direction, no_factor, solve_factor)
@@ -287,51 +289,10 @@ class MjxSettler(MjxPhysics):
 
     def _loop(self, u: jax.Array, c, resid, idle=None):
         """Iterate solver state c of pressures u [B] on ``resid`` until every sample has converged (and its
-        stability is known) or spent ``max_iter``; returns (state, iterations with a re-linearisation).
-        ``idle(c)`` [B]: samples that neither step nor take a stability check this iteration.
-
-        With ``compact`` (and no ``idle``), once at most B // compact samples are still busy they are
-        gathered into a batch of that many rows that iterates on alone (:meth:`_run`), so the last
-        stragglers no longer pay for the whole batch's state every iteration; their rows are put back after."""
-        B = u.shape[0]
-        k_max = self.max_iter + -(-B // self._n_slots(B)) + 1  # a guard only: the checks after the last step
-        small = B // self.compact if self.compact and idle is None and B // self.compact >= 1 else 0
-        c, nj, k = self._run(u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small)
-        if not small:
-            return c, nj
-
-        def tail():
-            active, check = self._masks(c, k, idle)
-            idx = jnp.nonzero(active | check, size=small, fill_value=B)[0]
-            at = jnp.minimum(idx, B - 1)  # fill rows copy row B - 1 and are dropped when put back
-            sub, nj2, _ = self._run(u[at], jax.tree.map(lambda a: a[at], c), resid, None, nj, k, k_max, 0,
-                                    res_chunk=max(1, small // 4))
-            return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), c, sub), nj2
-
-        return jax.lax.cond(k < k_max, tail, lambda: (c, nj))
-
-    def _masks(self, c, k, idle=None):
-        """(stepping, waiting for the stability check) [B] of solver state c at loop iteration k."""
-        free = True if idle is None else ~idle(c)
-        return self._stepping(c) & (k < self.max_iter) & free, self._unchecked(c) & free
-
-    def _run(self, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None):
-        """The loop of :meth:`_loop` from iteration k until no sample is busy, k reaches k_max, or (``stop`` > 0)
-        at most ``stop`` samples are busy; returns (state, nj + iterations with a re-linearisation, k)."""
-        n_slots = self._n_slots(u.shape[0])
-
-        def cond(s):
-            active, check = self._masks(s["c"], s["k"], idle)
-            busy = jnp.sum(active | check)
-            return (s["k"] < k_max) & (busy > stop)
-
-        def body(s):
-            active, check = self._masks(s["c"], s["k"], idle)
-            c, asked = self._iterate(s["c"], u, active, n_slots, check, resid, res_chunk)
-            return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
-
-        s = jax.lax.while_loop(cond, body, dict(c=c, nj=nj, k=k))
-        return s["c"], s["nj"], s["k"]
+        stability is known) or spent ``max_iter``, compacting the tail with ``compact``
+        (:func:`mjx_passes.loop`); returns (state, iterations with a re-linearisation). ``idle(c)`` [B]:
+        samples that neither step nor take a stability check this iteration."""
+        return loop(self, u, c, resid, idle)
 
     def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
         if q0 is not None and self.race_starts:

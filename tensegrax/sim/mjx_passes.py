@@ -13,6 +13,8 @@
   the rows that step or ask (:mod:`tensegrax.sim.mjx_chunks`), so on a CPU a twin costs the iterations it runs.
 * :func:`verify` (``step_residual="closed_form"``): MJX's residual at the results of steps on the closed
   form, and MJX-residual iterations for the samples it does not accept.
+* :func:`loop`: the loop itself (:meth:`~tensegrax.sim.mjx.MjxSettler._loop`), with ``compact`` its tail of
+  stragglers gathered into a batch of its own.
 """
 from __future__ import annotations
 
@@ -61,3 +63,52 @@ def verify(solver, u: jax.Array, out, Kf, F: int):
     return dict(q=put(out["q"], c["q"]), rmax=put(rmax, c["rmax"]), it=put(out["it"], c["it"]),
                 stable=put(out["stable"], c["stable"])), nj
 
+
+
+def loop(solver, u: jax.Array, c, resid, idle=None):
+    """:meth:`MjxSettler._loop` (``solver``: the settler): iterate solver state c of pressures u [B] on ``resid``.
+
+    With ``compact`` (and no ``idle``), once at most B // compact samples are still busy they are gathered into
+    a batch of that many rows that iterates on alone (:func:`run`, residuals in chunks of a quarter of it), so
+    the last stragglers no longer pay for the whole batch's state every iteration; their rows are put back
+    after. Returns (state, iterations with a re-linearisation)."""
+    B = u.shape[0]
+    k_max = solver.max_iter + -(-B // solver._n_slots(B)) + 1  # a guard only: the checks after the last step
+    small = B // solver.compact if solver.compact and idle is None else 0
+    c, nj, k = run(solver, u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small)
+    if not small:
+        return c, nj
+
+    def tail():
+        active, check = masks(solver, c, k, idle)
+        idx = jnp.nonzero(active | check, size=small, fill_value=B)[0]
+        at = jnp.minimum(idx, B - 1)  # fill rows copy row B - 1 and are dropped when put back
+        sub, nj2, _ = run(solver, u[at], jax.tree.map(lambda a: a[at], c), resid, None, nj, k, k_max, 0,
+                          res_chunk=max(1, small // 4))
+        return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), c, sub), nj2
+
+    return jax.lax.cond(k < k_max, tail, lambda: (c, nj))
+
+
+def masks(solver, c, k, idle=None):
+    """(stepping, waiting for the stability check) [B] of solver state c at loop iteration k."""
+    free = True if idle is None else ~idle(c)
+    return solver._stepping(c) & (k < solver.max_iter) & free, solver._unchecked(c) & free
+
+
+def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None):
+    """The loop of :func:`loop` from iteration k until no sample is busy, k reaches k_max, or (``stop`` > 0) at
+    most ``stop`` samples are busy; returns (state, nj + iterations with a re-linearisation, k)."""
+    n_slots = solver._n_slots(u.shape[0])
+
+    def cond(s):
+        active, check = masks(solver, s["c"], s["k"], idle)
+        return (s["k"] < k_max) & (jnp.sum(active | check) > stop)
+
+    def body(s):
+        active, check = masks(solver, s["c"], s["k"], idle)
+        c, asked = solver._iterate(s["c"], u, active, n_slots, check, resid, res_chunk)
+        return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
+
+    s = jax.lax.while_loop(cond, body, dict(c=c, nj=nj, k=k))
+    return s["c"], s["nj"], s["k"]
