@@ -137,18 +137,21 @@ class MjxOptions:
       differs, so a straggler near a contact's kink may settle with one and not the other.
       "cholesky": the Cholesky factor of K where K is positive definite, which is also the stability
       verdict (:attr:`check_at`), and K^-1 where it is not (a state away from a stable equilibrium), one
-      triangular solve pair or matrix-vector product a step (not with ``broyden`` nor ``linalg="jax"``).
+      triangular solve pair or matrix-vector product a step (not with ``broyden`` nor ``linalg="jax"``);
+      slower on one H100 (21,734 against 27,400 eq/s, BENCHMARKS): each step's solve transposes the factors.
       "direction" (``jacobian_mode="newton"`` with every asker served, ``relin_frac`` 1.0): no stiffness
       at all, only the Newton step K^-1 r solved when K is taken (Cholesky, and LU for a chunk where some K
       is not positive definite; the Cholesky is also the stability verdict). Every step of a sample is
       either that one, the stiffness taken at its state this iteration, or the same step halved after a
       refusal (which leaves q and r where they were), so nothing else is needed: no inverse, no [B, n, n]
-      state and no matrix-vector product over it each iteration.
+      state and no matrix-vector product over it each iteration (one H100: 1.09x with ``compact``).
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
       when it is done. A batch loop otherwise runs its state of B rows (stiffness factors, residuals, masks)
       through every iteration until its slowest sample is done. It traces the loop's body a second time.
+      One H200, Newton mode from learned starts, 32,768 inputs: with ``check_at="step"`` 1.30x faster at
+      32 (34,014 against 26,256 converged eq/s), first call 89 against 61 s (BENCHMARKS).
     race_starts: a settle from given starts (``settle(qpos0=...)``, one batch, not a streamed call) runs every
       sample that starts away from the reference pose twice in one loop, from its start and from the
       reference pose, and the first copy to settle answers (:mod:`tensegrax.sim.mjx_passes`), so a start that
