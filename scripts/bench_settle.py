@@ -30,7 +30,7 @@ from tensegrax import assets, robot
 from tensegrax.benchmeta import run_meta
 from tensegrax.sim import starts
 from tensegrax.sim.mjx import MjxSettler
-from tensegrax.sim.newton import MjxOptions
+from tensegrax.sim.options import MjxOptions
 from tensegrax.sim.mujoco_c import MujocoSettler
 
 

@@ -473,6 +473,61 @@ def test_starts_settle_the_same_equilibria_and_one_that_cannot_is_raced_by_the_r
     np.testing.assert_allclose(eq1.tip[:4], eq0.tip[:4], atol=1e-3)
 
 
+@pytest.mark.slow  # ~80 s on 2 cores: a settle-from-starts program for the batch loop and one for the work queue
+def test_starts_that_do_not_settle_restart_from_the_reference_pose(mjx_batch, agree_inputs):
+    """restart=10 (no race): the starts of the race test above that do not settle restart from the reference
+    pose after 10 iterations, in a batch loop and in the work queue (pool=4 of 8), and settle within 1 mm of
+    the settle without starts, their iterations counting both; a start at its own equilibrium does not restart."""
+    eq0, q_eq = mjx_batch
+    u = agree_inputs[:8]
+    q0 = np.concatenate([q_eq[:2], np.broadcast_to(q_eq[0], (2, q_eq.shape[1])), _flipped(MjxSettler(), 4)])
+    for s in (MjxSettler(restart=10), MjxSettler(restart=10, pool=4)):
+        assert not s.race_starts and not s.races(8) and s.streams(8) == (s.pool is not None)
+        eq = s.settle(u, qpos0=q0)
+        assert eq.converged.all(), eq.iterations
+        np.testing.assert_allclose(eq.tip, eq0.tip[:8], atol=1e-3)
+        assert np.all(eq.iterations[:2] <= 2) and np.all(eq.iterations[4:] > 10)
+
+
+def test_restart_moves_only_busy_warm_samples_back_to_the_reference_pose(agree_inputs):
+    """MjxSettler._restart with restart=3 on 5 samples: warm and stepping at 3 iterations (restarts), warm at
+    2 (not yet), warm and converged (stays), warm and stalled at 1 (restarts), started at the reference pose
+    at 3 (stays); a restarted sample is at the reference pose with its residual there, asks for a Jacobian,
+    takes full steps and is no longer warm; ``it`` runs on. Without ``restart`` nothing moves."""
+    s = MjxSettler(restart=3)
+    u = jnp.asarray(agree_inputs[:5], jnp.float32)
+    c0 = s._start(s.const, u)
+    q = c0["q"].at[:, 0].add(0.01)
+    c = {**c0, "q": q, "rmax": jnp.asarray([1.0, 1.0, 0.0, 1.0, 1.0]), "it": jnp.asarray([3, 2, 3, 1, 3]),
+         "warm": jnp.asarray([True, True, True, True, False]), "fresh": jnp.asarray([False, False, False, True, False]),
+         "stale": jnp.zeros(5, bool), "scale": jnp.asarray([0.5, 1.0, 1.0, 2.0 ** -s.max_halvings, 1.0])}
+    out = s._restart(s.const, c, u)
+    go = np.array([True, False, False, True, False])
+    np.testing.assert_array_equal(np.asarray(out["q"])[go], np.asarray(c0["q"])[go])
+    np.testing.assert_array_equal(np.asarray(out["q"])[~go], np.asarray(q)[~go])
+    np.testing.assert_array_equal(np.asarray(out["r"])[go], np.asarray(c0["r"])[go])
+    np.testing.assert_array_equal(np.asarray(out["stale"]), go)
+    np.testing.assert_array_equal(np.asarray(out["warm"]), [False, True, True, False, False])
+    np.testing.assert_array_equal(np.asarray(out["scale"]), [1.0, 1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(out["it"]), [3, 2, 3, 1, 3])
+    assert not np.asarray(out["fresh"]).any()
+    plain = MjxSettler()
+    assert plain._restart(plain.const, c, u) is c
+
+
+@pytest.mark.parametrize("kw, match", [({"restart": 0}, "restart must be an integer >= 1 or None"),
+                                       ({"restart": 2.5}, "restart must be an integer"),
+                                       ({"restart": 5, "race_starts": True}, "restart replaces the race"),
+                                       ({"lu_gather": 1}, "lu_gather must be True or False")])
+def test_bad_restart_and_lu_gather_raise_at_construction(kw, match):
+    from tensegrax.sim.options import MjxOptions
+
+    with pytest.raises(ValueError, match=match):
+        MjxOptions(**kw)
+    assert MjxOptions(restart=5).resolved(True, "gpu", 1).race_starts is False
+    assert MjxOptions().resolved(True, "gpu", 1).race_starts is True
+
+
 def test_bad_inputs_raise_before_compiling(mjx_settler):
     n = mjx_settler._solve._cache_size()
     u = np.full((3, 40), 0.3)
@@ -599,7 +654,7 @@ def test_bad_chunk_raises_at_construction(name, chunk):
 
 @pytest.mark.parametrize("compact", [1, 0, -4, 2.5, "8", True])
 def test_bad_compact_raises_at_construction(compact):
-    from tensegrax.sim.newton import MjxOptions
+    from tensegrax.sim.options import MjxOptions
 
     with pytest.raises(ValueError, match="compact must be an integer >= 2 or None"):
         MjxOptions(compact=compact)
@@ -813,7 +868,7 @@ def test_unpaired_mujoco_and_mjx_releases_name_both_versions(monkeypatch):
 def test_options_come_as_one_dataclass_with_keyword_overrides():
     """MjxSettler(options=MjxOptions(...), **field): the keywords replace fields; ``options`` holds them resolved
     for the model (the committed asset has contact: 3e-2 N, every sample re-linearised) and the devices."""
-    from tensegrax.sim.newton import MjxOptions
+    from tensegrax.sim.options import MjxOptions
 
     s = MjxSettler(options=MjxOptions(pool=16, max_iter=80), max_iter=90)
     assert (s.options.pool, s.options.max_iter, s.max_iter) == (16, 90, 90)
@@ -831,7 +886,7 @@ def test_the_kept_factor_is_the_inverse_unless_lu_or_cholesky_is_asked_for_where
     """factor None resolves to "inverse" (with or without Broyden or the plain-JAX linear algebra), "lu" and
     "cholesky" stay so on one device; either where it cannot serve (Broyden, plain JAX, "auto" on several CPU
     devices) is refused with a one-line reason, as is an unknown mode, and so is an unknown ``check_at``."""
-    from tensegrax.sim.newton import MjxOptions
+    from tensegrax.sim.options import MjxOptions
 
     for kw in ({}, {"broyden": True}, {"linalg": "jax"}):
         assert MjxOptions(**kw).resolved(True, "gpu", 1).factor == "inverse"
@@ -886,20 +941,25 @@ def test_a_chord_step_solves_with_the_kept_factor(mjx_settler, mjx_batch, agree_
 def test_the_newton_direction_solves_by_cholesky_and_by_lu_where_not_positive_definite(mjx_settler, mjx_batch,
                                                                                        agree_inputs):
     """newton.newton_direction on the stiffnesses of 4 stable equilibria (positive definite: Cholesky) and of
-    the same 4 with two negated (a chunk with indefinite rows: those by LU): every row solves K x = r to float32
-    backward error (as the kept factors' test), the verdicts say which rows are positive definite; and
-    factor "direction" needs Newton mode with every asker served."""
-    from tensegrax.sim.newton import MjxOptions, newton_direction
+    the same 4 with one or two negated (a chunk with indefinite rows: those by LU, one row gathered for it, two
+    the whole chunk, or the whole chunk without ``gather``): every row solves K x = r to float32 backward
+    error (as the kept factors' test), the verdicts say which rows are positive definite, the gathered LU
+    solve is the whole chunk's; and factor "direction" needs Newton mode with every asker served."""
+    from tensegrax.sim.newton import newton_direction
+    from tensegrax.sim.options import MjxOptions
 
     s, B = mjx_settler, 4
     eq, qs = mjx_batch
     q, u = jnp.asarray(qs[:B], jnp.float32), jnp.asarray(agree_inputs[:B], jnp.float32)
     K = jax.jit(jax.vmap(s.jacobian))(q, u)
     r = jax.random.normal(jax.random.PRNGKey(4), (B, K.shape[-1]))
-    for sign, want in (([1.0] * 4, [True] * 4), ([1.0, -1.0, 1.0, -1.0], [True, False, True, False])):
+    solve = jax.jit(newton_direction, static_argnums=2)
+    for sign, gather in (([1.0] * 4, True), ([1.0, -1.0, 1.0, 1.0], True), ([1.0, -1.0, 1.0, 1.0], False),
+                         ([1.0, -1.0, 1.0, -1.0], True)):
         Ks = K * jnp.asarray(sign)[:, None, None]
-        x, pd = jax.jit(newton_direction)(Ks, r)
-        assert np.asarray(pd).tolist() == want
+        x, pd = solve(Ks, r, gather)
+        assert np.asarray(pd).tolist() == [v > 0 for v in sign]
+        np.testing.assert_allclose(np.asarray(x), np.asarray(solve(Ks, r, not gather)[0]), rtol=1e-4, atol=1e-6)
         K64, x64, r64 = (np.asarray(a, np.float64) for a in (Ks, x, r))
         res = np.linalg.norm(np.einsum("bij,bj->bi", K64, x64) - r64, axis=-1)
         eta = res / (np.linalg.norm(K64, 2, axis=(1, 2)) * np.linalg.norm(x64, axis=-1) + np.linalg.norm(r64, axis=-1))

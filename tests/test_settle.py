@@ -178,7 +178,7 @@ def test_strut_contact_rejects_other_models():
 def test_bad_settle_options_raise_at_construction(kw):
     """Both backends' settles refuse the same bad options, each naming the option."""
     from tensegrax.sim.mujoco_c import MujocoSettler
-    from tensegrax.sim.newton import MjxOptions
+    from tensegrax.sim.options import MjxOptions
 
     name = next(iter(kw))
     with pytest.raises(ValueError, match=name):

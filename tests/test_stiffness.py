@@ -9,7 +9,8 @@ import pytest
 
 from tensegrax import assets, robot
 from tensegrax.sim.mjx_physics import contact_pairs
-from tensegrax.sim.newton import Layout, MjxOptions, integrate
+from tensegrax.sim.newton import Layout, integrate
+from tensegrax.sim.options import MjxOptions
 from tensegrax.sim.statics import ClosedFormStatics
 from tensegrax.sim.stiffness import SLOTS, AssembledStiffness, strut_slots
 

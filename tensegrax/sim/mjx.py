@@ -65,8 +65,9 @@ from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
 from .mjx_physics import MjxPhysics
 from .mjx_passes import loop, race, verify
 from .mjx_stream import work_queue
-from .newton import (Const, MjxOptions, after, broyden_inverse_update, factorise, is_pd_elimination,
+from .newton import (Const, after, broyden_inverse_update, cholesky_verdict, factorise, is_pd_elimination,
                      newton_direction, no_factor, solve_factor)
+from .options import MjxOptions
 
 try:  # jax >= 0.7
     _shard_map = jax.shard_map
@@ -79,7 +80,7 @@ class MjxSettler(MjxPhysics):
 
     Args:
       xml: MJCF text (default: the committed asset).
-      options: :class:`~tensegrax.sim.newton.MjxOptions` (tolerance, iteration budget, Jacobian slots,
+      options: :class:`~tensegrax.sim.options.MjxOptions` (tolerance, iteration budget, Jacobian slots,
         pool, linear algebra, batch shapes, stiffness; each documented there); keyword arguments of the
         same names replace single fields (``MjxSettler(pool=8192)``). ``self.options`` holds them resolved.
       devices: devices to shard the batch over (default: all local devices of the default backend).
@@ -160,7 +161,7 @@ class MjxSettler(MjxPhysics):
     def _is_pd(self, A: jax.Array) -> jax.Array:
         """Batched positive-definiteness [B] of symmetric A [B, n, n]."""
         if self.linalg == "lapack":
-            return jnp.all(jnp.isfinite(jnp.linalg.cholesky(A)), axis=(-2, -1))
+            return cholesky_verdict(A)[1]
         return jax.vmap(is_pd_elimination)(A)
 
     def _n_slots(self, B: int) -> int:
@@ -187,7 +188,8 @@ class MjxSettler(MjxPhysics):
                  Kf=no_factor(B, self.layout.nk, r.dtype, "direction") if self.factor == "direction" else
                  self._factor(const.K0 + jnp.einsum("bc,cij->bij", uc, const.Kc)), stale=stale, fresh=~stale,
                  scale=jnp.ones(B), it=jnp.zeros(B, jnp.int32), wait=jnp.zeros(B, jnp.int32),
-                 chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability))
+                 chk=jnp.full(B, not self.check_stability), stable=jnp.full(B, not self.check_stability),
+                 warm=jnp.zeros(B, bool))  # warm: started away from the reference pose, may restart there
         return c if q0 is None else self._start_at(c, const, u, q0)
 
     def _start_at(self, c, const: Const, u: jax.Array, q0: jax.Array):
@@ -198,7 +200,20 @@ class MjxSettler(MjxPhysics):
         q = jnp.where(warm[:, None], q0, c["q"])
         r = jnp.where(warm[:, None], jax.vmap(self._step_residual)(q, u), c["r"])
         stale = c["stale"] | warm
-        return {**c, "q": q, "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1), "stale": stale, "fresh": ~stale}
+        return {**c, "q": q, "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1), "stale": stale, "fresh": ~stale,
+                "warm": warm & (self.restart is not None)}
+
+    def _restart(self, const: Const, c, u: jax.Array):
+        """Solver state c of pressures u [B] with every warm-started sample that is still stepping after
+        ``restart`` iterations, or has stalled, moved back to the reference pose (its residual there, a
+        Jacobian asked for, a full step); ``it`` runs on. The identity without ``restart``."""
+        if self.restart is None:
+            return c
+        go = c["warm"] & (c["rmax"] >= self.tol) & ((c["it"] >= self.restart) | self._stalled(c))
+        r = jnp.where(go[:, None], self.start_residual(const, u), c["r"])
+        return {**c, "q": jnp.where(go[:, None], const.qpos_ref, c["q"]), "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1),
+                "stale": c["stale"] | go, "fresh": c["fresh"] & ~go, "scale": jnp.where(go, 1.0, c["scale"]),
+                "wait": jnp.where(go, 0, c["wait"]), "warm": c["warm"] & ~go}
 
     def _unchecked(self, c):
         """[B] converged samples of solver state c whose stability is not known yet."""
@@ -236,7 +251,7 @@ class MjxSettler(MjxPhysics):
             iterations where a checked sample (mask) holds a slot (every one with ``check_at="step"``), and
             the factorisation after it (newton.after: never two LAPACK kernels at once)."""
             if self.factor == "direction":
-                return newton_direction(J, s["r"][at])
+                return newton_direction(J, s["r"][at], self.lu_gather)
             if self.factor == "cholesky":
                 f = self._factor(J)
                 return f, f[1]
@@ -277,7 +292,7 @@ class MjxSettler(MjxPhysics):
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=fresh, scale=scale,
                     it=s["it"] + active.astype(jnp.int32),
                     wait=jnp.where(waiting, s["wait"] + 1, 0),
-                    chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"])), jnp.any(need)
+                    chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"]), warm=s["warm"]), jnp.any(need)
 
     def _result(self, q, rmax, it, stable):
         """Equilibrium of final states q [B, nq]; stable [B]: the loop's stability verdict at q."""
@@ -287,18 +302,20 @@ class MjxSettler(MjxPhysics):
                            clearance=strut_clearance(nodes, self.strut_radius, xp=jnp),
                            contact_force=jax.vmap(self.contact_force)(q))
 
-    def _loop(self, u: jax.Array, c, resid, idle=None):
+    def _loop(self, u: jax.Array, c, resid, idle=None, restart=None):
         """Iterate solver state c of pressures u [B] on ``resid`` until every sample has converged (and its
         stability is known) or spent ``max_iter``, compacting the tail with ``compact``
         (:func:`mjx_passes.loop`); returns (state, iterations with a re-linearisation). ``idle(c)`` [B]:
-        samples that neither step nor take a stability check this iteration."""
-        return loop(self, u, c, resid, idle)
+        samples that neither step nor take a stability check this iteration; ``restart(c, u)``: applied
+        after every iteration (:meth:`_restart`)."""
+        return loop(self, u, c, resid, idle, restart)
 
     def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
         if q0 is not None and self.race_starts:
             c, nj = race(self, const, u, q0, self._step_residual)
         else:
-            c, nj = self._loop(u, self._start(const, u, q0), self._step_residual)
+            c, nj = self._loop(u, self._start(const, u, q0), self._step_residual,
+                               restart=lambda c, u: self._restart(const, c, u))
         out = {k: c[k] for k in ("q", "rmax", "it", "stable")}
         if self.step_residual == "closed_form":  # MJX's residual decides, for every sample of the batch
             out, nj2 = verify(self, u, out, c["Kf"], u.shape[0])

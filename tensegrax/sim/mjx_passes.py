@@ -57,25 +57,24 @@ def verify(solver, u: jax.Array, out, Kf, F: int):
     c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
              Kf=no_factor(len(idx), nk, r.dtype, solver.factor) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
              stale=b if Kf is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
-             chk=~b | (not solver.check_stability), stable=out["stable"][idx])
+             chk=~b | (not solver.check_stability), stable=out["stable"][idx], warm=jnp.zeros_like(b))
     c, nj = solver._loop(u[idx], c, solver.residual)
     put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))
     return dict(q=put(out["q"], c["q"]), rmax=put(rmax, c["rmax"]), it=put(out["it"], c["it"]),
                 stable=put(out["stable"], c["stable"])), nj
 
 
-
-def loop(solver, u: jax.Array, c, resid, idle=None):
+def loop(solver, u: jax.Array, c, resid, idle=None, restart=None):
     """:meth:`MjxSettler._loop` (``solver``: the settler): iterate solver state c of pressures u [B] on ``resid``.
 
     With ``compact`` (and no ``idle``), once at most B // compact samples are still busy they are gathered into
     a batch of that many rows that iterates on alone (:func:`run`, residuals in chunks of a quarter of it), so
     the last stragglers no longer pay for the whole batch's state every iteration; their rows are put back
-    after. Returns (state, iterations with a re-linearisation)."""
+    after. ``restart(c, u)`` (optional) follows every iteration. Returns (state, iterations with a re-linearisation)."""
     B = u.shape[0]
     k_max = solver.max_iter + -(-B // solver._n_slots(B)) + 1  # a guard only: the checks after the last step
     small = B // solver.compact if solver.compact and idle is None else 0
-    c, nj, k = run(solver, u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small)
+    c, nj, k = run(solver, u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small, restart=restart)
     if not small:
         return c, nj
 
@@ -84,7 +83,7 @@ def loop(solver, u: jax.Array, c, resid, idle=None):
         idx = jnp.nonzero(active | check, size=small, fill_value=B)[0]
         at = jnp.minimum(idx, B - 1)  # fill rows copy row B - 1 and are dropped when put back
         sub, nj2, _ = run(solver, u[at], jax.tree.map(lambda a: a[at], c), resid, None, nj, k, k_max, 0,
-                          res_chunk=max(1, small // 4))
+                          res_chunk=max(1, small // 4), restart=restart)
         return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), c, sub), nj2
 
     return jax.lax.cond(k < k_max, tail, lambda: (c, nj))
@@ -96,7 +95,7 @@ def masks(solver, c, k, idle=None):
     return solver._stepping(c) & (k < solver.max_iter) & free, solver._unchecked(c) & free
 
 
-def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None):
+def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None, restart=None):
     """The loop of :func:`loop` from iteration k until no sample is busy, k reaches k_max, or (``stop`` > 0) at
     most ``stop`` samples are busy; returns (state, nj + iterations with a re-linearisation, k)."""
     n_slots = solver._n_slots(u.shape[0])
@@ -108,6 +107,7 @@ def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None)
     def body(s):
         active, check = masks(solver, s["c"], s["k"], idle)
         c, asked = solver._iterate(s["c"], u, active, n_slots, check, resid, res_chunk)
+        c = c if restart is None else restart(c, u)
         return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
     s = jax.lax.while_loop(cond, body, dict(c=c, nj=nj, k=k))
