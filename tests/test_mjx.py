@@ -490,10 +490,12 @@ def test_starts_that_do_not_settle_restart_from_the_reference_pose(mjx_batch, ag
 
 
 def test_restart_moves_only_busy_warm_samples_back_to_the_reference_pose(agree_inputs):
-    """MjxSettler._restart with restart=3 on 5 samples: warm and stepping at 3 iterations (restarts), warm at
+    """mjx_passes.restart with restart=3 on 5 samples: warm and stepping at 3 iterations (restarts), warm at
     2 (not yet), warm and converged (stays), warm and stalled at 1 (restarts), started at the reference pose
     at 3 (stays); a restarted sample is at the reference pose with its residual there, asks for a Jacobian,
     takes full steps and is no longer warm; ``it`` runs on. Without ``restart`` nothing moves."""
+    from tensegrax.sim import mjx_passes
+
     s = MjxSettler(restart=3)
     u = jnp.asarray(agree_inputs[:5], jnp.float32)
     c0 = s._start(s.const, u)
@@ -501,7 +503,7 @@ def test_restart_moves_only_busy_warm_samples_back_to_the_reference_pose(agree_i
     c = {**c0, "q": q, "rmax": jnp.asarray([1.0, 1.0, 0.0, 1.0, 1.0]), "it": jnp.asarray([3, 2, 3, 1, 3]),
          "warm": jnp.asarray([True, True, True, True, False]), "fresh": jnp.asarray([False, False, False, True, False]),
          "stale": jnp.zeros(5, bool), "scale": jnp.asarray([0.5, 1.0, 1.0, 2.0 ** -s.max_halvings, 1.0])}
-    out = s._restart(s.const, c, u)
+    out = mjx_passes.restart(s, s.const, c, u)
     go = np.array([True, False, False, True, False])
     np.testing.assert_array_equal(np.asarray(out["q"])[go], np.asarray(c0["q"])[go])
     np.testing.assert_array_equal(np.asarray(out["q"])[~go], np.asarray(q)[~go])
@@ -512,7 +514,46 @@ def test_restart_moves_only_busy_warm_samples_back_to_the_reference_pose(agree_i
     np.testing.assert_array_equal(np.asarray(out["it"]), [3, 2, 3, 1, 3])
     assert not np.asarray(out["fresh"]).any()
     plain = MjxSettler()
-    assert plain._restart(plain.const, c, u) is c
+    assert mjx_passes.restart(plain, plain.const, c, u) is c
+
+
+def test_halvings_tried_at_once_take_the_step_the_serial_halvings_reach(agree_inputs):
+    """mjx_step.trial with halve_ahead=4 on a residual that falls only between 0.1 and 0.2 of the full step
+    along one slide: a sample halving (scale 1/2, stiffness at q) tries 1/2, 1/4, 1/8, 1/16 and takes 1/8, the first
+    the serial halvings accept; one halving where nothing short enough is accepted shrinks by 2^-4; one on its
+    first try (scale 1) tries the full step only and shrinks by 1/2; a frozen one accepts nothing. With
+    halve_ahead=1 the halving sample is refused at 1/2 and shrinks by 1/2."""
+    from tensegrax.sim import mjx_step
+
+    s = MjxSettler(factor="direction", jacobian_mode="newton", halve_ahead=4)
+    B, nk = 4, s.layout.nk
+    k = int(np.nonzero(np.isin(s.layout.keep, s.layout.slide_v))[0][0])  # a slide's place in the reduced tangent
+    L = 0.5 * s.max_step  # the full step's length: below the cap
+    r0 = jnp.zeros(nk).at[0].set(1.0)
+    q_ref = s.const.qpos_ref
+
+    def resid(q, u):  # the residual norm falls (1 -> 0.5) only between 0.1 L and 0.2 L from the reference pose
+        moved = jnp.linalg.norm(q - q_ref)
+        return r0 * jnp.where((moved > 0.1 * L) & (moved < 0.2 * L), 0.5, 2.0)
+
+    c = s._start(s.const, jnp.asarray(agree_inputs[:B], jnp.float32))
+    c = {**c, "r": jnp.broadcast_to(r0, (B, nk)), "fresh": jnp.asarray([True, True, False, True]),
+         "scale": jnp.asarray([0.5, 2.0 ** -6, 1.0, 0.5])}
+    Kf = jnp.zeros((B, nk)).at[:, k].set(-L)  # factor "direction": the kept Newton step is -Kf, +L along the slide
+    active = jnp.asarray([True, True, True, False])
+    u = jnp.asarray(agree_inputs[:B], jnp.float32)
+    q_new, r_new, dx, ok, shrink = mjx_step.trial(s, c, u, active, Kf, resid)
+    np.testing.assert_array_equal(np.asarray(ok), [True, False, False, False])
+    np.testing.assert_allclose(float(dx[0, k]), L / 8, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(q_new[0]), np.asarray(s.integrate(q_ref, dx[0])), atol=0)
+    np.testing.assert_array_equal(np.asarray(r_new[0]), 0.5 * np.asarray(r0))
+    np.testing.assert_allclose(float(dx[2, k]), L, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(shrink), [2.0 ** -4, 2.0 ** -4, 0.5, 0.5])
+    one = MjxSettler(factor="direction", jacobian_mode="newton")
+    _, _, dx1, ok1, shrink1 = mjx_step.trial(one, c, u, active, Kf, resid)
+    assert not np.asarray(ok1)[0] and float(dx1[0, k]) == pytest.approx(L / 2) and float(shrink1[0]) == 0.5
+    with pytest.raises(ValueError, match="halve_ahead must be an integer >= 1"):
+        MjxSettler(halve_ahead=0)
 
 
 @pytest.mark.parametrize("kw, match", [({"restart": 0}, "restart must be an integer >= 1 or None"),

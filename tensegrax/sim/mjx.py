@@ -61,9 +61,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import assets
 from ..jaxcache import Stored
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
-from .mjx_chunks import chunks, relinearise as relinearise_askers, residuals
+from .mjx_chunks import chunks, relinearise as relinearise_askers
 from .mjx_physics import MjxPhysics
-from .mjx_passes import loop, race, verify
+from .mjx_passes import loop, race, restart, verify
+from .mjx_step import trial
 from .mjx_stream import work_queue
 from .newton import (Const, after, broyden_inverse_update, cholesky_verdict, factorise, is_pd_elimination,
                      newton_direction, no_factor, solve_factor)
@@ -203,18 +204,6 @@ class MjxSettler(MjxPhysics):
         return {**c, "q": q, "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1), "stale": stale, "fresh": ~stale,
                 "warm": warm & (self.restart is not None)}
 
-    def _restart(self, const: Const, c, u: jax.Array):
-        """Solver state c of pressures u [B] with every warm-started sample that is still stepping after
-        ``restart`` iterations, or has stalled, moved back to the reference pose (its residual there, a
-        Jacobian asked for, a full step); ``it`` runs on. The identity without ``restart``."""
-        if self.restart is None:
-            return c
-        go = c["warm"] & (c["rmax"] >= self.tol) & ((c["it"] >= self.restart) | self._stalled(c))
-        r = jnp.where(go[:, None], self.start_residual(const, u), c["r"])
-        return {**c, "q": jnp.where(go[:, None], const.qpos_ref, c["q"]), "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1),
-                "stale": c["stale"] | go, "fresh": c["fresh"] & ~go, "scale": jnp.where(go, 1.0, c["scale"]),
-                "wait": jnp.where(go, 0, c["wait"]), "warm": c["warm"] & ~go}
-
     def _unchecked(self, c):
         """[B] converged samples of solver state c whose stability is not known yet."""
         return (c["rmax"] < self.tol) & ~c["chk"]
@@ -263,16 +252,10 @@ class MjxSettler(MjxPhysics):
             return relinearise_askers(self, s, u, need, check, n_slots, factor)
 
         Kf, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kf"], no, no))
-        dx = -self._chord(Kf, s["r"])
-        smax = jnp.max(jnp.abs(dx), axis=-1)
-        cap = jnp.minimum(1.0, self.max_step / jnp.maximum(smax, 1e-30)) * s["scale"]
-        dx = jnp.where(jnp.isfinite(dx), dx, 0.0) * cap[:, None]
-        q_new = jax.vmap(self.integrate)(s["q"], dx)
-        r_new = residuals(resid, q_new, u, active, s["r"], res_chunk or self.res_chunk, self.tail_chunks)  # the frozen keep theirs
+        q_new, r_new, dx, ok, shrink = trial(self, s, u, active, Kf, resid, res_chunk)
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)
         finite = jnp.all(jnp.isfinite(r_new), axis=-1)
-        ok = active & (n_new < n_old) & finite
         # stability verdicts: the frozen converged samples served a Jacobian at their state, and with
         # check_at="step" those that converge on a step taken with this iteration's Jacobian
         converging = ok & (jnp.max(jnp.abs(r_new), axis=-1) < self.tol) if by_step else False
@@ -287,7 +270,7 @@ class MjxSettler(MjxPhysics):
         waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
         stale = active & ~fresh & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
         # one does not halve its step: that waits for the fresh stiffness
-        scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], 0.5 * s["scale"]),
+        scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], shrink * s["scale"]),
                           jnp.where(active, 1.0, s["scale"]))
         return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=fresh, scale=scale,
                     it=s["it"] + active.astype(jnp.int32),
@@ -307,7 +290,7 @@ class MjxSettler(MjxPhysics):
         stability is known) or spent ``max_iter``, compacting the tail with ``compact``
         (:func:`mjx_passes.loop`); returns (state, iterations with a re-linearisation). ``idle(c)`` [B]:
         samples that neither step nor take a stability check this iteration; ``restart(c, u)``: applied
-        after every iteration (:meth:`_restart`)."""
+        after every iteration (:func:`mjx_passes.restart`)."""
         return loop(self, u, c, resid, idle, restart)
 
     def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
@@ -315,7 +298,7 @@ class MjxSettler(MjxPhysics):
             c, nj = race(self, const, u, q0, self._step_residual)
         else:
             c, nj = self._loop(u, self._start(const, u, q0), self._step_residual,
-                               restart=lambda c, u: self._restart(const, c, u))
+                               restart=lambda c, u: restart(self, const, c, u))
         out = {k: c[k] for k in ("q", "rmax", "it", "stable")}
         if self.step_residual == "closed_form":  # MJX's residual decides, for every sample of the batch
             out, nj2 = verify(self, u, out, c["Kf"], u.shape[0])

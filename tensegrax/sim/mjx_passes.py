@@ -13,6 +13,8 @@
   the rows that step or ask (:mod:`tensegrax.sim.mjx_chunks`), so on a CPU a twin costs the iterations it runs.
 * :func:`verify` (``step_residual="closed_form"``): MJX's residual at the results of steps on the closed
   form, and MJX-residual iterations for the samples it does not accept.
+* :func:`restart` (``MjxOptions.restart``): a sample from a given start still stepping after ``restart``
+  iterations, or stalled, moved back to the reference pose; after every iteration of a batch loop or the work queue.
 * :func:`loop`: the loop itself (:meth:`~tensegrax.sim.mjx.MjxSettler._loop`), with ``compact`` its tail of
   stragglers gathered into a batch of its own.
 """
@@ -39,6 +41,19 @@ def race(solver, const: Const, u: jax.Array, q0: jax.Array, resid):
     first = solver._settled(c)[:B] | ~warm  # the start answers where it settled (also when both did)
     pick = lambda a: jnp.where(first.reshape((-1,) + (1,) * (a.ndim - 1)), a[:B], a[B:])
     return jax.tree.map(pick, c), nj
+
+
+def restart(solver, const: Const, c, u: jax.Array):
+    """Solver state c of pressures u [B] (``solver``: the settler) with every warm-started sample that is still
+    stepping after ``restart`` iterations, or has stalled, moved back to the reference pose (its residual there,
+    a Jacobian asked for, a full step); ``it`` runs on. The identity without ``restart``."""
+    if solver.restart is None:
+        return c
+    go = c["warm"] & (c["rmax"] >= solver.tol) & ((c["it"] >= solver.restart) | solver._stalled(c))
+    r = jnp.where(go[:, None], solver.start_residual(const, u), c["r"])
+    return {**c, "q": jnp.where(go[:, None], const.qpos_ref, c["q"]), "r": r, "rmax": jnp.max(jnp.abs(r), axis=-1),
+            "stale": c["stale"] | go, "fresh": c["fresh"] & ~go, "scale": jnp.where(go, 1.0, c["scale"]),
+            "wait": jnp.where(go, 0, c["wait"]), "warm": c["warm"] & ~go}
 
 
 def verify(solver, u: jax.Array, out, Kf, F: int):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .mjx_passes import restart
 from .newton import Const
 
 
@@ -46,7 +47,7 @@ def work_queue(solver, const: Const, U: jax.Array, pool: int, Q0: jax.Array | No
         u = U[jnp.minimum(idx, N - 1)]
         active = live & solver._stepping(c)  # a slot that spent max_iter or stalled was emptied last iteration
         c, asked = solver._iterate(c, u, active, n_slots, live & solver._unchecked(c), resid)
-        c = solver._restart(const, c, u)
+        c = restart(solver, const, c, u)
         conv = c["rmax"] < solver.tol
         done = live & ((conv & c["chk"]) | (~conv & ((c["it"] >= solver.max_iter) | solver._stalled(c))))
         out = write(s["out"], c, done, idx)

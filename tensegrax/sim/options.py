@@ -51,6 +51,11 @@ class MjxOptions:
       with up to 15 halvings in a row (CPU, 3 x 256 random inputs). None: never stop early.
       A step refused with the stiffness taken at q asks for no new Jacobian either: q has not moved,
       so the Jacobian would be the same.
+    halve_ahead: step lengths a sample tries in one iteration while it halves a refused step along the
+      stiffness taken at its state (:mod:`tensegrax.sim.mjx_step`): 1 (default) one, the serial halvings; m > 1
+      its scale s, s / 2, ..., s / 2^(m-1) at once, taking the largest that lowers the residual norm (the step
+      the serial halvings reach, in one loop iteration instead of up to m), at m - 1 more residuals of the
+      halving samples. ``iterations`` counts loop iterations, so m halvings tried at once count one.
     jac_chunk: samples per Jacobian evaluation (sequential chunks above it; only the samples that ask
       are evaluated). None (default): with the assembled or the closed-form Jacobian (XLA's temporaries
       per sample on CPU, jax 0.10.2, chunks of 64: 0.21 and 0.91 MB) 512 on an accelerator (measured
@@ -116,7 +121,8 @@ class MjxOptions:
       round-off with contact) iterate on MJX's residual until it is below ``tol`` (a streamed call
       takes the worst quarter of its batch that far; any beyond it are reported unconverged). Measured
       on CPU it can cost more than it saves: a sample the closed form's steps do not settle spends
-      both budgets (docs/model.md), so it is off by default.
+      both budgets (docs/model.md), so it is off by default. One H100, Newton mode from learned starts with
+      ``factor="direction"`` and ``compact=32``: 1.17x, 1.31x with ``restart=30`` (BENCHMARKS).
     factor: what a sample keeps of its stiffness K between Jacobians, each chord step solving K dx = -r
       with it. "lu": LU factors and pivots (``jax.scipy.linalg.lu_factor``), one triangular solve pair a
       step (not with ``broyden``, whose update acts on K^-1, nor ``linalg="jax"``); "inverse": K^-1
@@ -157,7 +163,9 @@ class MjxOptions:
       into each other can leave a sample stalled on a residual plateau of tens of newtons, where the
       reference pose settles it in 8-30 iterations (2-core box, 1,024 random inputs: 8 such of 1,024, all
       8 settled from the reference pose). It replaces the race: with ``race_starts`` None it turns the race
-      off, and refuses ``race_starts=True``. In a batch loop and the work queue alike.
+      off, and refuses ``race_starts=True``. In a batch loop and the work queue alike. One H100, 32,768 random
+      inputs from learned starts in Newton mode: at 30 every input converged (99.77 % without), 1.05x; at 20
+      slower, restarting samples that were converging (BENCHMARKS).
     linalg: "lapack" (``jnp.linalg``: LAPACK on CPU, cuSOLVER on GPU), "jax" (plain-JAX Gauss-Jordan
       inverse and pivot-sign PD test) or "auto": "jax" when sharding over several CPU devices,
       where the LAPACK custom call hangs inside ``shard_map``, else "lapack".
@@ -187,6 +195,7 @@ class MjxOptions:
     compact: int | None = None
     restart: int | None = None
     lu_gather: bool = True
+    halve_ahead: int = 1
 
     def __post_init__(self):
         for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
@@ -197,6 +206,7 @@ class MjxOptions:
             check_int(name, getattr(self, name), none_ok=True)
         check_int("compact", self.compact, least=2, none_ok=True)
         check_int("restart", self.restart, least=1, none_ok=True)
+        check_int("halve_ahead", self.halve_ahead)
         check_int("max_iter", self.max_iter)
         if self.factor is not None and self.factor not in FACTOR_MODES:
             raise ValueError(f"factor must be None or one of {FACTOR_MODES}; got {self.factor!r}")
