@@ -1026,6 +1026,20 @@ def test_newton_steps_kept_as_directions_with_a_compacted_tail_agree_with_c_mujo
 
 
 @pytest.mark.slow  # a settler of its own (~40 s of compiles on 2 cores)
+def test_halvings_tried_at_once_settle_the_same_equilibria_in_fewer_iterations(agree_inputs, mjx_batch, settler):
+    """halve_ahead=4 with the default (chord) settle of 16 random inputs: the same samples converge as with
+    serial halvings, within 0.5 mm of those tips and 1 mm of C MuJoCo's, in fewer iterations in all (a
+    sample reaches the step its serial halvings reach, up to 4 halvings an iteration) and no more for any."""
+    s = MjxSettler(halve_ahead=4)
+    u = agree_inputs[:16]
+    eq, eq0 = s.settle(u), jax.tree.map(lambda a: a[:16], mjx_batch[0])
+    assert eq.converged.all() and eq0.converged.all()
+    assert np.linalg.norm(eq.tip - eq0.tip, axis=-1).max() < 5e-4
+    assert np.all(eq.iterations <= eq0.iterations) and eq.iterations.sum() < eq0.iterations.sum()
+    assert_agrees_with_c(eq, settler.settle(u))
+
+
+@pytest.mark.slow  # a settler of its own (~40 s of compiles on 2 cores)
 def test_a_settle_on_lu_factors_agrees_with_c_mujoco(agree_inputs, settler):
     """factor="lu": 16 random inputs with contact settle and their tips agree with C MuJoCo's within 1 mm.
     At least 15 must converge, not all: stragglers near a contact's kink settle with one float32 round-off
