@@ -558,15 +558,15 @@ def test_halvings_tried_at_once_take_the_step_the_serial_halvings_reach(agree_in
 
 @pytest.mark.parametrize("kw, match", [({"restart": 0}, "restart must be an integer >= 1 or None"),
                                        ({"restart": 2.5}, "restart must be an integer"),
-                                       ({"restart": 5, "race_starts": True}, "restart replaces the race"),
-                                       ({"lu_gather": 1}, "lu_gather must be True or False")])
-def test_bad_restart_and_lu_gather_raise_at_construction(kw, match):
+                                       ({"restart": 5, "race_starts": True}, "restart replaces the race")])
+def test_bad_restart_raises_at_construction_and_restart_and_lu_gather_resolve(kw, match):
     from tensegrax.sim.options import MjxOptions
 
     with pytest.raises(ValueError, match=match):
         MjxOptions(**kw)
     assert MjxOptions(restart=5).resolved(True, "gpu", 1).race_starts is False
     assert MjxOptions().resolved(True, "gpu", 1).race_starts is True
+    assert MjxOptions().resolved(True, "cpu", 1).lu_gather and not MjxOptions().resolved(True, "gpu", 1).lu_gather
 
 
 def test_bad_inputs_raise_before_compiling(mjx_settler):
@@ -726,7 +726,7 @@ def test_a_compacted_tail_settles_the_same_equilibria(mjx_batch, settler, agree_
     assert_agrees_with_c(eq, settler.settle(agree_inputs))
 
 
-@pytest.mark.parametrize("name", ["tail_chunks", "race_starts"])
+@pytest.mark.parametrize("name", ["tail_chunks", "race_starts", "lu_gather"])
 @pytest.mark.parametrize("flag", [1, 0, "yes", 1.0])
 def test_bad_flags_raise_at_construction(name, flag):
     with pytest.raises(ValueError, match=name):

@@ -143,8 +143,11 @@ class MjxOptions:
       refusal (which leaves q and r where they were), so nothing else is needed: no inverse, no [B, n, n]
       state and no matrix-vector product over it each iteration (one H100: 1.09x with ``compact``).
     lu_gather: with ``factor="direction"``, the LU solves of a Jacobian chunk's rows whose stiffness is not
-      positive definite: True (default) gathers at most an eighth of the chunk's rows into a batch of that many
-      (the whole chunk when more are), False solves the whole chunk by LU whenever one row needs it.
+      positive definite. True: at most an eighth of the chunk's rows gathered into a batch of that many (the
+      whole chunk when more are); False: the whole chunk by LU whenever one row needs it. None (default): True
+      on CPU (2-core box, 512 inputs: 1.06x), False on an accelerator (one H200, 65,536 inputs: 60,999
+      against 56,698 converged eq/s with it, 0.93x: cuSOLVER's batched LU of 92 x 92 matrices costs its
+      panel steps, not its rows, and the gather adds a conditional a chunk; BENCHMARKS).
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
@@ -194,7 +197,7 @@ class MjxOptions:
     race_starts: bool | None = None
     compact: int | None = None
     restart: int | None = None
-    lu_gather: bool = True
+    lu_gather: bool | None = None
     halve_ahead: int = 1
 
     def __post_init__(self):
@@ -213,9 +216,7 @@ class MjxOptions:
         if self.factor in ("lu", "cholesky", "direction") and (self.broyden or self.linalg == "jax"):
             raise ValueError(f"factor={self.factor!r} needs the LAPACK path without Broyden updates (linalg 'auto' or "
                              "'lapack', broyden False); use factor='inverse' or None")
-        if not isinstance(self.lu_gather, bool):
-            raise ValueError(f"lu_gather must be True or False; got {self.lu_gather!r}")
-        for name in ("tail_chunks", "race_starts"):
+        for name in ("tail_chunks", "race_starts", "lu_gather"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True, False or None; got {getattr(self, name)!r}")
         if self.restart is not None and self.race_starts:
@@ -255,5 +256,6 @@ class MjxOptions:
             jac_chunk=int(jac_chunk), res_chunk=int(res_chunk), linalg=linalg, batch_sizes=sizes,
             factor=self.factor or "inverse",
             tail_chunks=not on_cpu if self.tail_chunks is None else self.tail_chunks,
+            lu_gather=on_cpu if self.lu_gather is None else self.lu_gather,
             race_starts=self.restart is None if self.race_starts is None else self.race_starts,
             pool=None if self.pool is None else int(self.pool))
