@@ -69,8 +69,8 @@ def main():
     ap.add_argument("--fit-samples", type=int, default=4096,
                     help="random inputs settled cold (untimed) to fit the learned starts on")
     ap.add_argument("--variants", default="", help="semicolon list of settler variants, each a comma list of "
-                    "MjxOptions fields (e.g. 'factor=cholesky,check_at=step;jac_chunk=2048'; an empty item: the "
-                    "base settler): replaces the grid of --relin-frac ... --factor; every variant settles the same "
+                    "MjxOptions fields (e.g. 'factor=cholesky,check_at=step;jac_chunk=2048'; a tuple as "
+                    "'shifts=1e-5/1e-3'; an empty item: the base settler): replaces the grid of --relin-frac ... --factor; every variant settles the same "
                     "inputs of each batch, and the first --agree of them are compared with C MuJoCo")
     ap.add_argument("--trace", default="", help="with --variants: a folder; every variant's row then settles its "
                     "inputs a third time inside jax.profiler.trace, and the row keeps the kernels' summary "
@@ -221,7 +221,8 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
 
 
 def _variant(text: str) -> dict:
-    """MjxOptions overrides of one --variants item: 'name=value,...' (ints, floats, true/false/none, else text)."""
+    """MjxOptions overrides of one --variants item: 'name=value,...' (ints, floats, true/false/none, a tuple of
+    numbers as 'a/b/c', else text)."""
     out = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
         name, sep, value = item.partition("=")
@@ -231,6 +232,12 @@ def _variant(text: str) -> dict:
         if low in ("true", "false", "none"):
             out[name] = {"true": True, "false": False, "none": None}[low]
             continue
+        if "/" in value:
+            try:
+                out[name] = tuple(float(v) for v in value.split("/"))
+                continue
+            except ValueError:
+                raise SystemExit(f"--variants: {item!r}: a tuple is numbers separated by '/'") from None
         for kind in (int, float):
             try:
                 out[name] = kind(value)

@@ -240,7 +240,7 @@ class MjxSettler(MjxPhysics):
             iterations where a checked sample (mask) holds a slot (every one with ``check_at="step"``), and
             the factorisation after it (newton.after: never two LAPACK kernels at once)."""
             if self.factor == "direction":
-                return newton_direction(J, s["r"][at], self.lu_gather)
+                return newton_direction(J, s["r"][at], self.lu_gather, self.shifts or ())
             if self.factor == "cholesky":
                 f = self._factor(J)
                 return f, f[1]

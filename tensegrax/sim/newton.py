@@ -80,27 +80,53 @@ def factorise(A: jax.Array, factor: str, linalg: str):
     return jnp.linalg.inv(A) if linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
 
 
-def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True):
-    """(A^-1 r [B, n], positive definiteness [B]) of stiffnesses A [B, n, n] and residuals r [B, n]: by
-    Cholesky, and by LU (``jnp.linalg.solve``) for the rows where A is not positive definite. With ``gather``
-    at most max(1, B // 8) such rows are gathered into a batch of that many for the LU (more than that: all
-    B rows, as without ``gather``), so a chunk with one indefinite stiffness does not pay B LU solves."""
+def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True, shifts: tuple[float, ...] = ()):
+    """(step [B, n], positive definiteness [B]) of stiffnesses A [B, n, n] and residuals r [B, n]: A^-1 r by
+    Cholesky where A is positive definite. Elsewhere, with ``shifts`` (ascending tau_k), the shifted step
+    (A + tau d I)^-1 r with d = max |diag A| and the smallest tau_k that makes it positive definite
+    (:func:`shifted_direction`); rows that none does, or all rows without ``shifts``, solve A x = r by LU
+    (``jnp.linalg.solve``). With ``gather`` at most max(1, B // 8) such rows are gathered into a batch of that
+    many for the LU (more than that: all B rows, as without ``gather``), so a chunk with one indefinite
+    stiffness does not pay B LU solves. The verdict is A's own, shifted or not."""
     B = A.shape[0]
     L, pd = cholesky_verdict(A)
     x = jax.vmap(lambda l, b: jax.scipy.linalg.cho_solve((l, True), b))(L, r)
+    ok = pd
+    if shifts:
+        x, ok = jax.lax.cond(jnp.all(pd), lambda: (x, pd), lambda: shifted_direction(A, r, x, pd, shifts))
     lu = lambda A, r: jnp.linalg.solve(A, r[..., None])[..., 0]  # noqa: E731
-    whole = lambda: jnp.where(pd[:, None], x, lu(after(A, pd), r))  # noqa: E731
+    whole = lambda: jnp.where(ok[:, None], x, lu(after(A, ok), r))  # noqa: E731
     m = max(1, B // 8) if gather and B > 1 else 0
     if not m:
-        return jax.lax.cond(jnp.all(pd), lambda: x, whole), pd
+        return jax.lax.cond(jnp.all(ok), lambda: x, whole), pd
 
     def few():
-        idx = jnp.nonzero(~pd, size=m, fill_value=B)[0]  # fill rows (B) copy row B - 1 and are dropped
+        idx = jnp.nonzero(~ok, size=m, fill_value=B)[0]  # fill rows (B) copy row B - 1 and are dropped
         at = jnp.minimum(idx, B - 1)
-        return x.at[idx].set(lu(after(A[at], pd), r[at]), mode="drop")
+        return x.at[idx].set(lu(after(A[at], ok), r[at]), mode="drop")
 
-    n_bad = jnp.sum(~pd)
+    n_bad = jnp.sum(~ok)
     return jax.lax.switch(jnp.minimum(n_bad, 1) + (n_bad > m), [lambda: x, few, whole]), pd
+
+
+def shifted_direction(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tuple[float, ...]):
+    """(steps [B, n], solved [B]): x where pd, else (A + tau_k d I)^-1 r with d = max |diag A| a row and the
+    smallest of the ascending ``shifts`` tau_k whose shifted matrix is positive definite (one batched Cholesky
+    of all k rungs and B rows, not one call a rung); ``solved`` False where no rung is (x kept there).
+
+    A shifted stiffness is a positive-definite model of the energy, so the step descends it; Newton's step
+    along an indefinite one heads for the saddle of its quadratic model."""
+    n = A.shape[-1]
+    tau = jnp.asarray(shifts, A.dtype)
+    d = jnp.max(jnp.abs(jnp.diagonal(A, axis1=-2, axis2=-1)), axis=-1)  # [B]
+    As = A[None] + (tau[:, None] * d[None])[..., None, None] * jnp.eye(n, dtype=A.dtype)  # [k, B, n, n]
+    L, oks = cholesky_verdict(after(As, pd).reshape((-1, n, n)))
+    rk = jnp.broadcast_to(r, (len(shifts),) + r.shape).reshape((-1, n))
+    xs = jax.vmap(lambda l, b: jax.scipy.linalg.cho_solve((l, True), b))(L, rk).reshape((len(shifts),) + r.shape)
+    oks = oks.reshape(len(shifts), -1)
+    first = jnp.take_along_axis(xs, jnp.argmax(oks, axis=0)[None, :, None], axis=0)[0]
+    use = ~pd & jnp.any(oks, axis=0)
+    return jnp.where(use[:, None], first, x), pd | use
 
 
 def cholesky_verdict(A: jax.Array):

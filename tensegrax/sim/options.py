@@ -148,6 +148,13 @@ class MjxOptions:
       on CPU (2-core box, 512 inputs: 1.06x), False on an accelerator (one H200, 65,536 inputs: 60,999
       against 56,698 converged eq/s with it, 0.93x: cuSOLVER's batched LU of 92 x 92 matrices costs its
       panel steps, not its rows, and the gather adds a conditional a chunk; BENCHMARKS).
+    shifts: with ``factor="direction"``, the step of a sample whose stiffness K is not positive definite. None
+      (default): Newton's, K^-1 r by LU (:attr:`lu_gather`). A tuple of ascending tau_k > 0: the shifted step
+      (K + tau d I)^-1 r, d = max |diag K|, with the smallest tau_k that makes the shifted K positive definite
+      (one batched Cholesky of every rung; LU for a row none does). The verdict stays K's own. A learned start
+      lies a few millimetres from its equilibrium but in an indefinite region (2-core box, 128 random inputs:
+      95 % of starts have a negative eigenvalue, median -1.2, where the equilibria's softest is +0.34), and
+      Newton's step there heads for the saddle of its quadratic model; the shifted one descends the energy.
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
@@ -199,6 +206,7 @@ class MjxOptions:
     restart: int | None = None
     lu_gather: bool | None = None
     halve_ahead: int = 1
+    shifts: tuple[float, ...] | None = None
 
     def __post_init__(self):
         for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
@@ -222,6 +230,13 @@ class MjxOptions:
         if self.restart is not None and self.race_starts:
             raise ValueError("restart replaces the race of starts against the reference pose; leave race_starts None "
                              "or False with restart")
+        if self.shifts is not None:
+            t = self.shifts
+            if (not isinstance(t, (tuple, list)) or not t or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                                                                 or not 0 < v < float("inf") for v in t)
+                    or any(b <= a for a, b in zip(t, t[1:]))):
+                raise ValueError(f"shifts must be None or ascending positive numbers; got {t!r}")
+            object.__setattr__(self, "shifts", tuple(float(v) for v in t))
         check_number("max_step", self.max_step, above=0)
         if self.tol is not None:
             check_number("tol", self.tol, above=0)
@@ -250,6 +265,8 @@ class MjxOptions:
         if self.factor == "direction" and (self.jacobian_mode != "newton" or relin != 1.0):
             raise ValueError(f"factor='direction' needs jacobian_mode='newton' and relin_frac 1.0 (every step on a "
                              f"fresh stiffness); got {self.jacobian_mode!r} and {relin:g}")
+        if self.shifts is not None and self.factor != "direction":
+            raise ValueError(f"shifts shape the steps of factor='direction'; got factor={self.factor!r}")
         return dataclasses.replace(
             self, tol=float(self.tol if self.tol is not None else 3e-2 if contact else 1e-2),
             relin_frac=relin,
