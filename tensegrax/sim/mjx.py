@@ -285,20 +285,20 @@ class MjxSettler(MjxPhysics):
                            clearance=strut_clearance(nodes, self.strut_radius, xp=jnp),
                            contact_force=jax.vmap(self.contact_force)(q))
 
-    def _loop(self, u: jax.Array, c, resid, idle=None, restart=None):
+    def _loop(self, u: jax.Array, c, resid, idle=None, after_step=None):
         """Iterate solver state c of pressures u [B] on ``resid`` until every sample has converged (and its
         stability is known) or spent ``max_iter``, compacting the tail with ``compact``
         (:func:`mjx_passes.loop`); returns (state, iterations with a re-linearisation). ``idle(c)`` [B]:
-        samples that neither step nor take a stability check this iteration; ``restart(c, u)``: applied
+        samples that neither step nor take a stability check this iteration; ``after_step(c, u)``: applied
         after every iteration (:func:`mjx_passes.restart`)."""
-        return loop(self, u, c, resid, idle, restart)
+        return loop(self, u, c, resid, idle, after_step)
 
     def _solve_batch(self, const: Const, u: jax.Array, q0: jax.Array | None):
         if q0 is not None and self.race_starts:
             c, nj = race(self, const, u, q0, self._step_residual)
         else:
             c, nj = self._loop(u, self._start(const, u, q0), self._step_residual,
-                               restart=lambda c, u: restart(self, const, c, u))
+                               after_step=lambda c, u: restart(self, const, c, u))
         out = {k: c[k] for k in ("q", "rmax", "it", "stable")}
         if self.step_residual == "closed_form":  # MJX's residual decides, for every sample of the batch
             out, nj2 = verify(self, u, out, c["Kf"], u.shape[0])

@@ -79,17 +79,17 @@ def verify(solver, u: jax.Array, out, Kf, F: int):
                 stable=put(out["stable"], c["stable"])), nj
 
 
-def loop(solver, u: jax.Array, c, resid, idle=None, restart=None):
+def loop(solver, u: jax.Array, c, resid, idle=None, after_step=None):
     """:meth:`MjxSettler._loop` (``solver``: the settler): iterate solver state c of pressures u [B] on ``resid``.
 
     With ``compact`` (and no ``idle``), once at most B // compact samples are still busy they are gathered into
     a batch of that many rows that iterates on alone (:func:`run`, residuals in chunks of a quarter of it), so
     the last stragglers no longer pay for the whole batch's state every iteration; their rows are put back
-    after. ``restart(c, u)`` (optional) follows every iteration. Returns (state, iterations with a re-linearisation)."""
+    after. ``after_step(c, u)`` (optional, e.g. :func:`restart`) follows every iteration. Returns (state, iterations with a re-linearisation)."""
     B = u.shape[0]
     k_max = solver.max_iter + -(-B // solver._n_slots(B)) + 1  # a guard only: the checks after the last step
     small = B // solver.compact if solver.compact and idle is None else 0
-    c, nj, k = run(solver, u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small, restart=restart)
+    c, nj, k = run(solver, u, c, resid, idle, jnp.int32(0), jnp.int32(0), k_max, small, after_step=after_step)
     if not small:
         return c, nj
 
@@ -98,7 +98,7 @@ def loop(solver, u: jax.Array, c, resid, idle=None, restart=None):
         idx = jnp.nonzero(active | check, size=small, fill_value=B)[0]
         at = jnp.minimum(idx, B - 1)  # fill rows copy row B - 1 and are dropped when put back
         sub, nj2, _ = run(solver, u[at], jax.tree.map(lambda a: a[at], c), resid, None, nj, k, k_max, 0,
-                          res_chunk=max(1, small // 4), restart=restart)
+                          res_chunk=max(1, small // 4), after_step=after_step)
         return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), c, sub), nj2
 
     return jax.lax.cond(k < k_max, tail, lambda: (c, nj))
@@ -110,7 +110,7 @@ def masks(solver, c, k, idle=None):
     return solver._stepping(c) & (k < solver.max_iter) & free, solver._unchecked(c) & free
 
 
-def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None, restart=None):
+def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None, after_step=None):
     """The loop of :func:`loop` from iteration k until no sample is busy, k reaches k_max, or (``stop`` > 0) at
     most ``stop`` samples are busy; returns (state, nj + iterations with a re-linearisation, k)."""
     n_slots = solver._n_slots(u.shape[0])
@@ -122,7 +122,7 @@ def run(solver, u, c, resid, idle, nj, k, k_max: int, stop: int, res_chunk=None,
     def body(s):
         active, check = masks(solver, s["c"], s["k"], idle)
         c, asked = solver._iterate(s["c"], u, active, n_slots, check, resid, res_chunk)
-        c = c if restart is None else restart(c, u)
+        c = c if after_step is None else after_step(c, u)
         return dict(c=c, nj=s["nj"] + asked.astype(jnp.int32), k=s["k"] + 1)
 
     s = jax.lax.while_loop(cond, body, dict(c=c, nj=nj, k=k))
