@@ -1058,6 +1058,28 @@ def test_newton_steps_kept_as_directions_with_a_compacted_tail_agree_with_c_mujo
     assert np.linalg.norm(eq.tip - ec.tip, axis=-1)[both].max() < 1e-3
 
 
+@pytest.mark.slow  # a settler of its own (~50 s of compiles on 2 cores)
+def test_shifted_steps_through_indefinite_stiffness_settle_where_c_mujoco_does(agree_inputs, settler, monkeypatch):
+    """factor="direction" with shifts (1e-5, 1e-3, 1e-1), Newton mode from the reference pose: some served
+    Jacobians are indefinite and take shifted steps (counted through newton.shifted_direction), and all 16
+    random inputs settle within 1 mm of C MuJoCo's tips, MJX's residual below tol."""
+    from tensegrax.sim import newton
+
+    seen, orig = [], newton.shifted_direction
+
+    def counted(A, r, x, pd, shifts):
+        jax.debug.callback(lambda p: seen.append(int((~p).sum())), pd)
+        return orig(A, r, x, pd, shifts)
+
+    monkeypatch.setattr(newton, "shifted_direction", counted)
+    s = MjxSettler(jacobian_mode="newton", factor="direction", check_at="step", compact=4, shifts=(1e-5, 1e-3, 1e-1))
+    u = agree_inputs[:16]
+    eq, ec = s.settle(u), settler.settle(u)
+    assert sum(seen) > 0, seen
+    assert eq.converged.all() and np.all(eq.residual < s.tol)
+    assert_agrees_with_c(eq, ec)
+
+
 @pytest.mark.slow  # a settler of its own (~40 s of compiles on 2 cores)
 def test_halvings_tried_at_once_settle_the_same_equilibria_in_fewer_iterations(agree_inputs, mjx_batch, settler):
     """halve_ahead=4 with the default (chord) settle of 16 random inputs: the same samples converge as with
