@@ -55,7 +55,9 @@ class MjxOptions:
       stiffness taken at its state (:mod:`tensegrax.sim.mjx_step`): 1 (default) one, the serial halvings; m > 1
       its scale s, s / 2, ..., s / 2^(m-1) at once, taking the largest that lowers the residual norm (the step
       the serial halvings reach, in one loop iteration instead of up to m), at m - 1 more residuals of the
-      halving samples. ``iterations`` counts loop iterations, so m halvings tried at once count one.
+      halving samples. ``iterations`` counts loop iterations, so m halvings tried at once count one. One H200,
+      the fastest settler with ``shifts``, 65,536 inputs: 1.10x at m = 4 (5.0 against 6.4 iterations mean);
+      m = 8 no better (BENCHMARKS).
     jac_chunk: samples per Jacobian evaluation (sequential chunks above it; only the samples that ask
       are evaluated). None (default): with the assembled or the closed-form Jacobian (XLA's temporaries
       per sample on CPU, jax 0.10.2, chunks of 64: 0.21 and 0.91 MB) 512 on an accelerator (measured
@@ -155,6 +157,9 @@ class MjxOptions:
       lies a few millimetres from its equilibrium but in an indefinite region (2-core box, 128 random inputs:
       95 % of starts have a negative eigenvalue, median -1.2, where the equilibria's softest is +0.34), and
       Newton's step there heads for the saddle of its quadratic model; the shifted one descends the energy.
+      With (1e-5, 1e-3, 1e-1): 1.30x from learned starts on that box (8.1 -> 7.1 iterations mean), 1.03x on one
+      H200 (65,536 inputs; 2-3 of them unconverged against none), and 1.10x more there with ``halve_ahead=4``
+      (BENCHMARKS).
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
