@@ -1,5 +1,5 @@
 """The Newton settle's pieces that do not touch MJX: its constants, the reduced tangent space (layout,
-integration, the Jacobian's colouring) and the batched linear algebra (inverse, factorisations, Newton
+integration, the Jacobian's colouring) and the batched linear algebra (inverse, factorisations, Newton and shifted
 direction, positive-definiteness test, Broyden update). Its options are :mod:`tensegrax.sim.options`;
 :mod:`tensegrax.sim.mjx` runs the solve; :mod:`tensegrax.sim.implicit` shares the tangent space."""
 from __future__ import annotations
@@ -90,7 +90,7 @@ def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True, shifts: tu
     stiffness does not pay B LU solves. The verdict is A's own, shifted or not."""
     B = A.shape[0]
     L, pd = cholesky_verdict(A)
-    x = jax.vmap(lambda l, b: jax.scipy.linalg.cho_solve((l, True), b))(L, r)
+    x = cho_solve(L, r)
     ok = pd
     if shifts:
         x, ok = jax.lax.cond(jnp.all(pd), lambda: (x, pd), lambda: shifted_direction(A, r, x, pd, shifts))
@@ -122,7 +122,7 @@ def shifted_direction(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, s
     As = A[None] + (tau[:, None] * d[None])[..., None, None] * jnp.eye(n, dtype=A.dtype)  # [k, B, n, n]
     L, oks = cholesky_verdict(after(As, pd).reshape((-1, n, n)))
     rk = jnp.broadcast_to(r, (len(shifts),) + r.shape).reshape((-1, n))
-    xs = jax.vmap(lambda l, b: jax.scipy.linalg.cho_solve((l, True), b))(L, rk).reshape((len(shifts),) + r.shape)
+    xs = cho_solve(L, rk).reshape((len(shifts),) + r.shape)
     oks = oks.reshape(len(shifts), -1)
     first = jnp.take_along_axis(xs, jnp.argmax(oks, axis=0)[None, :, None], axis=0)[0]
     use = ~pd & jnp.any(oks, axis=0)
@@ -134,6 +134,11 @@ def cholesky_verdict(A: jax.Array):
     factor is not finite is not positive definite."""
     L = jnp.linalg.cholesky(A)
     return L, jnp.all(jnp.isfinite(L), axis=(-2, -1))
+
+
+def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
+    """A^-1 r [B, n] from lower Cholesky factors L [B, n, n] of A and right-hand sides r [B, n]."""
+    return jax.vmap(lambda l, b: jax.scipy.linalg.cho_solve((l, True), b))(L, r)
 
 
 def unless_pd(pd: jax.Array, x: jax.Array, other) -> jax.Array:
@@ -151,7 +156,7 @@ def solve_factor(Kf, r: jax.Array, factor: str) -> jax.Array:
         return jax.vmap(jax.scipy.linalg.lu_solve)(Kf, r)
     if factor == "cholesky":
         M, pd = Kf
-        x = jax.vmap(lambda L, b: jax.scipy.linalg.cho_solve((L, True), b))(M, r)
+        x = cho_solve(M, r)
         return jnp.where(pd[:, None], x, jnp.einsum("bij,bj->bi", M, r))
     return jnp.einsum("bij,bj->bi", Kf, r)
 
