@@ -1013,34 +1013,51 @@ def test_the_newton_direction_solves_by_cholesky_and_by_lu_where_not_positive_de
         MjxOptions(factor="direction", jacobian_mode="newton", broyden=True)
 
 
-@pytest.mark.parametrize("gather", [True, False])
-def test_shifted_steps_take_the_smallest_shift_that_makes_the_stiffness_positive_definite(gather):
+@pytest.mark.parametrize("gather, rows", [(True, None), (False, None), (True, 0.5), (False, 0.25)])
+def test_shifted_steps_take_the_smallest_shift_that_makes_the_stiffness_positive_definite(gather, rows):
     """newton.newton_direction with shifts (1e-3, 1e-2, 1e-1) on symmetric 12 x 12 matrices of known spectra: a
     positive-definite row gets Newton's step; an indefinite row (A + tau d I)^-1 r for the smallest tau that makes
     it positive definite (d = max |diag A|: the second rung for one, the third for another); a row no rung makes
-    positive definite Newton's step by LU. The verdicts are A's own; the options refuse bad ladders."""
-    from tensegrax.sim.newton import newton_direction
+    positive definite Newton's step by LU. So with the rungs for all 8 rows, for the 3 indefinite ones gathered
+    into 4 (shift_rows 0.5, one fill row), or for all again where 3 are more than the 2 gathered (0.25). The
+    verdicts are A's own; the options refuse bad ladders and fractions."""
+    from tensegrax.sim import newton
     from tensegrax.sim.options import MjxOptions
 
     rng = np.random.default_rng(3)
-    n, shifts = 12, (1e-3, 1e-2, 1e-1)
-    Q = np.linalg.qr(rng.normal(size=(4, n, n)))[0]
-    lam = np.tile(np.linspace(1.0, 100.0, n), (4, 1))
-    lam[1, 0], lam[2, 0], lam[3, 0] = -0.2, -5.0, -500.0  # indefinite: which rung mends it depends on d
+    n, shifts, B = 12, (1e-3, 1e-2, 1e-1), 8
+    Q = np.linalg.qr(rng.normal(size=(B, n, n)))[0]
+    lam = np.tile(np.linspace(1.0, 100.0, n), (B, 1))
+    lam[1, 0], lam[4, 0], lam[6, 0] = -0.2, -5.0, -500.0  # indefinite: which rung mends it depends on d
     A = np.einsum("bij,bj,bkj->bik", Q, lam, Q)
-    r = rng.normal(size=(4, n))
-    x, pd = jax.jit(newton_direction, static_argnums=(2, 3))(jnp.asarray(A, jnp.float32), jnp.asarray(r, jnp.float32),
-                                                             gather, shifts)
+    r = rng.normal(size=(B, n))
+    ran, orig = [], newton.shifted_direction
+
+    def rungs(A, r, x, pd, shifts):  # the rows of each call that runs
+        jax.debug.callback(lambda p: ran.append(len(p)), pd)
+        return orig(A, r, x, pd, shifts)
+
+    solve = jax.jit(lambda A, r: newton.newton_direction(A, r, gather, shifts, rows))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(newton, "shifted_direction", rungs)
+        x, pd = jax.block_until_ready(solve(jnp.asarray(A, jnp.float32), jnp.asarray(r, jnp.float32)))
+    assert ran == [4 if rows == 0.5 else 8], ran  # gathered, or the whole chunk
     x = np.asarray(x, np.float64)
-    assert np.asarray(pd).tolist() == [True, False, False, False]
+    assert np.asarray(pd).tolist() == [b not in (1, 4, 6) for b in range(B)]
     d = np.abs(np.diagonal(A, axis1=1, axis2=2)).max(axis=1)
-    rung = [next((t for t in shifts if np.linalg.eigvalsh(A[b] + t * d[b] * np.eye(n))[0] > 0), None) for b in range(4)]
-    assert rung[1] == 1e-2 and rung[2] == 1e-1 and rung[3] is None, (rung, d)  # the spectra chosen for that
-    want = [np.linalg.solve(A[b] + (t or 0.0) * d[b] * np.eye(n), r[b]) for b, t in zip(range(4), [None] + rung[1:])]
+    rung = [next((t for t in shifts if np.linalg.eigvalsh(A[b] + t * d[b] * np.eye(n))[0] > 0), None) if b in (1, 4, 6)
+            else 0.0 for b in range(B)]
+    assert rung[1] == 1e-2 and rung[4] == 1e-1 and rung[6] is None, (rung, d)  # the spectra chosen for that
+    want = [np.linalg.solve(A[b] + (rung[b] or 0.0) * d[b] * np.eye(n), r[b]) for b in range(B)]
     np.testing.assert_allclose(x, np.stack(want), rtol=2e-3, atol=1e-5)
     for bad in ((), (1e-2, 1e-3), (0.0,), (-1.0,), (True,), "0.1"):
         with pytest.raises(ValueError, match="shifts must be None or ascending positive numbers"):
             MjxOptions(shifts=bad)
+    for bad in (0.0, 1.5, float("nan"), "half"):
+        with pytest.raises(ValueError, match="shift_rows must be"):
+            MjxOptions(shifts=shifts, shift_rows=bad)
+    with pytest.raises(ValueError, match="shift_rows must be None or a fraction"):
+        MjxOptions(shift_rows=0.5)
     with pytest.raises(ValueError, match="shifts shape the steps of factor='direction'"):
         MjxOptions(shifts=(1e-3,)).resolved(True, "gpu", 1)
     assert MjxOptions(factor="direction", jacobian_mode="newton", shifts=[1, 2]).resolved(True, "cpu", 1).shifts == (1.0, 2.0)

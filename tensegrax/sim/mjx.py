@@ -240,7 +240,7 @@ class MjxSettler(MjxPhysics):
             iterations where a checked sample (mask) holds a slot (every one with ``check_at="step"``), and
             the factorisation after it (newton.after: never two LAPACK kernels at once)."""
             if self.factor == "direction":
-                return newton_direction(J, s["r"][at], self.lu_gather, self.shifts or ())
+                return newton_direction(J, s["r"][at], self.lu_gather, self.shifts or (), self.shift_rows)
             if self.factor == "cholesky":
                 f = self._factor(J)
                 return f, f[1]
@@ -251,7 +251,9 @@ class MjxSettler(MjxPhysics):
         def relinearise():
             return relinearise_askers(self, s, u, need, check, n_slots, factor)
 
-        Kf, served, pd = jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kf"], no, no))
+        # In Newton mode nearly every iteration has askers, and relinearise runs no chunk when none asks: there
+        # the conditional would only cost its predicate's wait for the host (a device-to-host copy on a GPU).
+        Kf, served, pd = relinearise() if newton else jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kf"], no, no))
         q_new, r_new, dx, ok, shrink = trial(self, s, u, active, Kf, resid, res_chunk)
         n_old = jnp.linalg.norm(s["r"], axis=-1)
         n_new = jnp.linalg.norm(r_new, axis=-1)

@@ -39,8 +39,10 @@ def trial(solver, s, u: jax.Array, active: jax.Array, Kf, resid, res_chunk=None)
     tile = lambda a: jnp.tile(a, (m - 1,) + (1,) * (a.ndim - 1))  # noqa: E731  [(m - 1) B, ...], candidate-major
     dxs = (2.0 ** -jnp.arange(1, m, dtype=dx.dtype))[:, None, None] * dx[None]  # [m - 1, B, nk]
     qs = jax.vmap(solver.integrate)(tile(s["q"]), dxs.reshape(-1, dx.shape[-1]))
-    rs = jax.lax.cond(jnp.any(ahead), lambda: residuals(resid, qs, tile(u), tile(ahead), tile(s["r"]), size,
-                                                        solver.tail_chunks), lambda: tile(s["r"]))
+    more = lambda: residuals(resid, qs, tile(u), tile(ahead), tile(s["r"]), size, solver.tail_chunks)  # noqa: E731
+    # above ``size`` rows, residuals gathers the halving rows and runs no chunk when there are none; a
+    # conditional would only add its predicate's wait for the host (a device-to-host copy on a GPU)
+    rs = more() if (m - 1) * u.shape[0] > size else jax.lax.cond(jnp.any(ahead), more, lambda: tile(s["r"]))
     B = u.shape[0]
     oks = jnp.concatenate([ok[None], accepts(rs, tile(ahead), tile(n_old)).reshape(m - 1, B)])  # [m, B], largest step first
     j = jnp.argmax(oks, axis=0)  # the first accepted; 0 where none is

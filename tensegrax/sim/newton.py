@@ -80,20 +80,22 @@ def factorise(A: jax.Array, factor: str, linalg: str):
     return jnp.linalg.inv(A) if linalg == "lapack" else jax.vmap(inv_gauss_jordan)(A)
 
 
-def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True, shifts: tuple[float, ...] = ()):
+def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True, shifts: tuple[float, ...] = (),
+                     shift_rows: float | None = None):
     """(step [B, n], positive definiteness [B]) of stiffnesses A [B, n, n] and residuals r [B, n]: A^-1 r by
     Cholesky where A is positive definite. Elsewhere, with ``shifts`` (ascending tau_k), the shifted step
     (A + tau d I)^-1 r with d = max |diag A| and the smallest tau_k that makes it positive definite
     (:func:`shifted_direction`); rows that none does, or all rows without ``shifts``, solve A x = r by LU
     (``jnp.linalg.solve``). With ``gather`` at most max(1, B // 8) such rows are gathered into a batch of that
     many for the LU (more than that: all B rows, as without ``gather``), so a chunk with one indefinite
-    stiffness does not pay B LU solves. The verdict is A's own, shifted or not."""
+    stiffness does not pay B LU solves. ``shift_rows`` (a fraction f of B): the shifted rungs likewise for at
+    most max(1, f B) gathered rows (:func:`shifted`). The verdict is A's own, shifted or not."""
     B = A.shape[0]
     L, pd = cholesky_verdict(A)
     x = cho_solve(L, r)
     ok = pd
     if shifts:
-        x, ok = jax.lax.cond(jnp.all(pd), lambda: (x, pd), lambda: shifted_direction(A, r, x, pd, shifts))
+        x, ok = shifted(A, r, x, pd, shifts, shift_rows)
     lu = lambda A, r: jnp.linalg.solve(A, r[..., None])[..., 0]  # noqa: E731
     whole = lambda: jnp.where(ok[:, None], x, lu(after(A, ok), r))  # noqa: E731
     m = max(1, B // 8) if gather and B > 1 else 0
@@ -107,6 +109,28 @@ def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True, shifts: tu
 
     n_bad = jnp.sum(~ok)
     return jax.lax.switch(jnp.minimum(n_bad, 1) + (n_bad > m), [lambda: x, few, whole]), pd
+
+
+def shifted(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tuple[float, ...],
+            rows: float | None = None):
+    """:func:`shifted_direction` run only where some row of the B is not positive definite (pd [B] False); with
+    ``rows`` (a fraction f of B) on those rows alone, gathered into a batch of m = max(1, f B) when at most m
+    are (more than that: on all B rows, as without ``rows``), so that the k rungs cost k m Cholesky rows
+    instead of k B."""
+    B = A.shape[0]
+    whole = lambda: shifted_direction(A, r, x, pd, shifts)  # noqa: E731
+    m = max(1, int(rows * B)) if rows is not None else B
+    if m >= B:
+        return jax.lax.cond(jnp.all(pd), lambda: (x, pd), whole)
+
+    def few():
+        idx = jnp.nonzero(~pd, size=m, fill_value=B)[0]  # fill rows (B) copy row B - 1 and are dropped
+        at = jnp.minimum(idx, B - 1)
+        xs, ok = shifted_direction(A[at], r[at], x[at], pd[at], shifts)
+        return x.at[idx].set(xs, mode="drop"), pd.at[idx].set(ok, mode="drop")
+
+    n_bad = jnp.sum(~pd)
+    return jax.lax.switch(jnp.minimum(n_bad, 1) + (n_bad > m), [lambda: (x, pd), few, whole])
 
 
 def shifted_direction(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tuple[float, ...]):

@@ -160,6 +160,9 @@ class MjxOptions:
       With (1e-5, 1e-3, 1e-1): 1.30x from learned starts on that box (8.1 -> 7.1 iterations mean), 1.03x on one
       H200 (65,536 inputs; 2-3 of them unconverged against none), and 1.10x more there with ``halve_ahead=4``
       (BENCHMARKS).
+    shift_rows: with ``shifts``, None (default): a chunk of Jacobians with an indefinite row factorises every
+      rung for all its rows; a fraction f in (0, 1]: for only its indefinite rows, gathered into a batch of
+      f of the chunk's rows when at most that many are (:func:`tensegrax.sim.newton.shifted`).
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
@@ -212,6 +215,7 @@ class MjxOptions:
     lu_gather: bool | None = None
     halve_ahead: int = 1
     shifts: tuple[float, ...] | None = None
+    shift_rows: float | None = None
 
     def __post_init__(self):
         for name, modes in (("stiffness", STIFFNESS_MODES), ("step_residual", RESIDUAL_MODES), ("linalg", LINALG_MODES),
@@ -242,6 +246,11 @@ class MjxOptions:
                     or any(b <= a for a, b in zip(t, t[1:]))):
                 raise ValueError(f"shifts must be None or ascending positive numbers; got {t!r}")
             object.__setattr__(self, "shifts", tuple(float(v) for v in t))
+        if self.shift_rows is not None:
+            check_number("shift_rows", self.shift_rows, above=0)
+            if self.shift_rows > 1 or self.shifts is None:
+                raise ValueError(f"shift_rows must be None or a fraction in (0, 1] of a chunk's rows, with shifts; got "
+                                 f"{self.shift_rows!r} with shifts={self.shifts!r}")
         check_number("max_step", self.max_step, above=0)
         if self.tol is not None:
             check_number("tol", self.tol, above=0)
