@@ -9,7 +9,8 @@ Also checks MJX against C MuJoCo on --agree samples (max tip / node distance, mm
 the whole table for the committed asset (strut contact) and the contact-free model, one after the other.
 ``--starts reference,model``: each row also from learned starts (tensegrax.sim.starts): a quadratic map of the
 pressures fitted, untimed, on the cold settles of --fit-samples other random inputs; the timed call includes
-the prediction, and runs without the race against the reference pose (a start that fails counts unconverged).
+the prediction (on the device: MJX takes the starts there), and runs without the race against the reference pose
+(a start that fails counts unconverged).
 ``--variants "factor=direction,compact=32;check_at=step"``: instead of the grid, one row a settler with those
 ``MjxOptions`` fields, all on the same inputs, each compared with C MuJoCo on the first --agree of them;
 ``--trace DIR`` adds each row's device kernels (a third call inside ``jax.profiler.trace``, scripts/trace_kernels.py).
@@ -199,7 +200,7 @@ def _bench_model(a, xml, model, rng, fracs, stiff, meta, t0, rows, agree, dump):
                 + (", closed-form K" if st[0] == "closed_form" else "")
                 + (", closed-form steps" if st[1] == "closed_form" else "")
                 + (", learned starts)" if learned else ")"))
-        start_of = (lambda u: np.asarray(starts.predict_starts(start_model, u))) if learned else (lambda u: None)
+        start_of = (lambda u: starts.predict_starts(start_model, u)) if learned else (lambda u: None)
         try:
             eq, compile_s, dt = _timed_settle(mj, B, lambda: robot.sample_uniform(rng, B), start_of)
         except Exception as e:  # noqa: BLE001 - out of memory etc. is a result, reported as such
@@ -263,7 +264,7 @@ def _bench_variants(a, xml, model, rng, frac, st, c, c_rate, start_model, rows, 
                 opts = {**dict(jacobian_mode=a.mode, relin_frac=frac, stiffness=st[0], step_residual=st[1],
                                race_starts=False), **kw}
                 name = "mjx (" + (", ".join(f"{k} {v}" for k, v in kw.items()) or "base") + (", learned starts)" if learned else ")")
-                start_of = (lambda x: np.asarray(starts.predict_starts(start_model, x))) if learned else (lambda x: None)
+                start_of = (lambda x: starts.predict_starts(start_model, x)) if learned else (lambda x: None)
                 try:
                     mj = MjxSettler(xml=xml, **opts)
                     eq, compile_s, dt = _timed_settle(mj, B, lambda: u, start_of)

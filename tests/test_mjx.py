@@ -433,8 +433,20 @@ def test_precompile_compiles_the_program_a_settle_runs(agree_inputs, mjx_batch, 
     s.precompile(3, starts=True)  # a warm-starting robot's program: settles from given starts
     assert compiles == ["jit(<lambda>)"] and s._solve_from._cache_size() == 0
     compiles.clear()
-    s.settle(agree_inputs[:3], qpos0=mjx_batch[1][:3])
+    eq = s.settle(agree_inputs[:3], qpos0=mjx_batch[1][:3])
     assert "jit(<lambda>)" not in compiles
+    # starts on the device (as predict_starts gives them) run the same program to the same equilibria; bad
+    # ones are refused like numpy starts
+    q0 = jnp.asarray(mjx_batch[1][:3], jnp.float32)
+    eq2 = s.settle(agree_inputs[:3], qpos0=q0)
+    assert "jit(<lambda>)" not in compiles and s._solve_from._cache_size() <= 1
+    np.testing.assert_array_equal(eq2.tip, eq.tip)
+    np.testing.assert_array_equal(eq2.iterations, eq.iterations)
+    for bad in (q0.at[1, 2].set(jnp.nan), q0[:2], q0.astype(jnp.int32)):
+        with pytest.raises(ValueError, match="qpos0 must be finite"):
+            s.settle(agree_inputs[:3], qpos0=bad)
+    with pytest.raises(ValueError, match="qpos0 must be finite"):
+        s.settle(agree_inputs[:3], qpos0=np.full((3, q0.shape[1]), "x"))
 
 
 def _flipped(s, B: int) -> np.ndarray:

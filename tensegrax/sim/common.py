@@ -108,12 +108,14 @@ def takes_starts(settler) -> bool:
     return "qpos0" in inspect.signature(settler.settle).parameters
 
 
-def validate_starts(qpos0, B: int, nq: int) -> np.ndarray:
-    """A settle's starts: [nq] for every sample or [B, nq] one a sample, finite; returns float64 [B, nq]."""
-    q0 = np.asarray(qpos0, float)
-    if q0.shape not in ((nq,), (B, nq)) or not np.all(np.isfinite(q0)):
+def validate_starts(qpos0, B: int, nq: int, dtype=float) -> np.ndarray:
+    """A settle's starts: [nq] for every sample or [B, nq] one a sample, finite real numbers; returns [B, nq]
+    of ``dtype`` (float64 by default; the MJX settle asks for its float32, which spares a large batch a
+    float64 copy)."""
+    q0 = np.asarray(qpos0)
+    if q0.dtype.kind not in "biuf" or q0.shape not in ((nq,), (B, nq)) or not np.all(np.isfinite(q0)):
         raise ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {q0.shape}")
-    return np.broadcast_to(q0, (B, nq))
+    return np.broadcast_to(q0.astype(dtype, copy=False), (B, nq))
 
 
 def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) -> np.ndarray:

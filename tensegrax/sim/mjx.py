@@ -393,15 +393,16 @@ class MjxSettler(MjxPhysics):
 
         qpos0: the start, [nq] for every sample or [B, nq] one a sample (a warm start from a nearby
         equilibrium; rows equal to the reference pose start there as without it); default the reference
-        pose. Calls with starts run programs of their own (one more compile each shape).
+        pose. A JAX array stays on its device (starts predicted there, :func:`tensegrax.sim.starts.predict_starts`,
+        are not copied to the host and back). Calls with starts run programs of their own (one more compile each shape).
 
-        Validates u (shape, NaN, range; see :func:`validate_pressures`) before anything is compiled.
+        Validates u (shape, NaN, range; see :func:`validate_pressures`) and the starts before anything is compiled.
         Batches above the largest of ``batch_sizes`` are settled that many at a time.
         """
         u = validate_pressures(u, self.ctrl_lo, self.ctrl_hi, clip=clip)
-        q0 = None if qpos0 is None else validate_starts(qpos0, len(u), self.model.nq)
+        q0 = None if qpos0 is None else self._starts(qpos0, len(u))
         cap = self._cap(u.shape[0])
-        parts = [self._settle_part(u[i:i + cap], None if q0 is None else q0[i:i + cap])
+        parts = [self._settle_part(u[i:i + cap], None if q0 is None else q0[i:i + cap], return_qpos)
                  for i in range(0, u.shape[0], cap)]
         self.last_jacobians = sum(p[2] for p in parts)  # re-linearisations per device in the last call
         eq = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *(p[0] for p in parts))
@@ -411,20 +412,32 @@ class MjxSettler(MjxPhysics):
             return eq, np.concatenate([p[1] for p in parts]).astype(float)
         return eq
 
-    def _settle_part(self, u: np.ndarray, q0: np.ndarray | None):
-        """One compiled call on validated u [B, 40] (and starts q0 [B, nq]): (Equilibrium, qpos [B, nq],
-        Jacobians per device)."""
+    def _starts(self, qpos0, B: int):
+        """Validated starts [B, nq] float32 (:func:`validate_starts`): a JAX array checked on its device."""
+        nq = self.model.nq
+        if not isinstance(qpos0, jax.Array):
+            return validate_starts(qpos0, B, nq, np.float32)
+        if qpos0.shape not in ((nq,), (B, nq)) or not jnp.issubdtype(qpos0.dtype, jnp.floating) \
+                or not bool(jnp.all(jnp.isfinite(qpos0))):
+            raise ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {qpos0.shape}")
+        return jnp.broadcast_to(qpos0.astype(jnp.float32), (B, nq))
+
+    def _settle_part(self, u: np.ndarray, q0, with_q: bool = True):
+        """One compiled call on validated u [B, 40] (and starts q0 [B, nq], numpy or JAX): (Equilibrium,
+        qpos [B, nq] or None without ``with_q``, Jacobians per device), fetched from the devices at once."""
         B = u.shape[0]
         # Padding rows are mid-range pressures from the reference pose; a stream of odd batch sizes
         # compiles a few shapes.
         pad = self.padded_size(B) - B
         if pad:
             u = np.concatenate([u, np.broadcast_to(self.u_mid, (pad, u.shape[1]))])
-        put = lambda a: jax.device_put(jnp.asarray(a, jnp.float32), self._in_sharding)
+        put = lambda a: jax.device_put(a.astype(np.float32), self._in_sharding)
         if q0 is None:
             eq, q, nj = self._program(u.shape[0], False)(put(u))
         else:
-            q0 = np.concatenate([q0, np.broadcast_to(self.qpos_ref, (pad, q0.shape[1]))])
+            if pad:
+                xp = jnp if isinstance(q0, jax.Array) else np
+                q0 = xp.concatenate([q0, xp.broadcast_to(xp.asarray(self.qpos_ref, q0.dtype), (pad, q0.shape[1]))])
             eq, q, nj = self._program(u.shape[0], True)(put(u), put(q0))
-        eq = jax.tree_util.tree_map(lambda a: np.asarray(a)[:B], eq)
-        return eq, np.asarray(q)[:B], np.asarray(nj)
+        eq, q, nj = jax.device_get((eq, q if with_q else None, nj))  # the copies run together
+        return jax.tree_util.tree_map(lambda a: a[:B], eq), None if q is None else q[:B], nj
