@@ -32,7 +32,7 @@
 #   cold settles (tensegrax.sim.starts); SETTLE_MODE: chord (default) or newton (MjxOptions.jacobian_mode).
 # VARIANTS (settle): settlers as MjxOptions fields, e.g. "factor=cholesky,check_at=step;jac_chunk=2048" (bench_settle
 #   --variants: replaces the grid above, the same inputs for each); TRACE=1: each variant's kernels, traced once more.
-#   The fastest settler measured (BENCHMARKS.md, first section; one H200, 68,698 converged eq/s at BATCHES=65536), with
+#   The fastest settler measured (BENCHMARKS.md, first section; one H200, 73,942 converged eq/s at BATCHES=65536), with
 #   SETTLE_MODE=newton STARTS=model RELIN=1.0: "factor=direction,compact=32,check_at=step,step_residual=closed_form,
 #   restart=30,jac_chunk=2048,res_chunk=8192,shifts=1e-5/1e-3/1e-1,halve_ahead=4".
 # Measured on one H100 (2026-12-15): train ~35 s; settle BATCHES=8192,32768 RELIN=0.5,0.375 POOLS=0,8192

@@ -162,7 +162,10 @@ class MjxOptions:
       (BENCHMARKS).
     shift_rows: with ``shifts``, None (default): a chunk of Jacobians with an indefinite row factorises every
       rung for all its rows; a fraction f in (0, 1]: for only its indefinite rows, gathered into a batch of
-      f of the chunk's rows when at most that many are (:func:`tensegrax.sim.newton.shifted`).
+      f of the chunk's rows when at most that many are (:func:`tensegrax.sim.newton.shifted`). One H200, the
+      fastest settler, 65,536 inputs from learned starts: 0.85x at 0.25 (56,064 against 65,820 converged eq/s):
+      the early iterations' chunks are mostly indefinite (2-core box, 8,192 inputs: 0.75x the rung rows), and
+      the gather adds a conditional a chunk (BENCHMARKS); 2-core box, 1,024 inputs: 1.12x at 0.25.
     compact: None (default) or an int C: once at most B // C samples of a batch loop of B (not a race, not
       the work queue) are still busy (stepping or waiting for their stability check), they are gathered into
       a batch of B // C rows that iterates on alone (residuals in chunks of a quarter of it), and put back
