@@ -554,15 +554,20 @@ def test_halvings_tried_at_once_take_the_step_the_serial_halvings_reach(agree_in
     Kf = jnp.zeros((B, nk)).at[:, k].set(-L)  # factor "direction": the kept Newton step is -Kf, +L along the slide
     active = jnp.asarray([True, True, True, False])
     u = jnp.asarray(agree_inputs[:B], jnp.float32)
-    q_new, r_new, dx, ok, shrink = mjx_step.trial(s, c, u, active, Kf, resid)
+    q_new, r_new, dx, ok, shrink, n_old, n_new, finite = mjx_step.trial(s, c, u, active, Kf, resid)
     np.testing.assert_array_equal(np.asarray(ok), [True, False, False, False])
     np.testing.assert_allclose(float(dx[0, k]), L / 8, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(q_new[0]), np.asarray(s.integrate(q_ref, dx[0])), atol=0)
     np.testing.assert_array_equal(np.asarray(r_new[0]), 0.5 * np.asarray(r0))
     np.testing.assert_allclose(float(dx[2, k]), L, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(shrink), [2.0 ** -4, 2.0 ** -4, 0.5, 0.5])
+    # the norms of the state and of the tried candidate (the accepted one's for sample 0, the first otherwise)
+    np.testing.assert_array_equal(np.asarray(n_old), [1.0] * B)
+    np.testing.assert_array_equal(np.asarray(n_new[:3]), [0.5, 2.0, 2.0])
+    assert np.asarray(finite[:3]).all()
     one = MjxSettler(factor="direction", jacobian_mode="newton")
-    _, _, dx1, ok1, shrink1 = mjx_step.trial(one, c, u, active, Kf, resid)
+    _, _, dx1, ok1, shrink1, _, n1, _ = mjx_step.trial(one, c, u, active, Kf, resid)
+    assert float(n1[0]) == 2.0
     assert not np.asarray(ok1)[0] and float(dx1[0, k]) == pytest.approx(L / 2) and float(shrink1[0]) == 0.5
     with pytest.raises(ValueError, match="halve_ahead must be an integer >= 1"):
         MjxSettler(halve_ahead=0)

@@ -61,13 +61,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import assets
 from ..jaxcache import Stored
 from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
-from .mjx_chunks import chunks, relinearise as relinearise_askers
+from .mjx_chunks import chunks
 from .mjx_physics import MjxPhysics
 from .mjx_passes import loop, race, restart, verify
-from .mjx_step import trial
+from .mjx_step import iterate
 from .mjx_stream import work_queue
-from .newton import (Const, after, broyden_inverse_update, cholesky_verdict, factorise, is_pd_elimination,
-                     newton_direction, no_factor, solve_factor)
+from .newton import Const, cholesky_verdict, factorise, is_pd_elimination, no_factor, solve_factor
 from .options import MjxOptions
 
 try:  # jax >= 0.7
@@ -224,60 +223,9 @@ class MjxSettler(MjxPhysics):
         return (c["rmax"] >= self.tol) & ~self._stalled(c)
 
     def _iterate(self, s, u, active, n_slots, check, resid, res_chunk=None):
-        """One damped chord/Newton iteration of the samples with ``active`` [B]; the others are frozen.
-
-        ``check`` [B] (converged, frozen samples whose stability is not known yet) take Jacobian slots
-        too: their tangent stiffness at q is tested for positive definiteness (``stable``, ``chk``).
-        Returns (new state, whether any sample asked for a Jacobian)."""
-        newton = self.jacobian_mode == "newton"
-        need = (s["stale"] & active) | check
-        no = jnp.zeros_like(need)
-        by_step = self.check_stability and self.check_at == "step"
-
-        def factor(J, mask, at):
-            """(factorisations, PD verdicts) of the Jacobians J of samples ``at``: the Newton step with the
-            residual at their state (factor "direction"), the Cholesky factor's own, else a Cholesky on
-            iterations where a checked sample (mask) holds a slot (every one with ``check_at="step"``), and
-            the factorisation after it (newton.after: never two LAPACK kernels at once)."""
-            if self.factor == "direction":
-                return newton_direction(J, s["r"][at], self.lu_gather, self.shifts or (), self.shift_rows)
-            if self.factor == "cholesky":
-                f = self._factor(J)
-                return f, f[1]
-            no_pd = lambda: jnp.zeros(J.shape[0], bool)  # noqa: E731
-            pd = self._is_pd(J) if by_step else jax.lax.cond(jnp.any(mask), lambda: self._is_pd(J), no_pd)
-            return self._factor(after(J, pd) if self.linalg == "lapack" else J), pd
-
-        def relinearise():
-            return relinearise_askers(self, s, u, need, check, n_slots, factor)
-
-        # In Newton mode nearly every iteration has askers, and relinearise runs no chunk when none asks: there
-        # the conditional would only cost its predicate's wait for the host (a device-to-host copy on a GPU).
-        Kf, served, pd = relinearise() if newton else jax.lax.cond(jnp.any(need), relinearise, lambda: (s["Kf"], no, no))
-        q_new, r_new, dx, ok, shrink = trial(self, s, u, active, Kf, resid, res_chunk)
-        n_old = jnp.linalg.norm(s["r"], axis=-1)
-        n_new = jnp.linalg.norm(r_new, axis=-1)
-        finite = jnp.all(jnp.isfinite(r_new), axis=-1)
-        # stability verdicts: the frozen converged samples served a Jacobian at their state, and with
-        # check_at="step" those that converge on a step taken with this iteration's Jacobian
-        converging = ok & (jnp.max(jnp.abs(r_new), axis=-1) < self.tol) if by_step else False
-        checked = served & (check | converging)
-        sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-        if self.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
-            Kf = broyden_inverse_update(Kf, dx, r_new - s["r"], active & finite)  # factor "inverse" (resolved)
-        q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
-        # Re-linearise after a failed step or a contraction slower than refresh_ratio, unless the stiffness
-        # was taken at q (a refused step leaves q where it was: the same Jacobian again would be wasted).
-        fresh = (s["fresh"] | served) & ~ok & (not self.broyden)  # Broyden has changed Kf since
-        waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
-        stale = active & ~fresh & (newton | ~ok | (n_new > self.refresh_ratio * n_old) | waiting)
-        # one does not halve its step: that waits for the fresh stiffness
-        scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], shrink * s["scale"]),
-                          jnp.where(active, 1.0, s["scale"]))
-        return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=fresh, scale=scale,
-                    it=s["it"] + active.astype(jnp.int32),
-                    wait=jnp.where(waiting, s["wait"] + 1, 0),
-                    chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"]), warm=s["warm"]), jnp.any(need)
+        """One damped chord/Newton iteration of the samples with ``active`` [B] (:func:`mjx_step.iterate`);
+        returns (new state, whether any sample asked for a Jacobian)."""
+        return iterate(self, s, u, active, n_slots, check, resid, res_chunk)
 
     def _result(self, q, rmax, it, stable):
         """Equilibrium of final states q [B, nq]; stable [B]: the loop's stability verdict at q."""
