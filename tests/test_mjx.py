@@ -442,7 +442,7 @@ def test_precompile_compiles_the_program_a_settle_runs(agree_inputs, mjx_batch, 
     assert "jit(<lambda>)" not in compiles and s._solve_from._cache_size() <= 1
     np.testing.assert_array_equal(eq2.tip, eq.tip)
     np.testing.assert_array_equal(eq2.iterations, eq.iterations)
-    for bad in (q0.at[1, 2].set(jnp.nan), q0[:2], q0.astype(jnp.int32)):
+    for bad in (q0.at[1, 2].set(jnp.nan), q0[:2], q0.astype(jnp.complex64)):
         with pytest.raises(ValueError, match="qpos0 must be finite"):
             s.settle(agree_inputs[:3], qpos0=bad)
     with pytest.raises(ValueError, match="qpos0 must be finite"):

@@ -365,7 +365,7 @@ class MjxSettler(MjxPhysics):
         nq = self.model.nq
         if not isinstance(qpos0, jax.Array):
             return validate_starts(qpos0, B, nq, np.float32)
-        if qpos0.shape not in ((nq,), (B, nq)) or not jnp.issubdtype(qpos0.dtype, jnp.floating) \
+        if qpos0.shape not in ((nq,), (B, nq)) or qpos0.dtype.kind not in "biuf" \
                 or not bool(jnp.all(jnp.isfinite(qpos0))):
             raise ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {qpos0.shape}")
         return jnp.broadcast_to(qpos0.astype(jnp.float32), (B, nq))
