@@ -98,17 +98,25 @@ def newton_direction(A: jax.Array, r: jax.Array, gather: bool = True, shifts: tu
         x, ok = shifted(A, r, x, pd, shifts, shift_rows)
     lu = lambda A, r: jnp.linalg.solve(A, r[..., None])[..., 0]  # noqa: E731
     whole = lambda: jnp.where(ok[:, None], x, lu(after(A, ok), r))  # noqa: E731
-    m = max(1, B // 8) if gather and B > 1 else 0
-    if not m:
-        return jax.lax.cond(jnp.all(ok), lambda: x, whole), pd
+    m = max(1, B // 8) if gather and B > 1 else B
+    few = lambda idx, at: x.at[idx].set(lu(after(A[at], ok), r[at]), mode="drop")  # noqa: E731
+    return on_rows(~ok, m, lambda: x, few, whole), pd
 
-    def few():
-        idx = jnp.nonzero(~ok, size=m, fill_value=B)[0]  # fill rows (B) copy row B - 1 and are dropped
-        at = jnp.minimum(idx, B - 1)
-        return x.at[idx].set(lu(after(A[at], ok), r[at]), mode="drop")
 
-    n_bad = jnp.sum(~ok)
-    return jax.lax.switch(jnp.minimum(n_bad, 1) + (n_bad > m), [lambda: x, few, whole]), pd
+def on_rows(bad: jax.Array, m: int, none, few, whole):
+    """``none()`` where no row of ``bad`` [B] is set; ``few(idx, at)`` where at most m are: idx [m] their rows
+    (B for the fill after them, which a scatter with ``mode="drop"`` drops) and at [m] the same clamped to
+    B - 1 for the gathers; else ``whole()``. With m >= B: ``none()`` or ``whole()``."""
+    B = bad.shape[0]
+    if m >= B:
+        return jax.lax.cond(jnp.any(bad), whole, none)
+
+    def gathered():
+        idx = jnp.nonzero(bad, size=m, fill_value=B)[0]
+        return few(idx, jnp.minimum(idx, B - 1))
+
+    n_bad = jnp.sum(bad)
+    return jax.lax.switch(jnp.minimum(n_bad, 1) + (n_bad > m), [none, gathered, whole])
 
 
 def shifted(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tuple[float, ...],
@@ -118,19 +126,13 @@ def shifted(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tup
     are (more than that: on all B rows, as without ``rows``), so that the k rungs cost k m Cholesky rows
     instead of k B."""
     B = A.shape[0]
-    whole = lambda: shifted_direction(A, r, x, pd, shifts)  # noqa: E731
     m = max(1, int(rows * B)) if rows is not None else B
-    if m >= B:
-        return jax.lax.cond(jnp.all(pd), lambda: (x, pd), whole)
 
-    def few():
-        idx = jnp.nonzero(~pd, size=m, fill_value=B)[0]  # fill rows (B) copy row B - 1 and are dropped
-        at = jnp.minimum(idx, B - 1)
+    def few(idx, at):
         xs, ok = shifted_direction(A[at], r[at], x[at], pd[at], shifts)
         return x.at[idx].set(xs, mode="drop"), pd.at[idx].set(ok, mode="drop")
 
-    n_bad = jnp.sum(~pd)
-    return jax.lax.switch(jnp.minimum(n_bad, 1) + (n_bad > m), [lambda: (x, pd), few, whole])
+    return on_rows(~pd, m, lambda: (x, pd), few, lambda: shifted_direction(A, r, x, pd, shifts))
 
 
 def shifted_direction(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tuple[float, ...]):
