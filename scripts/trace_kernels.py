@@ -44,14 +44,14 @@ def summarise(log_dir, top: int = 40) -> dict:
         by[e["name"]][0] += float(e["dur"])
         by[e["name"]][1] += 1
     total = sum(v[0] for v in by.values())
-    spans = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in ev)
+    named = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"]), e["name"]) for e in ev)
+    spans = [(a, b) for a, b, _ in named]
     busy, end = 0.0, -float("inf")
     for a, b in spans:  # the union of the intervals
         if b > end:
             busy += b - max(a, end)
             end = b
     rows = sorted(by.items(), key=lambda kv: -kv[1][0])[:top]
-    named = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"]), e["name"]) for e in ev)
     return {"trace": str(path), "device_processes": sorted(names[p] for p in device),
             "span_us": spans[-1][1] - spans[0][0], "busy_us": busy, "kernels_us": total,
             "kernels": [{"name": k, "us": v[0], "share": v[0] / total, "count": v[1]} for k, v in rows],
