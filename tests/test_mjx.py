@@ -1080,6 +1080,29 @@ def test_shifted_steps_take_the_smallest_shift_that_makes_the_stiffness_positive
     assert MjxOptions(factor="direction", jacobian_mode="newton", shifts=[1, 2]).resolved(True, "cpu", 1).shifts == (1.0, 2.0)
 
 
+def test_the_shift_ladder_solves_each_row_once():
+    """newton.shifted_direction factorises all k rungs of B rows in one Cholesky but solves each row once, with
+    its chosen rung's factor: every triangular solve it traces has B right-hand sides, none k B."""
+    from tensegrax.sim import newton
+
+    B, n, shifts = 6, 5, (1e-3, 1e-2, 1e-1)
+    A = jnp.broadcast_to(jnp.eye(n), (B, n, n))
+    jaxpr = jax.make_jaxpr(lambda A, r: newton.shifted_direction(A, r, r, jnp.zeros(B, bool), shifts))(A, jnp.ones((B, n)))
+
+    def eqns(j):  # every equation, those of nested jaxprs (jit, vmap'd calls) included
+        for e in j.eqns:
+            yield e
+            for v in e.params.values():
+                for sub in v if isinstance(v, (tuple, list)) else (v,):
+                    if hasattr(sub, "eqns") or hasattr(sub, "jaxpr"):
+                        yield from eqns(getattr(sub, "jaxpr", sub))
+
+    solves = [e for e in eqns(jaxpr.jaxpr) if e.primitive.name == "triangular_solve"]
+    chol = [e for e in eqns(jaxpr.jaxpr) if e.primitive.name == "cholesky"]
+    assert len(solves) == 2 and all(e.invars[1].aval.shape[0] == B for e in solves), [e.invars[1].aval for e in solves]
+    assert len(chol) == 1 and chol[0].invars[0].aval.shape[0] == len(shifts) * B
+
+
 @pytest.mark.slow  # a settler of its own (~50 s of compiles on 2 cores)
 def test_newton_steps_kept_as_directions_with_a_compacted_tail_agree_with_c_mujoco(agree_inputs, settler):
     """factor="direction", check_at="step", compact=4, Newton mode:

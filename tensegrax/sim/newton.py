@@ -138,7 +138,9 @@ def shifted(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tup
 def shifted_direction(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, shifts: tuple[float, ...]):
     """(steps [B, n], solved [B]): x where pd, else (A + tau_k d I)^-1 r with d = max |diag A| a row and the
     smallest of the ascending ``shifts`` tau_k whose shifted matrix is positive definite (one batched Cholesky
-    of all k rungs and B rows, not one call a rung); ``solved`` False where no rung is (x kept there).
+    of all k rungs and B rows, not one call a rung, then one triangular solve a row with its rung's factor, not
+    one a rung: the whole direction 1.5x faster for a chunk of 512 on the 2-core box, BENCHMARKS); ``solved``
+    False where no rung is (x kept there).
 
     A shifted stiffness is a positive-definite model of the energy, so the step descends it; Newton's step
     along an indefinite one heads for the saddle of its quadratic model."""
@@ -147,10 +149,10 @@ def shifted_direction(A: jax.Array, r: jax.Array, x: jax.Array, pd: jax.Array, s
     d = jnp.max(jnp.abs(jnp.diagonal(A, axis1=-2, axis2=-1)), axis=-1)  # [B]
     As = A[None] + (tau[:, None] * d[None])[..., None, None] * jnp.eye(n, dtype=A.dtype)  # [k, B, n, n]
     L, oks = cholesky_verdict(after(As, pd).reshape((-1, n, n)))
-    rk = jnp.broadcast_to(r, (len(shifts),) + r.shape).reshape((-1, n))
-    xs = cho_solve(L, rk).reshape((len(shifts),) + r.shape)
     oks = oks.reshape(len(shifts), -1)
-    first = jnp.take_along_axis(xs, jnp.argmax(oks, axis=0)[None, :, None], axis=0)[0]
+    B = r.shape[0]
+    # each row's first positive-definite rung's factor, then one solve a row (not one a rung and row)
+    first = cho_solve(L.reshape((len(shifts), B, n, n))[jnp.argmax(oks, axis=0), jnp.arange(B)], r)
     use = ~pd & jnp.any(oks, axis=0)
     return jnp.where(use[:, None], first, x), pd | use
 
