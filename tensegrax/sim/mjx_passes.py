@@ -66,15 +66,16 @@ def verify(solver, u: jax.Array, out, Kf, F: int):
     r = jax.vmap(solver.residual)(out["q"], u)
     rmax = jnp.max(jnp.abs(r), axis=-1)
     bad = rmax >= solver.tol
-    idx = jnp.arange(N) if F >= N else jax.lax.top_k(jnp.where(bad, rmax, -1.0), F)[1]
+    idx = slice(None) if F >= N else jax.lax.top_k(jnp.where(bad, rmax, -1.0), F)[1]  # every row: no gather
     b = bad[idx]
-    nk = r.shape[-1]
-    c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(len(idx)),
-             Kf=no_factor(len(idx), nk, r.dtype, solver.factor) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
+    nk, n = r.shape[-1], min(F, N)
+    c = dict(q=out["q"][idx], r=r[idx], rmax=rmax[idx], scale=jnp.ones(n),
+             Kf=no_factor(n, nk, r.dtype, solver.factor) if Kf is None else jax.tree.map(lambda a: a[idx], Kf),
              stale=b if Kf is None else jnp.zeros_like(b), fresh=jnp.zeros_like(b), it=out["it"][idx], wait=jnp.zeros_like(out["it"][idx]),
              chk=~b | (not solver.check_stability), stable=out["stable"][idx], warm=jnp.zeros_like(b))
     c, nj = solver._loop(u[idx], c, solver.residual)
-    put = lambda a, v: a.at[idx].set(jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx]))
+    keep = lambda a, v: jnp.where(b.reshape((-1,) + (1,) * (a.ndim - 1)), v, a[idx])  # noqa: E731
+    put = keep if F >= N else lambda a, v: a.at[idx].set(keep(a, v))
     return dict(q=put(out["q"], c["q"]), rmax=put(rmax, c["rmax"]), it=put(out["it"], c["it"]),
                 stable=put(out["stable"], c["stable"])), nj
 
