@@ -24,6 +24,7 @@
 #   comma lists of TrainConfig.unroll / row_align ("auto": its default on the device), flat_optimizer (0/1) and seeds.
 # TRAIN_SETS (train): comma list of dataset sizes timed alone, vmapped over one, and in one vmapped run (bench_train --sets).
 # csettle: the C MuJoCo settle on the machine's cores, both Jacobians (CS_JACOBIAN) at CS_THREADS threads.
+# direction: the Newton direction of one chunk of stiffnesses timed alone (scripts/bench_direction.py) at DIRECTION_ROWS.
 # STIFFNESS (settle): comma list of assembled (default), closed_form and mjx, the Jacobians MjxSettler takes.
 # FACTOR (settle): comma list of default, lu and inverse: what MjxSettler keeps of a stiffness (MjxOptions.factor).
 # CONTACT (settle): on,off (default): the committed asset (strut contact) and the contact-free model, one run.
@@ -115,6 +116,8 @@ for job in ${JOBS:-train settle}; do
     settle) timeout ${SETTLE_TIMEOUT:-400} python3 scripts/bench_settle.py --batches "${BATCHES:-1024,8192,32768}" \
               --c-samples "${C_SAMPLES:-2000}" --agree 64 --contact "${CONTACT:-on,off}" --relin-frac "${RELIN:-0.375,1.0}" --pools "${POOLS:-0}" --broyden "${BROYDEN:-0}" --jac-chunk "${JAC_CHUNK:-0}" --res-chunk "${RES_CHUNK:-0}" --max-halvings "${HALVINGS:-default}" --tail "${TAIL:-default}" --stiffness "${STIFFNESS:-assembled}" --factor "${FACTOR:-default}" --step-residual "${STEP_RESIDUAL:-mjx,closed_form}" --starts "${STARTS:-reference}" --fit-samples "${FIT_SAMPLES:-8192}" --mode "${SETTLE_MODE:-chord}" \
               --variants "${VARIANTS:-}" ${TRACE:+--trace "$TMPD/trace"} --out "$OUT/bench_settle_gpu.json" 2>&1 | quiet ;;
+    direction) timeout ${DIRECTION_TIMEOUT:-120} python3 scripts/bench_direction.py --rows "${DIRECTION_ROWS:-512,2048,8192}" \
+              --out "$OUT/bench_direction_gpu.json" 2>&1 | quiet ;;
     csettle) timeout ${CSETTLE_TIMEOUT:-200} python3 scripts/bench_settle_cpu.py --n "${CS_N:-400}" --jacobian "${CS_JACOBIAN:-mujoco,coloured}" \
               --threads "${CS_THREADS:-1,4,16}" --out "$OUT/bench_settle_cpu_host.json" 2>&1 | quiet ;;
     profile) timeout ${PROFILE_TIMEOUT:-300} python3 scripts/profile_settle.py --batch "${PROFILE_BATCH:-8192}" --pool "${PROFILE_POOL:-0}" \
