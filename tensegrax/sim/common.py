@@ -114,8 +114,13 @@ def validate_starts(qpos0, B: int, nq: int, dtype=float) -> np.ndarray:
     float64 copy)."""
     q0 = np.asarray(qpos0)
     if q0.dtype.kind not in "biuf" or q0.shape not in ((nq,), (B, nq)) or not np.all(np.isfinite(q0)):
-        raise ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {q0.shape}")
+        raise bad_starts(q0.shape, B, nq)
     return np.broadcast_to(q0.astype(dtype, copy=False), (B, nq))
+
+
+def bad_starts(shape, B: int, nq: int) -> ValueError:
+    """The one-line error of starts that :func:`validate_starts` (or a settler's own check) refuses."""
+    return ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {tuple(shape)}")
 
 
 def validate_pressures(u, lo: np.ndarray, hi: np.ndarray, clip: bool = False) -> np.ndarray:

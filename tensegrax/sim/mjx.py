@@ -60,7 +60,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from .. import assets
 from ..jaxcache import Stored
-from .common import Equilibrium, strut_clearance, tip_of, validate_pressures, validate_starts
+from .common import Equilibrium, bad_starts, strut_clearance, tip_of, validate_pressures, validate_starts
 from .mjx_chunks import chunks
 from .mjx_physics import MjxPhysics
 from .mjx_passes import loop, race, restart, verify
@@ -367,7 +367,7 @@ class MjxSettler(MjxPhysics):
             return validate_starts(qpos0, B, nq, np.float32)
         if qpos0.shape not in ((nq,), (B, nq)) or qpos0.dtype.kind not in "biuf" \
                 or not bool(jnp.all(jnp.isfinite(qpos0))):
-            raise ValueError(f"qpos0 must be finite, of shape [{nq}] or [{B}, {nq}]; got shape {qpos0.shape}")
+            raise bad_starts(qpos0.shape, B, nq)
         return jnp.broadcast_to(qpos0.astype(jnp.float32), (B, nq))
 
     def _settle_part(self, u: np.ndarray, q0, with_q: bool = True):

@@ -52,24 +52,26 @@ def iterate(solver, s, u: jax.Array, active: jax.Array, n_slots: int, check: jax
     # In Newton mode nearly every iteration has askers, and relinearise runs no chunk when none asks: there
     # the conditional would only cost its predicate's wait for the host (a device-to-host copy on a GPU).
     Kf, served, pd = serve() if newton else jax.lax.cond(jnp.any(need), serve, lambda: (s["Kf"], no, no))
-    q_new, r_new, dx, ok, shrink, n_old, n_new, finite = trial(solver, s, u, active, Kf, resid, res_chunk)
+    t = trial(solver, s, u, active, Kf, resid, res_chunk)
+    ok = t.ok
+    rmax_new = jnp.max(jnp.abs(t.r), axis=-1)
     # stability verdicts: the frozen converged samples served a Jacobian at their state, and with
     # check_at="step" those that converge on a step taken with this iteration's Jacobian
-    converging = ok & (jnp.max(jnp.abs(r_new), axis=-1) < solver.tol) if by_step else False
+    converging = ok & (rmax_new < solver.tol) if by_step else False
     checked = served & (check | converging)
     sel = lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
     if solver.broyden:  # the secant (dx, dr) was measured at q, also when the step is refused
-        Kf = broyden_inverse_update(Kf, dx, r_new - s["r"], active & finite)  # factor "inverse" (resolved)
-    q, r = sel(q_new, s["q"]), sel(r_new, s["r"])
+        Kf = broyden_inverse_update(Kf, t.dx, t.r - s["r"], active & t.finite)  # factor "inverse" (resolved)
+    q, r = sel(t.q, s["q"]), sel(t.r, s["r"])
     # Re-linearise after a failed step or a contraction slower than refresh_ratio, unless the stiffness
     # was taken at q (a refused step leaves q where it was: the same Jacobian again would be wasted).
     fresh = (s["fresh"] | served) & ~ok & (not solver.broyden)  # Broyden has changed Kf since
     waiting = need & ~served  # its chord step with the old stiffness may still help; a failed
-    stale = active & ~fresh & (newton | ~ok | (n_new > solver.refresh_ratio * n_old) | waiting)
+    stale = active & ~fresh & (newton | ~ok | (t.n_new > solver.refresh_ratio * t.n_old) | waiting)
     # one does not halve its step: that waits for the fresh stiffness
-    scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], shrink * s["scale"]),
+    scale = jnp.where(active & ~ok, jnp.where(waiting, s["scale"], t.shrink * s["scale"]),
                       jnp.where(active, 1.0, s["scale"]))
-    return dict(q=q, r=r, rmax=jnp.max(jnp.abs(r), axis=-1), Kf=Kf, stale=stale, fresh=fresh, scale=scale,
+    return dict(q=q, r=r, rmax=jnp.where(ok, rmax_new, s["rmax"]), Kf=Kf, stale=stale, fresh=fresh, scale=scale,
                 it=s["it"] + active.astype(jnp.int32),
                 wait=jnp.where(waiting, s["wait"] + 1, 0),
                 chk=s["chk"] | checked, stable=jnp.where(checked, pd, s["stable"]), warm=s["warm"]), jnp.any(need)
